@@ -1,0 +1,118 @@
+"""Stage 1: raw episodes, scripted-expert demonstrations in robosuite, as a LeRobotDataset."""
+
+
+import time
+
+import numpy as np
+from dagster import (
+    AssetCheckResult,
+    AssetCheckSeverity,
+    AssetCheckSpec,
+    AssetExecutionContext,
+    DataVersion,
+    Failure,
+    MaterializeResult,
+    MetadataValue,
+    asset,
+)
+
+from assets.metadata import preview_metadata
+from assets.partitions import task_partitions
+from resources import ArtifactStore, SweetConfig
+from sweet_pipeline.data.lerobot_io import read_episodes, update_sweet_meta, write_episodes
+from sweet_pipeline.keyframes.arrows import keyframe_strip
+from sweet_pipeline.sim.env import make_env
+from sweet_pipeline.sim.rollout import render_episode, run_expert
+from sweet_pipeline.tasks import get_task_spec
+
+ASSET = "raw_episodes"
+CODE_VERSION = "episodes-3"
+DATASET_DIR = "dataset"
+
+
+def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:
+    """Frame counts match what was recorded; no blank frames (a broken renderer gives flat images)."""
+    counts_ok = [len(e) for e in episodes] == lengths and all(e.images.shape[0] == len(e) for e in episodes)
+    min_std = min(float(e.images.reshape(len(e), -1).std(axis=1).min()) for e in episodes)
+    blank_ok = min_std > 3.0
+    return counts_ok and blank_ok, {"frame_counts_match": counts_ok, "min_frame_std": round(min_std, 2)}
+
+
+@asset(
+    name=ASSET,
+    partitions_def=task_partitions,
+    code_version=CODE_VERSION,
+    group_name="data",
+    kinds={"robosuite", "lerobot"},
+    check_specs=[AssetCheckSpec("episode_integrity", asset=ASSET, blocking=True,
+                                description="frame counts match the recorded steps; no blank frames")],
+    description="Successful scripted-expert demonstrations (agentview RGB, proprio, actions, sim states, "
+    "phases, seeds) for one task, written with lerobot's LeRobotDataset writer.",
+)
+def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    task = context.partition_key
+    spec = get_task_spec(task)
+    sim = make_env(spec, sweet_config.image_size)
+    stats = {"attempts": 0, "kept": 0, "sim_s": 0.0, "render_s": 0.0, "lengths": [], "seeds": []}
+
+    def successful_episodes():
+        for seed in range(sweet_config.seed_base, sweet_config.seed_base + sweet_config.max_attempts):
+            if stats["kept"] == sweet_config.episodes_per_task:
+                return
+            t0 = time.perf_counter()
+            episode, ok = run_expert(sim, seed, noise_std=sweet_config.expert_noise)
+            stats["sim_s"] += time.perf_counter() - t0
+            stats["attempts"] += 1
+            if not ok:
+                context.log.warning(f"{task}: seed {seed}: expert failed, episode discarded")
+                continue
+            t0 = time.perf_counter()
+            render_episode(sim, episode)  # only kept episodes are rendered
+            stats["render_s"] += time.perf_counter() - t0
+            stats["kept"] += 1
+            stats["lengths"].append(len(episode))
+            stats["seeds"].append(seed)
+            context.log.info(f"{task}: episode {stats['kept']}/{sweet_config.episodes_per_task} (seed {seed}, {len(episode)} steps)")
+            yield episode
+
+    started = time.perf_counter()
+    with store.write(ASSET, task, code_version=CODE_VERSION) as tmp:
+        write_episodes(successful_episodes(), tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
+                       extra_meta={"task": task, "camera_matrix": sim.camera_matrix(), "image_size": sweet_config.image_size,
+                                   "camera": "agentview"})
+        if stats["kept"] < sweet_config.episodes_per_task:
+            raise Failure(f"{task}: only {stats['kept']} successful episodes in {stats['attempts']} attempts")
+        success_rate = stats["kept"] / stats["attempts"]
+        update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats["attempts"], seeds=stats["seeds"])
+        episodes = read_episodes(tmp / DATASET_DIR, task)
+        passed, check_meta = episode_integrity(episodes, stats["lengths"])
+        first = episodes[0]
+        picks = np.linspace(0, len(first) - 1, 5).astype(int)
+        preview = preview_metadata(keyframe_strip([first.images[i] for i in picks], [f"t={i}" for i in picks]),
+                                   tmp / "preview.png")
+    sim.close()
+    elapsed = time.perf_counter() - started
+    version = store.data_version(ASSET, task)
+    size_mb = sum(p.stat().st_size for p in store.path(ASSET, task).rglob("*") if p.is_file()) / 1e6
+    return MaterializeResult(
+        data_version=DataVersion(version),
+        metadata={
+            "episodes": stats["kept"],
+            "attempts": stats["attempts"],
+            "expert_success_rate": MetadataValue.float(round(success_rate, 4)),
+            "frames": int(sum(stats["lengths"])),
+            "mean_episode_steps": MetadataValue.float(float(np.mean(stats["lengths"]))),
+            "image_size": sweet_config.image_size,
+            "episodes_per_minute": MetadataValue.float(round(60 * stats["kept"] / max(elapsed, 1e-9), 2)),
+            "simulate_seconds": MetadataValue.float(round(stats["sim_s"], 1)),
+            "render_seconds": MetadataValue.float(round(stats["render_s"], 1)),
+            "size_mb": MetadataValue.float(round(size_mb, 2)),
+            "path": MetadataValue.path(str(store.path(ASSET, task) / DATASET_DIR)),
+            "data_version": version,
+            **preview,
+        },
+        check_results=[
+            AssetCheckResult(check_name="episode_integrity", passed=passed, metadata=check_meta,
+                             severity=AssetCheckSeverity.ERROR)
+        ],
+    )

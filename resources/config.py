@@ -1,0 +1,41 @@
+"""Pipeline configuration as a Dagster resource, one profile per deployment."""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from importlib import resources as importlib_resources
+
+from dagster import ConfigurableResource
+from pydantic import Field
+
+DEFAULT_PROFILE = "cpu"
+# Reset seeds: training episodes start at seed_base; evaluation draws from HELD_OUT_SEED_BASE on,
+# a range no profile's training seeds reach, so held-out trials never reuse a training scene.
+HELD_OUT_SEED_BASE = 900_000
+
+
+class SweetConfig(ConfigurableResource):
+    """Sizes and seeds of one run. Every task constant lives in the task specs, not here."""
+
+    profile: str = Field(default=DEFAULT_PROFILE, description="profile name (tiny, cpu, paper)")
+    episodes_per_task: int = Field(description="successful scripted demonstrations to keep per task")
+    image_size: int = Field(description="agentview side in pixels (square), stored in the dataset")
+    seed_base: int = Field(default=1000, description="first reset seed of the training episodes")
+    max_attempts_factor: float = Field(default=1.5, description="give up after this many x episodes attempts")
+    expert_noise: float = Field(default=0.08, description="std of Gaussian noise on the expert's position action")
+    annotations_dir: str | None = Field(
+        default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
+        "when a task's file exists it replaces the phase-derived keyframes")
+
+    @property
+    def max_attempts(self) -> int:
+        return max(self.episodes_per_task, int(self.episodes_per_task * self.max_attempts_factor))
+
+
+def load_profile(name: str | None = None) -> SweetConfig:
+    name = name or os.environ.get("SWEET_PROFILE", DEFAULT_PROFILE)
+    profiles = tomllib.loads(importlib_resources.files(__package__).joinpath("profiles.toml").read_text())
+    if name not in profiles:
+        raise KeyError(f"unknown profile {name!r}; known: {', '.join(profiles)} (set SWEET_PROFILE)")
+    return SweetConfig(profile=name, **profiles[name])

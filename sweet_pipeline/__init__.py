@@ -1,0 +1,1 @@
+"""SWEET pipeline library: simulation, data, keyframes (no Dagster imports)."""

@@ -1,0 +1,1 @@
+"""Keyframe annotation (from privileged phases or human files) and arrow/circle cue rendering."""

@@ -1,0 +1,159 @@
+"""Annotation files: our JSON schema (validated on load) and the authors' release format.
+
+Our schema (``sweet-annotations/1``, documented in docs/ANNOTATIONS.md)::
+
+    {"schema": "sweet-annotations/1", "task": "lift",
+     "episodes": [{"episode_index": 0, "seed": 3, "num_frames": 120, "source": "phases",
+                   "transitions": [{"step": 1, "start_frame": 0, "end_frame": 41,
+                                    "text": "...", "prompt": "...",
+                                    "gripper_transition": "open->closed", "cue": "arrow",
+                                    "start_point": [0.51, 0.22], "end_point": [0.50, 0.47]}]}]}
+
+The authors' release annotates, per transition, a start and end frame index and a prompt. Their
+exact file layout was not available to us; :func:`load_release_annotations` accepts a JSON object
+mapping an episode name (``demo_N`` or an index) to a list of transitions, or a list of
+``{"episode": ..., "transitions": [...]}`` records, with the keys spelled ``start``/``start_frame``/
+``start_idx``, ``end``/``end_frame``/``end_idx`` and ``prompt``/``text``/``instruction``. Cues and
+gripper classes are then computed from the episode data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+from sweet_pipeline.keyframes.annotate import GRIPPER_TRANSITIONS, EpisodeAnnotation, Transition
+
+SCHEMA_ID = "sweet-annotations/1"
+
+
+class AnnotationError(ValueError):
+    """Invalid annotation; names the file, the episode and the field."""
+
+    def __init__(self, path: str | Path, episode: object, field_name: str, problem: str) -> None:
+        super().__init__(f"{path}: episode {episode}: field {field_name!r}: {problem}")
+
+
+def _require(cond: bool, path, episode, field_name, problem) -> None:
+    if not cond:
+        raise AnnotationError(path, episode, field_name, problem)
+
+
+def validate_transitions(path, episode, spans: list[tuple[int, int, str]], num_frames: int | None) -> None:
+    """Monotonic indices, inside the episode, non-empty text."""
+    previous_end = -1
+    for i, (start, end, text) in enumerate(spans):
+        where = f"transitions[{i}]"
+        _require(isinstance(start, int) and isinstance(end, int), path, episode, f"{where}.start_frame",
+                 f"frame indices must be integers, got {start!r}, {end!r}")
+        _require(start >= 0, path, episode, f"{where}.start_frame", f"negative index {start}")
+        _require(end > start, path, episode, f"{where}.end_frame", f"end {end} not after start {start}")
+        _require(start >= previous_end, path, episode, f"{where}.start_frame",
+                 f"start {start} before the previous transition's end {previous_end} (indices must be monotonic)")
+        if num_frames is not None:
+            _require(end < num_frames, path, episode, f"{where}.end_frame",
+                     f"index {end} outside the episode ({num_frames} frames)")
+        _require(isinstance(text, str) and text.strip() != "", path, episode, f"{where}.text", "empty text")
+        previous_end = end
+
+
+def save_annotations(path: Path, task: str, annotations: list[EpisodeAnnotation]) -> None:
+    payload = {"schema": SCHEMA_ID, "task": task, "episodes": [a.to_json() for a in annotations]}
+    tmp = Path(f"{path}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=1))
+    tmp.replace(path)
+
+
+def load_annotations(path: Path, num_frames: dict[int, int] | None = None) -> tuple[str, list[EpisodeAnnotation]]:
+    """Load and validate a ``sweet-annotations/1`` file; ``num_frames`` (episode -> length) adds the
+    check that indices lie inside the episodes."""
+    path = Path(path)
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise AnnotationError(path, "-", "<file>", f"not valid JSON: {exc}") from exc
+    _require(isinstance(payload, dict) and payload.get("schema") == SCHEMA_ID, path, "-", "schema",
+             f"expected {SCHEMA_ID!r}")
+    _require(isinstance(payload.get("task"), str), path, "-", "task", "missing task name")
+    _require(isinstance(payload.get("episodes"), list), path, "-", "episodes", "missing list of episodes")
+    out = []
+    for i, ep in enumerate(payload["episodes"]):
+        for key in ("episode_index", "num_frames", "transitions"):
+            _require(key in ep, path, ep.get("episode_index", f"#{i}"), key, "missing")
+        idx = ep["episode_index"]
+        transitions = []
+        for j, tr in enumerate(ep["transitions"]):
+            for key in ("step", "start_frame", "end_frame", "text", "prompt", "gripper_transition", "cue",
+                        "start_point", "end_point"):
+                _require(key in tr, path, idx, f"transitions[{j}].{key}", "missing")
+            _require(tr["gripper_transition"] in GRIPPER_TRANSITIONS, path, idx,
+                     f"transitions[{j}].gripper_transition", f"must be one of {GRIPPER_TRANSITIONS}")
+            _require(tr["cue"] in ("arrow", "circle"), path, idx, f"transitions[{j}].cue", "must be arrow or circle")
+            for key in ("start_point", "end_point"):
+                pt = tr[key]
+                _require(isinstance(pt, list | tuple) and len(pt) == 2, path, idx, f"transitions[{j}].{key}",
+                         "must be [x, y]")
+            transitions.append(Transition(**{**tr, "start_point": tuple(tr["start_point"]),
+                                             "end_point": tuple(tr["end_point"])}))
+        limit = num_frames.get(idx) if num_frames else ep["num_frames"]
+        validate_transitions(path, idx, [(t.start_frame, t.end_frame, t.text) for t in transitions], limit)
+        out.append(EpisodeAnnotation(task=payload["task"], episode_index=idx, seed=ep.get("seed", -1),
+                                     num_frames=ep["num_frames"], transitions=transitions,
+                                     source=ep.get("source", str(path))))
+    return payload["task"], out
+
+
+_KEYS = {
+    "start": ("start_frame", "start", "start_idx", "start_index"),
+    "end": ("end_frame", "end", "end_idx", "end_index"),
+    "prompt": ("prompt", "text", "instruction"),
+}
+
+
+def _pick(record: dict, kind: str, path, episode, j):
+    for key in _KEYS[kind]:
+        if key in record:
+            return record[key]
+    raise AnnotationError(path, episode, f"transitions[{j}].{_KEYS[kind][0]}",
+                          f"missing (accepted spellings: {', '.join(_KEYS[kind])})")
+
+
+def _episode_number(name) -> int:
+    if isinstance(name, int):
+        return name
+    m = re.search(r"(\d+)$", str(name))
+    if not m:
+        raise ValueError(name)
+    return int(m.group(1))
+
+
+def load_release_annotations(path: Path, num_frames: dict[int, int] | None = None) -> dict[int, list[tuple[int, int, str]]]:
+    """Read the authors' release-style file: episode -> [(start, end, prompt), ...], validated."""
+    path = Path(path)
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise AnnotationError(path, "-", "<file>", f"not valid JSON: {exc}") from exc
+    if isinstance(payload, dict):
+        items = list(payload.items())
+    elif isinstance(payload, list):
+        items = []
+        for i, rec in enumerate(payload):
+            _require(isinstance(rec, dict) and "transitions" in rec, path, f"#{i}", "transitions", "missing")
+            items.append((rec.get("episode", rec.get("demo", i)), rec["transitions"]))
+    else:
+        raise AnnotationError(path, "-", "<file>", "expected a JSON object or list")
+    out: dict[int, list[tuple[int, int, str]]] = {}
+    for name, records in items:
+        try:
+            ep = _episode_number(name)
+        except ValueError as exc:
+            raise AnnotationError(path, name, "episode", "cannot read an episode number from the name") from exc
+        _require(isinstance(records, list) and records, path, name, "transitions", "expected a non-empty list")
+        spans = [(_pick(r, "start", path, name, j), _pick(r, "end", path, name, j), _pick(r, "prompt", path, name, j))
+                 for j, r in enumerate(records)]
+        validate_transitions(path, name, spans, (num_frames or {}).get(ep))
+        out[ep] = spans
+    return out

@@ -1,0 +1,1 @@
+"""robosuite simulation: environments, scripted experts, rendering and camera projection."""

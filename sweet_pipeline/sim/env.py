@@ -1,0 +1,134 @@
+"""robosuite environment construction, upright rendering, state replay and camera projection.
+
+Rendering is the expensive part on a CPU (~25-50 ms a frame with llvmpipe against ~6 ms a control
+step), so environments are made *without* camera observations and frames are rendered explicitly,
+only for the simulator states that are kept.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from sweet_pipeline.tasks import TaskSpec
+
+CAMERA_NAME = "agentview"
+
+# EGL with Mesa's llvmpipe works headless; respect a user's choice (osmesa) if already set.
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+def _robosuite():
+    import robosuite
+    from robosuite import macros
+
+    # Observations come out upright (OpenCV convention); our explicit renders are flipped below.
+    macros.IMAGE_CONVENTION = "opencv"
+    return robosuite
+
+
+@dataclass
+class SimEnv:
+    """A robosuite env plus the bits of it the pipeline needs, for one task."""
+
+    spec: TaskSpec
+    env: object
+    image_size: int
+
+    # ---- state ---------------------------------------------------------------------------
+    def reset(self, seed: int) -> dict:
+        """Reset to the initial state determined by ``seed`` (robosuite 1.5.1 samples object
+        placements from numpy's global RNG, so seeding it is what makes resets reproducible)."""
+        np.random.seed(seed)
+        return self.env.reset()
+
+    def flat_state(self) -> np.ndarray:
+        return np.asarray(self.env.sim.get_state().flatten(), dtype=np.float64)
+
+    def set_flat_state(self, state: np.ndarray) -> None:
+        self.env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        self.env.sim.forward()
+
+    def observation(self) -> dict:
+        return self.env._get_observations(force_update=True)
+
+    def step(self, action: np.ndarray) -> dict:
+        obs, _, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
+        return obs
+
+    def success(self) -> bool:
+        return bool(self.env._check_success())
+
+    # ---- rendering -----------------------------------------------------------------------
+    def render(self, size: int | None = None) -> np.ndarray:
+        """Agentview RGB (H, W, 3) uint8, upright."""
+        s = size or self.image_size
+        img = self.env.sim.render(camera_name=CAMERA_NAME, width=s, height=s)
+        return np.ascontiguousarray(img[::-1])
+
+    def render_states(self, states: np.ndarray, size: int | None = None) -> np.ndarray:
+        """Re-render a sequence of flattened sim states; returns (T, H, W, 3) uint8."""
+        frames = []
+        for state in states:
+            self.set_flat_state(state)
+            frames.append(self.render(size))
+        return np.stack(frames)
+
+    # ---- camera --------------------------------------------------------------------------
+    def camera_matrix(self, size: int | None = None) -> np.ndarray:
+        """4x4 world->pixel transform of the agentview camera (robosuite's camera utilities)."""
+        from robosuite.utils.camera_utils import get_camera_transform_matrix
+
+        s = size or self.image_size
+        return np.asarray(get_camera_transform_matrix(self.env.sim, CAMERA_NAME, s, s), dtype=np.float64)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def project_points(points_world: np.ndarray, camera_matrix: np.ndarray, image_size: int) -> np.ndarray:
+    """World points (N, 3) -> sub-pixel (x, y) image coordinates in the upright image.
+
+    Same maths as robosuite's ``project_points_from_world_to_camera`` but without its rounding to
+    integer pixels: at 64 px a gripper displacement of one pixel matters for the arrow-or-circle
+    decision. robosuite's matrix yields (u, v) for the OpenGL-flipped image; the upright image has
+    column = u and row = v, which is what robosuite's function returns as (row, col) after its own
+    swap; we return (x=col, y=row) as OpenCV drawing expects.
+    """
+    pts = np.atleast_2d(np.asarray(points_world, dtype=np.float64))
+    homo = np.concatenate([pts, np.ones((len(pts), 1))], axis=1)
+    pix = homo @ camera_matrix.T
+    pix = pix[:, :2] / pix[:, 2:3]
+    return pix.astype(np.float64)
+
+
+def make_env(spec: TaskSpec, image_size: int = 128, msaa: bool = False) -> SimEnv:
+    """Make the task's robosuite env: Panda, OSC_POSE delta (default composite controller)."""
+    suite = _robosuite()
+    env = suite.make(
+        env_name=spec.env_name,
+        robots="Panda",
+        has_renderer=False,
+        has_offscreen_renderer=True,
+        use_camera_obs=False,
+        use_object_obs=True,
+        camera_names=CAMERA_NAME,
+        camera_heights=image_size,
+        camera_widths=image_size,
+        control_freq=20,
+        horizon=10_000,
+        ignore_done=True,
+        hard_reset=False,
+        reward_shaping=False,
+    )
+    if not msaa:
+        # 4x MSAA doubles llvmpipe's cost per frame; must be set before the render context exists.
+        env.sim.model._model.vis.quality.offsamples = 0
+        ctx = env.sim._render_context_offscreen
+        ctx.gl_ctx.make_current()
+        ctx.con.free()
+        ctx._set_mujoco_context_and_buffers()  # robosuite made it at reset, with MSAA
+    return SimEnv(spec=spec, env=env, image_size=image_size)

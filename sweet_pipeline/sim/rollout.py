@@ -1,0 +1,70 @@
+"""Record scripted-expert demonstrations: simulate without a camera, keep the successful ones,
+then render only their frames from the recorded simulator states."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.sim.env import SimEnv
+from sweet_pipeline.sim.experts import make_expert
+
+WARMUP_STEPS = 10  # zero-action steps after reset, as in the authors' evaluation
+
+
+def observation_arrays(sim: SimEnv, obs: dict) -> dict[str, np.ndarray]:
+    pos_key, quat_key = sim.spec.object_obs
+    return {
+        "eef_pos": np.asarray(obs["robot0_eef_pos"], dtype=np.float64),
+        "eef_quat": np.asarray(obs["robot0_eef_quat"], dtype=np.float64),
+        "gripper_qpos": np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64),
+        "object_pos": np.asarray(obs[pos_key], dtype=np.float64),
+        "object_quat": np.asarray(obs[quat_key], dtype=np.float64),
+    }
+
+
+def warm_up(sim: SimEnv, seed: int) -> dict:
+    obs = sim.reset(seed)
+    for _ in range(WARMUP_STEPS):
+        obs = sim.step(np.zeros(7))
+    return obs
+
+
+def run_expert(sim: SimEnv, seed: int, noise_std: float = 0.08) -> tuple[Episode, bool]:
+    """Run the task's scripted expert from the initial state of ``seed``; no rendering.
+
+    Returns the episode (``images`` empty, shape (T, 0, 0, 3)) and whether the env's own success
+    check held at the end.
+    """
+    obs = warm_up(sim, seed)
+    expert = make_expert(sim, seed, noise_std=noise_std)
+    rows: dict[str, list] = {k: [] for k in ("eef_pos", "eef_quat", "gripper_qpos", "object_pos", "object_quat")}
+    actions, phases, states = [], [], []
+    for _ in range(sim.spec.max_expert_steps):
+        for k, v in observation_arrays(sim, obs).items():
+            rows[k].append(v)
+        states.append(sim.flat_state())
+        step = expert.act(obs)
+        actions.append(step.action)
+        phases.append(step.phase)
+        obs = sim.step(step.action)
+        if expert.finished:
+            break
+    success = sim.success()
+    episode = Episode(
+        task=sim.spec.name,
+        seed=seed,
+        images=np.zeros((len(actions), 0, 0, 3), dtype=np.uint8),
+        actions=np.asarray(actions, dtype=np.float64),
+        phases=np.asarray(phases, dtype=np.int64),
+        sim_states=np.asarray(states, dtype=np.float64),
+        source="expert",
+        **{k: np.asarray(v) for k, v in rows.items()},
+    )
+    return episode, success
+
+
+def render_episode(sim: SimEnv, episode: Episode, size: int | None = None) -> Episode:
+    """Fill ``episode.images`` by re-rendering its recorded states (the only frames we pay for)."""
+    episode.images = sim.render_states(episode.sim_states, size)
+    return episode
