@@ -15,7 +15,8 @@ from dagster import (
     asset,
 )
 
-from assets.episodes import ASSET as EPISODES, DATASET_DIR
+from assets.episodes import ASSET as EPISODES
+from assets.episodes import DATASET_DIR
 from assets.partitions import task_partitions
 from resources import ArtifactStore, SweetConfig
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta

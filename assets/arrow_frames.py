@@ -5,8 +5,10 @@ from collections import Counter
 
 from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
 
-from assets.annotations import ANNOTATIONS_FILE, ASSET as ANNOTATIONS
-from assets.episodes import ASSET as EPISODES, DATASET_DIR
+from assets.annotations import ANNOTATIONS_FILE
+from assets.annotations import ASSET as ANNOTATIONS
+from assets.episodes import ASSET as EPISODES
+from assets.episodes import DATASET_DIR
 from assets.metadata import preview_metadata
 from assets.partitions import task_partitions
 from resources import ArtifactStore

@@ -72,18 +72,20 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
             stats["kept"] += 1
             stats["lengths"].append(len(episode))
             stats["seeds"].append(seed)
-            context.log.info(f"{task}: episode {stats['kept']}/{sweet_config.episodes_per_task} (seed {seed}, {len(episode)} steps)")
+            context.log.info(f"{task}: episode {stats['kept']}/{sweet_config.episodes_per_task} "
+                             f"(seed {seed}, {len(episode)} steps)")
             yield episode
 
     started = time.perf_counter()
     with store.write(ASSET, task, code_version=CODE_VERSION) as tmp:
         write_episodes(successful_episodes(), tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
-                       extra_meta={"task": task, "camera_matrix": sim.camera_matrix(), "image_size": sweet_config.image_size,
-                                   "camera": "agentview"})
+                       extra_meta={"task": task, "camera_matrix": sim.camera_matrix(),
+                                   "image_size": sweet_config.image_size, "camera": "agentview"})
         if stats["kept"] < sweet_config.episodes_per_task:
             raise Failure(f"{task}: only {stats['kept']} successful episodes in {stats['attempts']} attempts")
         success_rate = stats["kept"] / stats["attempts"]
-        update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats["attempts"], seeds=stats["seeds"])
+        update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats["attempts"],
+                          seeds=stats["seeds"])
         episodes = read_episodes(tmp / DATASET_DIR, task)
         passed, check_meta = episode_integrity(episodes, stats["lengths"])
         first = episodes[0]

@@ -26,11 +26,14 @@ SWEET_META = "meta/sweet.json"
 
 def episode_features(image_size: int, sim_state_dim: int) -> dict:
     return {
-        IMAGE_KEY: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
+        IMAGE_KEY: {"dtype": "image", "shape": (image_size, image_size, 3),
+                    "names": ["height", "width", "channels"]},
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "dax", "day", "daz", "gripper"]},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,),
+                   "names": ["dx", "dy", "dz", "dax", "day", "daz", "gripper"]},
         "observation.gripper_command": {"dtype": "float32", "shape": (1,), "names": ["gripper_command"]},
-        "observation.object_pose": {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qx", "qy", "qz", "qw"]},
+        "observation.object_pose": {"dtype": "float32", "shape": (7,),
+                                    "names": ["x", "y", "z", "qx", "qy", "qz", "qw"]},
         # float64: restoring a state must reproduce the rendered frame exactly
         "observation.sim_state": {"dtype": "float64", "shape": (sim_state_dim,), "names": None},
         "observation.eef_pos_f64": {"dtype": "float64", "shape": (3,), "names": ["x", "y", "z"]},
@@ -72,7 +75,8 @@ def write_episodes(
                     "observation.state": episode.state[t].astype(np.float32),
                     "action": episode.actions[t].astype(np.float32),
                     "observation.gripper_command": np.array([episode.gripper_command[t]], dtype=np.float32),
-                    "observation.object_pose": np.concatenate([episode.object_pos[t], episode.object_quat[t]]).astype(np.float32),
+                    "observation.object_pose": np.concatenate(
+                        [episode.object_pos[t], episode.object_quat[t]]).astype(np.float32),
                     "observation.sim_state": episode.sim_states[t].astype(np.float64),
                     "observation.eef_pos_f64": episode.eef_pos[t].astype(np.float64),
                     "phase": np.array([episode.phases[t]], dtype=np.int64),

@@ -66,7 +66,8 @@ def keyframes_from_phases(spec: TaskSpec, phases: np.ndarray, source: str, episo
         hits = np.flatnonzero(phases == phase)
         hits = hits[hits > indices[-1]]
         if hits.size == 0:
-            raise EpisodeFormatError(source, episode, "phase", f"no frame in phase {kf.end_phase!r} after frame {indices[-1]}")
+            raise EpisodeFormatError(source, episode, "phase",
+                                     f"no frame in phase {kf.end_phase!r} after frame {indices[-1]}")
         indices.append(int(hits[-1]))
     return indices
 

@@ -129,7 +129,9 @@ def _episode_number(name) -> int:
     return int(m.group(1))
 
 
-def load_release_annotations(path: Path, num_frames: dict[int, int] | None = None) -> dict[int, list[tuple[int, int, str]]]:
+def load_release_annotations(
+    path: Path, num_frames: dict[int, int] | None = None
+) -> dict[int, list[tuple[int, int, str]]]:
     """Read the authors' release-style file: episode -> [(start, end, prompt), ...], validated."""
     path = Path(path)
     try:
@@ -152,7 +154,7 @@ def load_release_annotations(path: Path, num_frames: dict[int, int] | None = Non
         except ValueError as exc:
             raise AnnotationError(path, name, "episode", "cannot read an episode number from the name") from exc
         _require(isinstance(records, list) and records, path, name, "transitions", "expected a non-empty list")
-        spans = [(_pick(r, "start", path, name, j), _pick(r, "end", path, name, j), _pick(r, "prompt", path, name, j))
+        spans = [tuple(_pick(r, kind, path, name, j) for kind in ("start", "end", "prompt"))
                  for j, r in enumerate(records)]
         validate_transitions(path, name, spans, (num_frames or {}).get(ep))
         out[ep] = spans

@@ -31,7 +31,9 @@ class TripletInfo:
     end_point: tuple[float, float]
 
 
-def build_triplets(episodes: list[Episode], annotations: list[EpisodeAnnotation]) -> tuple[dict[str, np.ndarray], list[TripletInfo]]:
+def build_triplets(
+    episodes: list[Episode], annotations: list[EpisodeAnnotation]
+) -> tuple[dict[str, np.ndarray], list[TripletInfo]]:
     arrow, plain, target, infos = [], [], [], []
     by_index = {a.episode_index: a for a in annotations}
     for i, episode in enumerate(episodes):

@@ -66,6 +66,8 @@ class SimEnv:
     def render(self, size: int | None = None) -> np.ndarray:
         """Agentview RGB (H, W, 3) uint8, upright."""
         s = size or self.image_size
+        # several envs in one process each own a GL context; draw into ours
+        self.env.sim._render_context_offscreen.gl_ctx.make_current()
         img = self.env.sim.render(camera_name=CAMERA_NAME, width=s, height=s)
         return np.ascontiguousarray(img[::-1])
 
@@ -105,6 +107,16 @@ def project_points(points_world: np.ndarray, camera_matrix: np.ndarray, image_si
     return pix.astype(np.float64)
 
 
+def disable_msaa(env) -> None:
+    """Turn off 4x multisampling (costly on llvmpipe). robosuite made the render context at reset
+    with the model's setting, so the context is rebuilt after changing it."""
+    env.sim.model._model.vis.quality.offsamples = 0
+    ctx = env.sim._render_context_offscreen
+    ctx.gl_ctx.make_current()
+    ctx.con.free()
+    ctx._set_mujoco_context_and_buffers()
+
+
 def make_env(spec: TaskSpec, image_size: int = 128, msaa: bool = False) -> SimEnv:
     """Make the task's robosuite env: Panda, OSC_POSE delta (default composite controller)."""
     suite = _robosuite()
@@ -125,10 +137,5 @@ def make_env(spec: TaskSpec, image_size: int = 128, msaa: bool = False) -> SimEn
         reward_shaping=False,
     )
     if not msaa:
-        # 4x MSAA doubles llvmpipe's cost per frame; must be set before the render context exists.
-        env.sim.model._model.vis.quality.offsamples = 0
-        ctx = env.sim._render_context_offscreen
-        ctx.gl_ctx.make_current()
-        ctx.con.free()
-        ctx._set_mujoco_context_and_buffers()  # robosuite made it at reset, with MSAA
+        disable_msaa(env)
     return SimEnv(spec=spec, env=env, image_size=image_size)

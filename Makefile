@@ -1,0 +1,33 @@
+# Entry points. `make run` = set up + materialise the whole asset graph (CPU profile);
+# `make test` = set up + run the test suite (what .ci/run calls).
+SHELL := /bin/bash
+export MUJOCO_GL ?= egl
+export SWEET_HOME ?= $(CURDIR)/.sweet
+export DAGSTER_HOME ?= $(SWEET_HOME)/dagster
+PY := .venv/bin/python
+
+.PHONY: setup run test dev stale rebuild-stale bench lint
+
+setup:
+	./scripts/setup.sh
+
+run: setup
+	mkdir -p $(DAGSTER_HOME) && $(PY) -m assets.main
+
+test: setup
+	$(PY) -m pytest -q tests
+
+dev: setup
+	mkdir -p $(DAGSTER_HOME) && .venv/bin/dagster dev -w workspace.yaml
+
+stale: setup
+	$(PY) -m assets.stale
+
+rebuild-stale: setup
+	$(PY) -m assets.stale --materialize
+
+bench: setup
+	$(PY) -m benchmarks.experts --seeds 50
+
+lint: setup
+	.venv/bin/ruff check .

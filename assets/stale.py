@@ -1,0 +1,79 @@
+"""List (and optionally rebuild) exactly the stale asset partitions, using Dagster's own
+stale-status resolver (code versions and input data versions), which the CLI does not expose.
+
+    python -m assets.stale                # list stale asset partitions and why
+    python -m assets.stale --materialize  # re-materialise them, in dependency order
+
+Uses $DAGSTER_HOME's instance (what `dagster dev` and `make run` use).
+"""
+
+import argparse
+import sys
+
+from dagster import AssetKey, DagsterInstance, Definitions
+from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, TemporalContext
+from dagster._core.definitions.data_version import CachingStaleStatusResolver, StaleStatus
+from dagster._time import get_current_datetime
+
+
+def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple[AssetKey, str | None, list[str]]]:
+    """(asset key, partition, causes) for every stale asset partition, in topological order.
+
+    Dagster's resolver flags an asset whose own code version or inputs changed; its downstream
+    assets only turn stale once it is re-materialised (and then only if its data version changed).
+    For "what must rebuild" we also list those downstream partitions, with the cause named.
+    Never-materialised partitions count as missing, not stale.
+    """
+    graph = defs.resolve_asset_graph()
+    view = AssetGraphView(
+        temporal_context=TemporalContext(effective_dt=get_current_datetime(),
+                                         last_event_id=instance.event_log_storage.get_maximum_record_id()),
+        instance=instance,
+        asset_graph=graph,
+    )
+    resolver = CachingStaleStatusResolver(instance, graph, loading_context=view)
+    stale: dict[tuple[AssetKey, str | None], list[str]] = {}
+    for key in graph.toposorted_asset_keys:
+        node = graph.get(key)
+        partitions = node.partitions_def.get_partition_keys() if node.partitions_def else [None]
+        for partition in partitions:
+            upstream = [f"upstream {p.to_user_string()}[{partition}] is stale" for p in node.parent_keys
+                        if (p, partition) in stale]
+            if resolver.get_status(key, partition) == StaleStatus.STALE:
+                root_causes = resolver.get_stale_root_causes(key, partition)
+                causes = [f"{c.category.name.lower()}: {c.reason}" for c in root_causes]
+                stale[(key, partition)] = causes + upstream
+            elif upstream:
+                stale[(key, partition)] = upstream
+    return [(key, partition, causes) for (key, partition), causes in stale.items()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m assets.stale", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--materialize", action="store_true", help="re-materialise the stale partitions")
+    args = parser.parse_args(argv)
+    from assets.definitions import defs
+
+    instance = DagsterInstance.get()
+    stale = stale_partitions(defs, instance)
+    if not stale:
+        print("nothing is stale")
+        return 0
+    for key, partition, causes in stale:
+        print(f"STALE {key.to_user_string()}[{partition}]: {'; '.join(causes)}")
+    if args.materialize:
+        job = defs.get_implicit_global_asset_job_def()
+        for partition in sorted({p for _, p, _ in stale}, key=str):
+            keys = [k for k, p, _ in stale if p == partition]
+            selection = set(keys)
+            print(f"materialising {sorted(k.to_user_string() for k in selection)} for partition {partition}")
+            result = job.get_subset(asset_selection=selection).execute_in_process(
+                instance=instance, partition_key=partition)
+            if not result.success:
+                return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

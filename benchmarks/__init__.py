@@ -1,0 +1,1 @@
+"""Long-running measurements (not tests); results go into docs/BENCHMARKS.md."""

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Install everything on a fresh Debian/Ubuntu machine: Mesa for headless MuJoCo rendering (EGL via
+# llvmpipe; OSMesa as the alternative), then the pinned Python set in .venv. Idempotent and quick
+# when already done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null || PY=python3
+
+need_apt=()
+for lib in libEGL.so.1 libGL.so.1 libOSMesa.so.8; do
+  ldconfig -p | grep -q "$lib" || need_apt+=("$lib")
+done
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "installing Mesa rendering libraries (${need_apt[*]} missing)"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 >/dev/null
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.sweet-installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  .venv/bin/pip install -q --upgrade pip
+  .venv/bin/pip install -q -e '.[dev]'
+  touch "$stamp"
+fi
+mkdir -p .sweet/dagster

@@ -1,0 +1,124 @@
+"""``sweet``: what a user does outside the Dagster UI.
+
+    sweet import robomimic FILE --task lift --out DIR     robomimic HDF5 -> episode dataset
+    sweet annotations import-release FILE --dataset DIR --task lift --out FILE
+                                                         authors' annotations -> sweet-annotations/1
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sweet_pipeline.tasks import TASK_NAMES
+
+
+def _import_robomimic(args: argparse.Namespace) -> int:
+    from sweet_pipeline.data.lerobot_io import write_episodes
+    from sweet_pipeline.data.robomimic import import_robomimic, list_demos
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.tasks import get_task_spec
+
+    spec = get_task_spec(args.task)
+    out = Path(args.out)
+    if out.exists():
+        print(f"error: {out} exists; choose a new --out directory", file=sys.stderr)
+        return 2
+    demos = list_demos(Path(args.file))
+    if args.max_demos:
+        demos = demos[: args.max_demos]
+    sim = make_env(spec, args.image_size)
+    tmp = out.with_name(f".{out.name}.partial")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    count = write_episodes(
+        import_robomimic(Path(args.file), spec, args.image_size, demos=demos, sim=sim), tmp,
+        repo_id=args.repo_id or f"sweet/{spec.name}-robomimic", task_text=spec.task_text,
+        extra_meta={"task": spec.name, "camera_matrix": sim.camera_matrix(args.image_size),
+                    "image_size": args.image_size, "camera": "agentview", "imported_from": str(args.file)},
+    )
+    tmp.rename(out)  # only a finished dataset appears under --out
+    print(f"wrote {count} episodes of task {spec.name} to {out}")
+    return 0
+
+
+def _import_release_annotations(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
+    from sweet_pipeline.keyframes.annotate import EpisodeAnnotation, build_transitions, gripper_image_points
+    from sweet_pipeline.keyframes.annotation_io import load_release_annotations, save_annotations
+    from sweet_pipeline.tasks import get_task_spec
+
+    spec = get_task_spec(args.task)
+    episodes = {e.meta["episode_index"]: e for e in read_episodes(Path(args.dataset), spec.name, with_images=False)}
+    spans = load_release_annotations(Path(args.file), {i: len(e) for i, e in episodes.items()})
+    meta = read_sweet_meta(Path(args.dataset))
+    camera = np.asarray(meta["camera_matrix"])
+    annotations = []
+    for ep, rows in sorted(spans.items()):
+        if ep not in episodes:
+            print(f"error: {args.file}: episode {ep}: not in dataset {args.dataset}", file=sys.stderr)
+            return 2
+        episode = episodes[ep]
+        keyframes = [rows[0][0]] + [end for _, end, _ in rows]
+        points = gripper_image_points(episode, camera, meta["image_size"])
+        transitions = build_transitions(spec, episode, keyframes, points, texts=[p for _, _, p in rows])
+        annotations.append(EpisodeAnnotation(task=spec.name, episode_index=ep, seed=episode.seed,
+                                             num_frames=len(episode), transitions=transitions, source=str(args.file)))
+    save_annotations(Path(args.out), spec.name, annotations)
+    print(f"wrote {len(annotations)} annotated episodes to {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sweet", description="SWEET pipeline tools (the Dagster graph runs "
+                                     "with `dagster dev` or `make run`).")
+    verbs = parser.add_subparsers(dest="verb", required=True)
+
+    imp = verbs.add_parser("import", help="import demonstrations from another format")
+    imp_kinds = imp.add_subparsers(dest="kind", required=True)
+    rm = imp_kinds.add_parser(
+        "robomimic", help="robomimic HDF5 -> sweet episode dataset (LeRobotDataset)",
+        description="Replay a robomimic HDF5 file's simulator states in robosuite, render the agentview frames, "
+        "derive phase labels from the gripper command and object height, and write a LeRobotDataset.",
+    )
+    rm.add_argument("file", help="robomimic HDF5 file (data/demo_N/{states,actions}, data.attrs['env_args'])")
+    rm.add_argument("--task", required=True, choices=TASK_NAMES, help="task spec the file must match")
+    rm.add_argument("--out", required=True, help="output dataset directory (must not exist)")
+    rm.add_argument("--image-size", type=int, default=128, help="rendered agentview side in pixels (default 128)")
+    rm.add_argument("--max-demos", type=int, default=0, help="import only the first N demos (default: all)")
+    rm.add_argument("--repo-id", default=None, help="LeRobot repo id written into the metadata "
+                    "(default sweet/<task>-robomimic)")
+    rm.set_defaults(func=_import_robomimic)
+
+    ann = verbs.add_parser("annotations", help="keyframe annotation files")
+    ann_kinds = ann.add_subparsers(dest="kind", required=True)
+    rel = ann_kinds.add_parser(
+        "import-release", help="authors' release annotations -> sweet-annotations/1",
+        description="Read per-transition (start frame, end frame, prompt) annotations, validate them against "
+        "the episodes, add gripper classes and arrow/circle cues computed from the episode data, and write our schema.",
+    )
+    rel.add_argument("file", help="release-style JSON annotation file")
+    rel.add_argument("--dataset", required=True, help="episode dataset the annotations refer to")
+    rel.add_argument("--task", required=True, choices=TASK_NAMES, help="task of the dataset")
+    rel.add_argument("--out", required=True, help="output sweet-annotations/1 JSON file "
+                     "(put it at <annotations_dir>/<task>.json to use it in the pipeline)")
+    rel.set_defaults(func=_import_release_annotations)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

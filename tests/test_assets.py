@@ -1,0 +1,82 @@
+"""The asset graph on the tiny profile, materialised in process (Dagster's `materialize`)."""
+
+import pytest
+from dagster import AssetKey, DagsterInstance
+
+from assets.definitions import ALL_ASSETS, build_definitions
+from assets.stale import stale_partitions
+from resources import ArtifactStore
+from sweet_pipeline.keyframes.annotation_io import load_annotations
+from sweet_pipeline.keyframes.triplets import load_triplets
+
+
+@pytest.fixture(scope="module")
+def materialised(tmp_path_factory):
+    home = tmp_path_factory.mktemp("sweet_home")
+    instance = DagsterInstance.ephemeral()
+    defs = build_definitions("tiny", str(home))
+    result = defs.get_job_def("sweet_main").execute_in_process(instance=instance, partition_key="lift")
+    assert result.success
+    return home, instance, result
+
+
+def test_graph_materialises_with_checks_metadata_and_versions(materialised):
+    home, instance, result = materialised
+    checks = {c.check_name: c.passed for c in result.get_asset_check_evaluations()}
+    assert checks == {"episode_integrity": True, "annotation_integrity": True}
+    events = {e.asset_key.to_user_string(): e.materialization for e in result.get_asset_materialization_events()}
+    assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames"}
+    meta = events["raw_episodes"].metadata
+    assert meta["episodes"].value == 2 and 0 < meta["expert_success_rate"].value <= 1
+    assert "preview" in meta and meta["episodes_per_minute"].value > 0
+    store = ArtifactStore(root=str(home))
+    for name, event in events.items():
+        manifest = store.manifest(name, "lift")
+        assert event.tags["dagster/data_version"] == manifest["data_version"]
+    # lineage: each artifact records the data versions of its inputs
+    assert store.manifest("arrow_frames", "lift")["inputs"] == {
+        "raw_episodes": store.data_version("raw_episodes", "lift"),
+        "keyframe_annotations": store.data_version("keyframe_annotations", "lift"),
+    }
+    _, annotations = load_annotations(store.path("keyframe_annotations", "lift") / "annotations.json")
+    arrays, infos = load_triplets(store.path("arrow_frames", "lift"))
+    assert len(infos) == 2 * len(annotations) == arrays["arrow_frames"].shape[0]
+    assert arrays["arrow_frames"].shape[1:] == (64, 64, 3)
+    assert (arrays["arrow_frames"] != arrays["source_frames"]).any()
+
+
+def test_code_version_change_marks_only_it_and_downstream_stale(materialised):
+    home, instance, _ = materialised
+    defs = build_definitions("tiny", str(home))
+    assert stale_partitions(defs, instance) == []
+    annotations = next(a for a in ALL_ASSETS if a.key == AssetKey("keyframe_annotations"))
+    changed = annotations.map_asset_specs(lambda s: s.replace_attributes(code_version="annotations-changed"))
+    defs2 = build_definitions("tiny", str(home), assets=[changed if a is annotations else a for a in ALL_ASSETS])
+    stale = {(k.to_user_string(), p): causes for k, p, causes in stale_partitions(defs2, instance)}
+    assert set(stale) == {("keyframe_annotations", "lift"), ("arrow_frames", "lift")}
+    assert any("code version" in c for c in stale[("keyframe_annotations", "lift")])
+
+    # rebuilding exactly those leaves nothing stale and does not re-run the episodes
+    episodes_before = instance.get_latest_materialization_event(AssetKey("raw_episodes")).run_id
+    job = defs2.get_implicit_global_asset_job_def()
+    keys = {AssetKey(k) for k, _ in stale}
+    assert job.get_subset(asset_selection=keys).execute_in_process(instance=instance, partition_key="lift").success
+    assert stale_partitions(defs2, instance) == []
+    assert instance.get_latest_materialization_event(AssetKey("raw_episodes")).run_id == episodes_before
+
+
+def test_failed_materialisation_keeps_the_last_good_artifact(materialised, monkeypatch):
+    home, instance, _ = materialised
+    store = ArtifactStore(root=str(home))
+    before = store.data_version("arrow_frames", "lift")
+    import assets.arrow_frames as stage
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(stage, "save_triplets", broken)
+    defs = build_definitions("tiny", str(home))
+    job = defs.get_implicit_global_asset_job_def().get_subset(asset_selection={AssetKey("arrow_frames")})
+    result = job.execute_in_process(instance=instance, partition_key="lift", raise_on_error=False)
+    assert not result.success
+    assert store.data_version("arrow_frames", "lift") == before

@@ -1,0 +1,28 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sweet_pipeline.cli import build_parser
+
+SWEET = Path(sys.executable).with_name("sweet")
+
+
+@pytest.mark.parametrize("verb", [[], ["import"], ["import", "robomimic"], ["annotations"],
+                                  ["annotations", "import-release"]])
+def test_every_verb_has_help(verb):
+    out = subprocess.run([str(SWEET), *verb, "--help"], capture_output=True, text=True, check=True).stdout
+    assert "usage: sweet" in out
+
+
+def test_every_option_is_explained():
+    parser = build_parser()
+    stack = [parser]
+    while stack:
+        p = stack.pop()
+        for action in p._actions:
+            if action.__class__.__name__ == "_SubParsersAction":
+                stack.extend(action.choices.values())
+            elif action.dest != "help":
+                assert action.help, f"{p.prog}: option {action.dest} has no help"

@@ -1,0 +1,46 @@
+import numpy as np
+import pytest
+
+from sweet_pipeline.sim.env import make_env, project_points
+from sweet_pipeline.sim.rollout import run_expert, warm_up
+from sweet_pipeline.tasks import get_task_spec
+
+
+def test_same_seed_same_initial_state(lift_sim):
+    warm_up(lift_sim, 1234)
+    a = lift_sim.flat_state()
+    warm_up(lift_sim, 99)
+    warm_up(lift_sim, 1234)
+    assert np.array_equal(a[1:], lift_sim.flat_state()[1:])  # [0] is sim time
+
+
+def test_images_are_upright_and_projection_hits_the_cube(lift_sim):
+    obs = warm_up(lift_sim, 1000)
+    img = lift_sim.render()
+    x, y = project_points(obs["cube_pos"], lift_sim.camera_matrix(), lift_sim.image_size)[0]
+    r, g, b = img[int(round(y)), int(round(x))].astype(int)
+    assert r > g + 40 and r > b + 40, "the cube (red) is where the camera projection puts it"
+    # upright: the robot base is at the top of the agentview frame, the table fills the bottom rows
+    assert img[-4:].mean() > img[:4].mean()
+
+
+def test_lift_expert_records_every_field(lift_episodes):
+    ep = lift_episodes[0]
+    ep.validate("fixture", 0)
+    spec = get_task_spec("lift")
+    assert set(np.unique(ep.phases)) == set(range(len(spec.phases)))
+    assert ep.images.shape[1:] == (64, 64, 3)
+    assert ep.gripper_command[0] < 0 and ep.gripper_command[-1] > 0
+    assert ep.object_pos[-1, 2] - ep.object_pos[0, 2] > 0.1, "lifted well past robosuite's 4 cm success"
+
+
+@pytest.mark.parametrize("task", ["can", "square"])
+def test_pick_place_experts_succeed(task):
+    sim = make_env(get_task_spec(task), 64)
+    try:
+        for seed in (1000, 1001):
+            episode, ok = run_expert(sim, seed)
+            assert ok, f"{task} expert failed on seed {seed}"
+            assert np.ptp(episode.gripper_command) == 2.0
+    finally:
+        sim.close()
