@@ -18,7 +18,7 @@ from dagster import (
 
 from assets.metadata import preview_metadata
 from assets.partitions import task_partitions
-from resources import ArtifactStore, SweetConfig
+from resources import HELD_OUT_SEED_BASE, ArtifactStore, SweetConfig
 from sweet_pipeline.data.lerobot_io import read_episodes, update_sweet_meta, write_episodes
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.sim.env import make_env
@@ -26,7 +26,7 @@ from sweet_pipeline.sim.rollout import render_episode, run_expert
 from sweet_pipeline.tasks import get_task_spec
 
 ASSET = "raw_episodes"
-CODE_VERSION = "episodes-3"
+CODE_VERSION = "episodes-4"
 DATASET_DIR = "dataset"
 
 
@@ -53,39 +53,48 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     task = context.partition_key
     spec = get_task_spec(task)
     sim = make_env(spec, sweet_config.image_size)
-    stats = {"attempts": 0, "kept": 0, "sim_s": 0.0, "render_s": 0.0, "lengths": [], "seeds": []}
+    stats = {"attempts": 0, "kept": 0, "sim_s": 0.0, "render_s": 0.0, "lengths": [], "seeds": [], "split": []}
+    quotas = [("train", sweet_config.seed_base, sweet_config.episodes_per_task),
+              ("heldout", HELD_OUT_SEED_BASE, sweet_config.heldout_per_task)]
+    total = sweet_config.episodes_per_task + sweet_config.heldout_per_task
 
     def successful_episodes():
-        for seed in range(sweet_config.seed_base, sweet_config.seed_base + sweet_config.max_attempts):
-            if stats["kept"] == sweet_config.episodes_per_task:
-                return
-            t0 = time.perf_counter()
-            episode, ok = run_expert(sim, seed, noise_std=sweet_config.expert_noise)
-            stats["sim_s"] += time.perf_counter() - t0
-            stats["attempts"] += 1
-            if not ok:
-                context.log.warning(f"{task}: seed {seed}: expert failed, episode discarded")
-                continue
-            t0 = time.perf_counter()
-            render_episode(sim, episode)  # only kept episodes are rendered
-            stats["render_s"] += time.perf_counter() - t0
-            stats["kept"] += 1
-            stats["lengths"].append(len(episode))
-            stats["seeds"].append(seed)
-            context.log.info(f"{task}: episode {stats['kept']}/{sweet_config.episodes_per_task} "
-                             f"(seed {seed}, {len(episode)} steps)")
-            yield episode
+        for split, first_seed, wanted in quotas:
+            kept = 0
+            budget = max(wanted, int(wanted * sweet_config.max_attempts_factor))
+            for seed in range(first_seed, first_seed + budget):
+                if kept == wanted:
+                    break
+                t0 = time.perf_counter()
+                episode, ok = run_expert(sim, seed, noise_std=sweet_config.expert_noise)
+                stats["sim_s"] += time.perf_counter() - t0
+                stats["attempts"] += 1
+                if not ok:
+                    context.log.warning(f"{task}: seed {seed}: expert failed, episode discarded")
+                    continue
+                t0 = time.perf_counter()
+                render_episode(sim, episode)  # only kept episodes are rendered
+                stats["render_s"] += time.perf_counter() - t0
+                kept += 1
+                stats["kept"] += 1
+                stats["lengths"].append(len(episode))
+                stats["seeds"].append(seed)
+                stats["split"].append(split)
+                context.log.info(f"{task}: episode {stats['kept']}/{total} ({split}, seed {seed}, "
+                                 f"{len(episode)} steps)")
+                yield episode
 
     started = time.perf_counter()
     with store.write(ASSET, task, code_version=CODE_VERSION) as tmp:
         write_episodes(successful_episodes(), tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
                        extra_meta={"task": task, "camera_matrix": sim.camera_matrix(),
                                    "image_size": sweet_config.image_size, "camera": "agentview"})
-        if stats["kept"] < sweet_config.episodes_per_task:
+        if stats["kept"] < total:
             raise Failure(f"{task}: only {stats['kept']} successful episodes in {stats['attempts']} attempts")
         success_rate = stats["kept"] / stats["attempts"]
+        # held-out episodes (seeds from HELD_OUT_SEED_BASE) are never used for training
         update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats["attempts"],
-                          seeds=stats["seeds"])
+                          seeds=stats["seeds"], splits=stats["split"])
         episodes = read_episodes(tmp / DATASET_DIR, task)
         passed, check_meta = episode_integrity(episodes, stats["lengths"])
         first = episodes[0]
@@ -100,6 +109,7 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
         data_version=DataVersion(version),
         metadata={
             "episodes": stats["kept"],
+            "heldout_episodes": stats["split"].count("heldout"),
             "attempts": stats["attempts"],
             "expert_success_rate": MetadataValue.float(round(success_rate, 4)),
             "frames": int(sum(stats["lengths"])),

@@ -21,6 +21,7 @@ class SweetConfig(ConfigurableResource):
     profile: str = Field(default=DEFAULT_PROFILE, description="profile name (tiny, cpu, paper)")
     episodes_per_task: int = Field(description="successful scripted demonstrations to keep per task")
     image_size: int = Field(description="agentview side in pixels (square), stored in the dataset")
+    heldout_per_task: int = Field(default=0, description="extra episodes from held-out seeds, for evaluation only")
     seed_base: int = Field(default=1000, description="first reset seed of the training episodes")
     max_attempts_factor: float = Field(default=1.5, description="give up after this many x episodes attempts")
     expert_noise: float = Field(default=0.08, description="std of Gaussian noise on the expert's position action")

@@ -27,7 +27,8 @@ def test_graph_materialises_with_checks_metadata_and_versions(materialised):
     events = {e.asset_key.to_user_string(): e.materialization for e in result.get_asset_materialization_events()}
     assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames"}
     meta = events["raw_episodes"].metadata
-    assert meta["episodes"].value == 2 and 0 < meta["expert_success_rate"].value <= 1
+    assert meta["episodes"].value == 3 and meta["heldout_episodes"].value == 1
+    assert 0 < meta["expert_success_rate"].value <= 1
     assert "preview" in meta and meta["episodes_per_minute"].value > 0
     store = ArtifactStore(root=str(home))
     for name, event in events.items():
@@ -43,6 +44,7 @@ def test_graph_materialises_with_checks_metadata_and_versions(materialised):
     assert len(infos) == 2 * len(annotations) == arrays["arrow_frames"].shape[0]
     assert arrays["arrow_frames"].shape[1:] == (64, 64, 3)
     assert (arrays["arrow_frames"] != arrays["source_frames"]).any()
+    assert [i.split for i in infos].count("heldout") == 2  # the held-out episode's two transitions
 
 
 def test_code_version_change_marks_only_it_and_downstream_stale(materialised):

@@ -138,6 +138,7 @@ def read_episodes(root: Path, task: str, with_images: bool = True, episodes: lis
     table = hf.with_format("arrow", columns=[c for c in columns if c != IMAGE_KEY])
     meta = read_sweet_meta(root)
     sources = meta.get("episode_sources", [])
+    splits = meta.get("splits", [])
     out = []
     ep_meta = dataset.meta.episodes
     wanted = range(dataset.meta.total_episodes) if episodes is None else episodes
@@ -171,7 +172,7 @@ def read_episodes(root: Path, task: str, with_images: bool = True, episodes: lis
             sim_states=rows["observation.sim_state"].astype(np.float64),
             phases=rows["phase"].reshape(-1).astype(np.int64),
             source=sources[ep] if ep < len(sources) else source,
-            meta={"episode_index": ep},
+            meta={"episode_index": ep, "split": splits[ep] if ep < len(splits) else "train"},
         )
         episode.validate(source, ep)
         out.append(episode)

@@ -29,6 +29,7 @@ class TripletInfo:
     cue: str
     start_point: tuple[float, float]
     end_point: tuple[float, float]
+    split: str = "train"  # "heldout" triplets come from held-out seeds: evaluation only
 
 
 def build_triplets(
@@ -44,7 +45,8 @@ def build_triplets(
             arrow.append(draw_transition(source, tr))
             target.append(episode.images[tr.end_frame])
             infos.append(TripletInfo(ann.episode_index, ann.seed, tr.step, tr.start_frame, tr.end_frame, tr.prompt,
-                                     tr.gripper_transition, tr.cue, tr.start_point, tr.end_point))
+                                     tr.gripper_transition, tr.cue, tr.start_point, tr.end_point,
+                                     episode.meta.get("split", "train")))
     arrays = {
         "arrow_frames": np.stack(arrow),
         "source_frames": np.stack(plain),

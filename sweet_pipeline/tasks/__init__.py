@@ -20,6 +20,7 @@ class KeyframeSpec:
 
     end_phase: str
     text: str
+    gripper_transition: str  # the class a demonstration shows; annotations measure their own
 
 
 @dataclass(frozen=True)
