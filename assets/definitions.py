@@ -9,15 +9,27 @@ from assets.annotations import keyframe_annotations
 from assets.arrow_frames import arrow_frames
 from assets.episodes import raw_episodes
 from assets.partitions import task_partitions
+from assets.planner import edited_targets, planner_base, planner_lora, task_state_probe
 from resources import resources_for_deployment
 
-ALL_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames]
+DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
+ALL_ASSETS = [*DATA_ASSETS, planner_base, planner_lora, edited_targets]
 
+# Per-task stages run per partition; the planner learns from every task at once, so it is one
+# unpartitioned run between them. `python -m assets.main` runs the three in order.
 main_job = define_asset_job(
     "sweet_main",
-    selection=AssetSelection.all(),
+    selection=AssetSelection.assets(*DATA_ASSETS),
     partitions_def=task_partitions,
-    description="The whole asset graph for one task partition.",
+    description="Per-task data stages for one task partition: episodes, keyframes, cues, task-state probe.",
+)
+planner_job = define_asset_job(
+    "sweet_planner", selection=AssetSelection.assets(planner_base, planner_lora),
+    description="Base editor and planner LoRA, trained on all tasks.",
+)
+edits_job = define_asset_job(
+    "sweet_edits", selection=AssetSelection.assets(edited_targets), partitions_def=task_partitions,
+    description="Planner edits and held-out keyframe metrics for one task partition.",
 )
 
 
@@ -30,7 +42,7 @@ def weekly_retraining(context: ScheduleEvaluationContext):
 def build_definitions(profile: str | None = None, home: str | None = None, assets: list | None = None) -> Definitions:
     return Definitions(
         assets=assets or ALL_ASSETS,
-        jobs=[main_job],
+        jobs=[main_job, planner_job, edits_job],
         schedules=[weekly_retraining],
         resources=resources_for_deployment(profile, home),
     )

@@ -37,8 +37,10 @@ def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple
         node = graph.get(key)
         partitions = node.partitions_def.get_partition_keys() if node.partitions_def else [None]
         for partition in partitions:
-            upstream = [f"upstream {p.to_user_string()}[{partition}] is stale" for p in node.parent_keys
-                        if (p, partition) in stale]
+            # same partition, or any partition of a partitioned parent for an unpartitioned child,
+            # or the single partition of an unpartitioned parent
+            upstream = [f"upstream {pk.to_user_string()}[{pp}] is stale" for (pk, pp) in stale
+                        if pk in node.parent_keys and (pp == partition or pp is None or partition is None)]
             if resolver.get_status(key, partition) == StaleStatus.STALE:
                 root_causes = resolver.get_stale_root_causes(key, partition)
                 causes = [f"{c.category.name.lower()}: {c.reason}" for c in root_causes]
@@ -63,16 +65,26 @@ def main(argv: list[str] | None = None) -> int:
     for key, partition, causes in stale:
         print(f"STALE {key.to_user_string()}[{partition}]: {'; '.join(causes)}")
     if args.materialize:
-        job = defs.get_implicit_global_asset_job_def()
-        for partition in sorted({p for _, p, _ in stale}, key=str):
-            keys = [k for k, p, _ in stale if p == partition]
-            selection = set(keys)
-            print(f"materialising {sorted(k.to_user_string() for k in selection)} for partition {partition}")
-            result = job.get_subset(asset_selection=selection).execute_in_process(
-                instance=instance, partition_key=partition)
-            if not result.success:
-                return 1
+        return 0 if rebuild(defs, instance, stale) else 1
     return 0
+
+
+def rebuild(defs: Definitions, instance: DagsterInstance, stale: list[tuple[AssetKey, str | None, list[str]]]) -> bool:
+    """Re-materialise stale partitions in topological order, one run per consecutive same-partition
+    group (a run has one partition key; unpartitioned assets run without one)."""
+    groups: list[tuple[str | None, set[AssetKey]]] = []
+    for key, partition, _ in stale:
+        if groups and groups[-1][0] == partition:
+            groups[-1][1].add(key)
+        else:
+            groups.append((partition, {key}))
+    for partition, keys in groups:
+        print(f"materialising {sorted(k.to_user_string() for k in keys)} for partition {partition}")
+        job = defs.resolve_implicit_job_def_def_for_assets(keys)
+        result = job.get_subset(asset_selection=keys).execute_in_process(instance=instance, partition_key=partition)
+        if not result.success:
+            return False
+    return True
 
 
 if __name__ == "__main__":

@@ -21,6 +21,8 @@ from pathlib import Path
 from dagster import ConfigurableResource
 from pydantic import Field
 
+from sweet_pipeline.paths import artifact_dir
+
 MANIFEST = "_sweet_manifest.json"
 
 
@@ -48,7 +50,7 @@ class ArtifactStore(ConfigurableResource):
     root: str = Field(default_factory=default_home, description="store directory (default $SWEET_HOME or .sweet)")
 
     def path(self, asset: str, partition: str | None = None) -> Path:
-        return Path(self.root).resolve() / "artifacts" / asset / (partition or "_")
+        return artifact_dir(asset, partition, self.root)
 
     def manifest(self, asset: str, partition: str | None = None) -> dict:
         path = self.path(asset, partition) / MANIFEST

@@ -25,6 +25,20 @@ class SweetConfig(ConfigurableResource):
     seed_base: int = Field(default=1000, description="first reset seed of the training episodes")
     max_attempts_factor: float = Field(default=1.5, description="give up after this many x episodes attempts")
     expert_noise: float = Field(default=0.08, description="std of Gaussian noise on the expert's position action")
+    planner_backend: str = Field(default="kontext-tiny", description="planner backend (kontext-tiny, flux-kontext)")
+    planner_image_size: int = Field(default=128, description="side the planner edits at (frames are resized)")
+    planner_base_steps: int = Field(default=1500, description="base editor training steps (frame pairs)")
+    planner_lora_steps: int = Field(default=600, description="planner LoRA steps (keyframe transitions)")
+    planner_batch_size: int = Field(default=16, description="editor training batch size")
+    planner_lr: float = Field(default=3e-4, description="editor learning rate (base); LoRA uses lora_lr")
+    lora_lr: float = Field(default=1e-3, description="LoRA learning rate")
+    arrow_dropout: float = Field(default=0.5, description="probability of training an edit without its cue")
+    planner_inference_steps: int = Field(default=8, description="flow-matching Euler steps per edit")
+    planner_seed: int = Field(default=0, description="seed of training batches and of sampling noise")
+    probe_steps: int = Field(default=1500, description="task-state probe training steps")
+    torch_threads: int = Field(default=2, description="torch CPU threads for training")
+    lpips_weights: str | None = Field(default=None, description="AlexNet state dict for LPIPS; absent = LPIPS "
+                                      "reported unavailable")
     annotations_dir: str | None = Field(
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")

@@ -3,6 +3,7 @@
     sweet import robomimic FILE --task lift --out DIR     robomimic HDF5 -> episode dataset
     sweet annotations import-release FILE --dataset DIR --task lift --out FILE
                                                          authors' annotations -> sweet-annotations/1
+    sweet plan --image frame.png --task lift [--arrow x1,y1,x2,y2] --out plan.png
 """
 
 from __future__ import annotations
@@ -74,6 +75,72 @@ def _import_release_annotations(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_arrow(text: str, size: int) -> tuple[float, float, float, float]:
+    try:
+        x1, y1, x2, y2 = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise ValueError(f"--arrow {text!r}: expected x1,y1,x2,y2 (pixels of the input image)") from exc
+    return (x1 / size, y1 / size, x2 / size, y2 / size)
+
+
+def _plan(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from sweet_pipeline.keyframes.arrows import draw_cue, keyframe_strip
+    from sweet_pipeline.paths import artifact_dir
+    from sweet_pipeline.planner.base import ArrowCue, PlanStep, plan
+    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
+    from sweet_pipeline.tasks import get_task_spec
+
+    spec = get_task_spec(args.task)
+    frame = cv2.imread(args.image, cv2.IMREAD_COLOR)
+    if frame is None:
+        print(f"error: {args.image}: not a readable image", file=sys.stderr)
+        return 2
+    frame = np.ascontiguousarray(frame[:, :, ::-1])
+    base = Path(args.planner) if args.planner else artifact_dir("planner_base")
+    lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
+    if not (base / "config.json").exists():
+        print(f"error: no planner at {base}; materialise planner_base (make run) or pass --planner", file=sys.stderr)
+        return 2
+    planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None,
+                                                 num_steps=args.steps)
+    size = planner.model.config.image_size
+    h, w = frame.shape[:2]
+    if h != w:
+        print(f"error: {args.image}: the planner edits square frames, got {w}x{h}", file=sys.stderr)
+        return 2
+    arrows = [_parse_arrow(a, w) for a in args.arrow]
+    texts = args.text or []
+    if len(arrows) > spec.editing_horizon or len(texts) > spec.editing_horizon:
+        print(f"error: task {spec.name} has {spec.editing_horizon} edits; got {len(arrows)} arrows, {len(texts)} "
+              "texts", file=sys.stderr)
+        return 2
+    steps = []
+    for m in range(1, spec.editing_horizon + 1):
+        prompt = f"{spec.task_text} Step{m}: {texts[m - 1]}" if m <= len(texts) else spec.subtask_prompt(m)
+        cue = None
+        if m <= len(arrows):
+            x1, y1, x2, y2 = arrows[m - 1]
+            moved = ((x2 - x1) ** 2 + (y2 - y1) ** 2) ** 0.5
+            cue = ArrowCue((x1, y1), (x2, y2), spec.keyframes[m - 1].gripper_transition,
+                           "circle" if moved < 0.035 else "arrow")
+        steps.append(PlanStep(prompt, cue))
+    o0 = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA) if w != size else frame
+    keyframes = plan(planner, o0, steps, seed=args.seed)
+    shown = [keyframes[0] if steps[0].arrow is None else draw_cue(keyframes[0], steps[0].arrow.start_point,
+                                                                    steps[0].arrow.end_point,
+                                                                    steps[0].arrow.gripper_transition,
+                                                                    steps[0].arrow.cue)] + keyframes[1:]
+    strip = keyframe_strip(shown, ["input"] + [f"k{m}" for m in range(1, len(keyframes))], height=max(size, 128))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), strip[:, :, ::-1])
+    print(f"wrote a {len(keyframes) - 1}-keyframe plan for {spec.name} to {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sweet", description="SWEET pipeline tools (the Dagster graph runs "
                                      "with `dagster dev` or `make run`).")
@@ -108,6 +175,26 @@ def build_parser() -> argparse.ArgumentParser:
     rel.add_argument("--out", required=True, help="output sweet-annotations/1 JSON file "
                      "(put it at <annotations_dir>/<task>.json to use it in the pipeline)")
     rel.set_defaults(func=_import_release_annotations)
+
+    pl = verbs.add_parser(
+        "plan", help="plan keyframes for one image with the planner",
+        description="Edit one camera frame, step by step, into the task's sparse keyframe plan and write the "
+        "strip (input, k1, ..., kM) as a PNG. Each edit draws its cue on the previous generated keyframe.",
+    )
+    pl.add_argument("--image", required=True, help="square agentview frame (PNG/JPEG)")
+    pl.add_argument("--task", required=True, choices=TASK_NAMES, help="task spec: subtask texts and horizon")
+    pl.add_argument("--arrow", action="append", default=[], metavar="x1,y1,x2,y2",
+                    help="cue for the next step, in pixels of the input image (repeat for later steps; "
+                    "steps without one are planned from language only)")
+    pl.add_argument("--text", action="append", default=None, metavar="TEXT",
+                    help="replace the subtask text of the next step (repeat for later steps)")
+    pl.add_argument("--out", required=True, help="output PNG of the keyframe strip")
+    pl.add_argument("--planner", default=None, help="planner base directory (default: the latest materialised "
+                    "planner_base under $SWEET_HOME)")
+    pl.add_argument("--lora", default=None, help="planner LoRA directory (default: latest materialised planner_lora)")
+    pl.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    pl.add_argument("--steps", type=int, default=None, help="denoising steps per edit (default: the model's)")
+    pl.set_defaults(func=_plan)
     return parser
 
 

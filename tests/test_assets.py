@@ -4,7 +4,7 @@ import pytest
 from dagster import AssetKey, DagsterInstance
 
 from assets.definitions import ALL_ASSETS, build_definitions
-from assets.stale import stale_partitions
+from assets.stale import rebuild, stale_partitions
 from resources import ArtifactStore
 from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.keyframes.triplets import load_triplets
@@ -15,7 +15,7 @@ def materialised(tmp_path_factory):
     home = tmp_path_factory.mktemp("sweet_home")
     instance = DagsterInstance.ephemeral()
     defs = build_definitions("tiny", str(home))
-    result = defs.get_job_def("sweet_main").execute_in_process(instance=instance, partition_key="lift")
+    result = defs.resolve_job_def("sweet_main").execute_in_process(instance=instance, partition_key="lift")
     assert result.success
     return home, instance, result
 
@@ -25,7 +25,7 @@ def test_graph_materialises_with_checks_metadata_and_versions(materialised):
     checks = {c.check_name: c.passed for c in result.get_asset_check_evaluations()}
     assert checks == {"episode_integrity": True, "annotation_integrity": True}
     events = {e.asset_key.to_user_string(): e.materialization for e in result.get_asset_materialization_events()}
-    assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames"}
+    assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames", "task_state_probe"}
     meta = events["raw_episodes"].metadata
     assert meta["episodes"].value == 3 and meta["heldout_episodes"].value == 1
     assert 0 < meta["expert_success_rate"].value <= 1
@@ -55,14 +55,13 @@ def test_code_version_change_marks_only_it_and_downstream_stale(materialised):
     changed = annotations.map_asset_specs(lambda s: s.replace_attributes(code_version="annotations-changed"))
     defs2 = build_definitions("tiny", str(home), assets=[changed if a is annotations else a for a in ALL_ASSETS])
     stale = {(k.to_user_string(), p): causes for k, p, causes in stale_partitions(defs2, instance)}
+    # task_state_probe depends on raw_episodes only: not stale
     assert set(stale) == {("keyframe_annotations", "lift"), ("arrow_frames", "lift")}
     assert any("code version" in c for c in stale[("keyframe_annotations", "lift")])
 
     # rebuilding exactly those leaves nothing stale and does not re-run the episodes
     episodes_before = instance.get_latest_materialization_event(AssetKey("raw_episodes")).run_id
-    job = defs2.get_implicit_global_asset_job_def()
-    keys = {AssetKey(k) for k, _ in stale}
-    assert job.get_subset(asset_selection=keys).execute_in_process(instance=instance, partition_key="lift").success
+    assert rebuild(defs2, instance, stale_partitions(defs2, instance))
     assert stale_partitions(defs2, instance) == []
     assert instance.get_latest_materialization_event(AssetKey("raw_episodes")).run_id == episodes_before
 
@@ -78,7 +77,8 @@ def test_failed_materialisation_keeps_the_last_good_artifact(materialised, monke
 
     monkeypatch.setattr(stage, "save_triplets", broken)
     defs = build_definitions("tiny", str(home))
-    job = defs.get_implicit_global_asset_job_def().get_subset(asset_selection={AssetKey("arrow_frames")})
+    job = defs.resolve_implicit_job_def_def_for_assets([AssetKey("arrow_frames")]).get_subset(
+        asset_selection={AssetKey("arrow_frames")})
     result = job.execute_in_process(instance=instance, partition_key="lift", raise_on_error=False)
     assert not result.success
     assert store.data_version("arrow_frames", "lift") == before

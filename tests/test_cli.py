@@ -10,7 +10,7 @@ SWEET = Path(sys.executable).with_name("sweet")
 
 
 @pytest.mark.parametrize("verb", [[], ["import"], ["import", "robomimic"], ["annotations"],
-                                  ["annotations", "import-release"]])
+                                  ["annotations", "import-release"], ["plan"]])
 def test_every_verb_has_help(verb):
     out = subprocess.run([str(SWEET), *verb, "--help"], capture_output=True, text=True, check=True).stdout
     assert "usage: sweet" in out

@@ -1,0 +1,1 @@
+"""Evaluation: keyframe metrics (MSE/PSNR/SSIM/LPIPS, task-state error) and baselines."""

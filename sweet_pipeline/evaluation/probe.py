@@ -1,0 +1,141 @@
+"""Task-state probe: reads the gripper's and the object's image positions and whether the gripper
+is closed from a frame. Trained on real frames (labels from robosuite's camera projection and the
+finger joints), it scores generated keyframes on what pixels metrics miss: is the arm where it
+should be, is the object where it should be, is the gripper in the right state.
+
+Architecture: a small conv net keeping a 1/4-resolution map, two keypoint heatmaps read out by a
+spatial soft-argmax (as Diffusion Policy's image encoder does), a closed/open logit from pooled
+features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.sim.env import project_points
+
+CLOSED_WIDTH = 0.07  # finger opening (m) below which the gripper counts as closed (open ~0.08)
+
+
+@dataclass
+class ProbeConfig:
+    image_size: int = 128
+    channels: int = 32
+    steps: int = 1500
+    batch_size: int = 32
+    lr: float = 2e-3
+    seed: int = 0
+
+
+class TaskStateProbe(nn.Module):
+    def __init__(self, cfg: ProbeConfig) -> None:
+        super().__init__()
+        c = cfg.channels
+        self.cfg = cfg
+        self.features = nn.Sequential(
+            nn.Conv2d(3, c, 5, stride=2, padding=2), nn.GELU(),
+            nn.Conv2d(c, c, 3, padding=1), nn.GELU(),
+            nn.Conv2d(c, 2 * c, 3, stride=2, padding=1), nn.GELU(),
+            nn.Conv2d(2 * c, 2 * c, 3, padding=1), nn.GELU(),
+            nn.Conv2d(2 * c, 2 * c, 3, padding=1), nn.GELU(),
+        )
+        self.heatmaps = nn.Conv2d(2 * c, 2, 1)
+        self.closed = nn.Linear(2 * c, 1)
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """images (B, 3, H, W) in [0, 1] -> points (B, 2, 2) normalised (x, y), closed logit (B,)."""
+        f = self.features(images)
+        b, _, h, w = f.shape
+        heat = self.heatmaps(f).flatten(2).softmax(-1).view(b, 2, h, w)
+        ys = (torch.arange(h, dtype=f.dtype) + 0.5) / h
+        xs = (torch.arange(w, dtype=f.dtype) + 0.5) / w
+        points = torch.stack([(heat.sum(2) * xs).sum(-1), (heat.sum(3) * ys).sum(-1)], dim=-1)
+        return points, self.closed(f.mean((2, 3))).squeeze(-1)
+
+
+def probe_labels(episode: Episode, camera_matrix: np.ndarray, image_size: int) -> dict[str, np.ndarray]:
+    """Per-frame labels: gripper and object image points (normalised), gripper closed (0/1)."""
+    grip = project_points(episode.eef_pos, camera_matrix, image_size) / image_size
+    obj = project_points(episode.object_pos, camera_matrix, image_size) / image_size
+    width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
+    return {"points": np.stack([grip, obj], axis=1).astype(np.float32),
+            "closed": (width < CLOSED_WIDTH).astype(np.float32)}
+
+
+def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg: ProbeConfig,
+                progress: bool = True, log=None) -> tuple[TaskStateProbe, list[float]]:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = TaskStateProbe(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps)
+    losses = []
+    for step in tqdm(range(cfg.steps), desc="task-state probe", disable=not progress):
+        idx = rng.integers(0, len(images), cfg.batch_size)
+        x = torch.from_numpy(images[idx]).permute(0, 3, 1, 2).float() / 255.0
+        # brightness jitter: generated frames are slightly off in tone; the probe must not care
+        x = (x * torch.empty(len(idx), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)
+        p, logit = model(x)
+        loss = F.smooth_l1_loss(p * cfg.image_size, torch.from_numpy(points[idx]) * cfg.image_size) + \
+            F.binary_cross_entropy_with_logits(logit, torch.from_numpy(closed[idx]))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss))
+        if log and (step + 1) % 250 == 0:
+            log(f"probe step {step + 1}/{cfg.steps}: loss {np.mean(losses[-250:]):.3f}")
+    return model.eval(), losses
+
+
+@torch.no_grad()
+def read_task_state(model: TaskStateProbe, images: np.ndarray, batch: int = 64) -> dict[str, np.ndarray]:
+    pts, closed = [], []
+    for i in range(0, len(images), batch):
+        x = torch.from_numpy(np.ascontiguousarray(images[i:i + batch])).permute(0, 3, 1, 2).float() / 255.0
+        p, logit = model(x)
+        pts.append(p.numpy())
+        closed.append((logit > 0).numpy())
+    return {"points": np.concatenate(pts), "closed": np.concatenate(closed)}
+
+
+def task_state_error(model: TaskStateProbe, images: np.ndarray, true_points: np.ndarray, true_closed: np.ndarray,
+                     image_size: int) -> dict[str, float]:
+    """Pixel errors of gripper and object positions read from ``images`` against the truth, and
+    gripper open/closed agreement."""
+    read = read_task_state(model, images)
+    err = np.linalg.norm((read["points"] - true_points) * image_size, axis=-1)  # (N, 2) px
+    return {
+        "gripper_px": float(err[:, 0].mean()),
+        "object_px": float(err[:, 1].mean()),
+        "task_state_error": float(err.mean()),
+        "gripper_state_agreement": float((read["closed"] == (true_closed > 0.5)).mean()),
+    }
+
+
+def save_probe(model: TaskStateProbe, directory: Path) -> None:
+    import json
+
+    from safetensors.torch import save_file
+
+    save_file(model.state_dict(), str(Path(directory) / "probe.safetensors"))
+    (Path(directory) / "probe_config.json").write_text(json.dumps(asdict(model.cfg)))
+
+
+def load_probe(directory: Path) -> TaskStateProbe:
+    import json
+
+    from safetensors.torch import load_file
+
+    cfg = ProbeConfig(**json.loads((Path(directory) / "probe_config.json").read_text()))
+    model = TaskStateProbe(cfg)
+    model.load_state_dict(load_file(str(Path(directory) / "probe.safetensors")))
+    return model.eval()

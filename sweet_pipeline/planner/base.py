@@ -1,0 +1,57 @@
+"""The planner interface shared by every backend: single edits and successive plans."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ArrowCue:
+    """A cue to draw on the frame being edited (normalised image points)."""
+
+    start_point: tuple[float, float]
+    end_point: tuple[float, float]
+    gripper_transition: str
+    cue: str = "arrow"
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One edit of a plan: the subtask prompt and, optionally, its cue."""
+
+    prompt: str
+    arrow: ArrowCue | None = None
+
+
+class Planner(Protocol):
+    name: str
+
+    def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
+                   seed: int = 0) -> np.ndarray:
+        """(N, H, W, 3) uint8 frames -> (N, H, W, 3) uint8 edited keyframes."""
+        ...
+
+
+def edit(planner: Planner, image: np.ndarray, text: str, arrow: ArrowCue | None = None, seed: int = 0) -> np.ndarray:
+    return planner.edit_batch(image[None], [text], [arrow], seed=seed)[0]
+
+
+def plan(planner: Planner, o0: np.ndarray, steps: list[PlanStep], seed: int = 0) -> list[np.ndarray]:
+    """Successive editing: k_0 = o0; k_m = edit(k_{m-1}, prompt_m, cue_m), each cue drawn on the
+    previous *generated* keyframe. Returns [k_0, k_1, ..., k_M]."""
+    return plan_batch(planner, o0[None], [steps], seed=seed)[0]
+
+
+def plan_batch(planner: Planner, o0s: np.ndarray, steps: list[list[PlanStep]], seed: int = 0) -> list[list[np.ndarray]]:
+    """Plans for several first frames at once: edit m of every plan runs as one batch."""
+    horizon = len(steps[0])
+    if any(len(s) != horizon for s in steps):
+        raise ValueError("plans in one batch must have the same editing horizon")
+    frames = [np.asarray(o0s)]
+    for m in range(horizon):
+        frames.append(planner.edit_batch(frames[-1], [s[m].prompt for s in steps], [s[m].arrow for s in steps],
+                                         seed=seed + m))
+    return [[frames[m][i] for m in range(horizon + 1)] for i in range(len(o0s))]

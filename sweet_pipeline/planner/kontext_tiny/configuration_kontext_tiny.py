@@ -1,0 +1,44 @@
+"""Configuration of kontext-tiny (validated on construction)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass
+class KontextTinyConfig:
+    image_size: int = 128
+    patch_size: int = 16  # pixel patches: 64 tokens per 128 px image (measurement in docs/DESIGN.md)
+    num_layers: int = 2  # FLUX double-stream (joint text/image) blocks
+    num_single_layers: int = 4  # FLUX single-stream blocks
+    num_attention_heads: int = 4
+    attention_head_dim: int = 48
+    axes_dims_rope: tuple[int, int, int] = (8, 20, 20)  # (image index, row, col); sums to the head dim
+    text_dim: int = 384  # MiniLM
+    text_tokens: int = 32
+    # Prediction target: the clean target, as a change of the plain source frame. Predicting the
+    # velocity left residual speckle after few Euler steps (STACK feasibility run); x0 as a residual
+    # keeps the untouched background exact and the last sampler step returns a clean estimate.
+    residual_to_source: bool = True
+    num_inference_steps: int = 8
+    lora_rank: int = 32
+    lora_targets: list[str] = field(default_factory=lambda: [
+        "to_q", "to_k", "to_v", "to_out.0", "add_q_proj", "add_k_proj", "add_v_proj", "to_add_out",
+        "ff.net.0.proj", "ff.net.2", "ff_context.net.0.proj", "ff_context.net.2", "proj_mlp", "proj_out",
+        "x_embedder",
+    ])
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if sum(self.axes_dims_rope) != self.attention_head_dim:
+            raise ValueError(f"axes_dims_rope {self.axes_dims_rope} must sum to attention_head_dim "
+                             f"{self.attention_head_dim}")
+        self.axes_dims_rope = tuple(self.axes_dims_rope)
+
+    @property
+    def tokens_per_image(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,97 @@
+"""kontext-tiny model: diffusers' FluxTransformer2DModel on pixel patches, Kontext-style.
+
+Target tokens (the noisy keyframe being generated) and condition tokens (the source frame, with the
+cue drawn when there is one) form one sequence; the condition tokens' position ids have first
+component 1, as ``FluxKontextPipeline`` builds them, so the transformer tells them apart by RoPE.
+Only target tokens are read out. Training is rectified flow: x_t = (1 - t) x0 + t noise.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from diffusers import FlowMatchEulerDiscreteScheduler, FluxTransformer2DModel
+
+from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
+
+
+class KontextTiny(nn.Module):
+    def __init__(self, config: KontextTinyConfig) -> None:
+        super().__init__()
+        self.config = config
+        p = config.patch_size
+        self.transformer = FluxTransformer2DModel(
+            patch_size=1,
+            in_channels=3 * p * p,
+            num_layers=config.num_layers,
+            num_single_layers=config.num_single_layers,
+            attention_head_dim=config.attention_head_dim,
+            num_attention_heads=config.num_attention_heads,
+            joint_attention_dim=config.text_dim,
+            pooled_projection_dim=config.text_dim,
+            axes_dims_rope=config.axes_dims_rope,
+        )
+        # start as the identity edit: zero residual (the final projection is a Linear)
+        nn.init.zeros_(self.transformer.proj_out.weight)
+        nn.init.zeros_(self.transformer.proj_out.bias)
+        side = config.image_size // p
+        rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
+        ids = torch.stack([torch.zeros_like(rows), rows, cols], -1).reshape(-1, 3).float()
+        cond_ids = ids.clone()
+        cond_ids[:, 0] = 1  # FluxKontextPipeline marks the context image this way
+        self.register_buffer("img_ids", torch.cat([ids, cond_ids]), persistent=False)
+        self.register_buffer("txt_ids", torch.zeros(config.text_tokens, 3), persistent=False)
+
+    # --- tokens -------------------------------------------------------------------------------
+    def patchify(self, images: torch.Tensor) -> torch.Tensor:
+        p = self.config.patch_size
+        b, c, h, w = images.shape
+        x = images.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5)
+        return x.reshape(b, (h // p) * (w // p), c * p * p)
+
+    def unpatchify(self, tokens: torch.Tensor) -> torch.Tensor:
+        p, s = self.config.patch_size, self.config.image_size
+        b = tokens.shape[0]
+        x = tokens.reshape(b, s // p, s // p, 3, p, p).permute(0, 3, 1, 4, 2, 5)
+        return x.reshape(b, 3, s, s)
+
+    # --- prediction -----------------------------------------------------------------------------
+    def predict_x0(self, x_t: torch.Tensor, t: torch.Tensor, condition: torch.Tensor, source: torch.Tensor,
+                   text_tokens: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
+        """Clean target estimate. Images in [-1, 1], (B, 3, S, S); t in [0, 1] (1 = pure noise)."""
+        n = self.config.tokens_per_image
+        tokens = torch.cat([self.patchify(x_t), self.patchify(condition)], dim=1)
+        out = self.transformer(
+            hidden_states=tokens, encoder_hidden_states=text_tokens, pooled_projections=pooled,
+            timestep=t, img_ids=self.img_ids, txt_ids=self.txt_ids, return_dict=False,
+        )[0][:, :n]
+        delta = self.unpatchify(out)
+        return source + delta if self.config.residual_to_source else delta
+
+    def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,
+             pooled: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        b = target.shape[0]
+        # logit-normal timesteps (SD3/FLUX training practice): most weight on mid noise levels
+        t = torch.sigmoid(torch.randn(b, generator=generator))
+        noise = torch.randn(target.shape, generator=generator)
+        tt = t.view(b, 1, 1, 1)
+        x_t = (1 - tt) * target + tt * noise
+        x0 = self.predict_x0(x_t, t, condition, source, text_tokens, pooled)
+        return F.mse_loss(x0, target)
+
+    @torch.no_grad()
+    def sample(self, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor, pooled: torch.Tensor,
+               num_steps: int | None = None, seed: int = 0) -> torch.Tensor:
+        """Euler sampling with diffusers' flow-matching scheduler; returns images in [-1, 1]."""
+        scheduler = FlowMatchEulerDiscreteScheduler(num_train_timesteps=1000, shift=1.0)
+        scheduler.set_timesteps(num_steps or self.config.num_inference_steps)
+        gen = torch.Generator().manual_seed(seed)
+        x = torch.randn(condition.shape, generator=gen)
+        for timestep in scheduler.timesteps:
+            sigma = timestep / 1000.0
+            t = torch.full((x.shape[0],), float(sigma))
+            x0 = self.predict_x0(x, t, condition, source, text_tokens, pooled)
+            velocity = (x - x0) / max(float(sigma), 1e-4)
+            x = scheduler.step(velocity, timestep, x, return_dict=False)[0]
+        return x.clamp(-1, 1)

@@ -1,0 +1,102 @@
+"""kontext-tiny as a planner: weights (base + LoRA) in, edits out. Owns no training code."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from sweet_pipeline.keyframes.arrows import draw_cue
+from sweet_pipeline.planner.base import ArrowCue
+from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
+from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import KontextTiny
+from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
+from sweet_pipeline.planner.training import from_model_space, to_model_space
+
+BASE_WEIGHTS = "kontext_tiny.safetensors"
+LORA_WEIGHTS = "kontext_tiny_lora.safetensors"
+CONFIG = "config.json"
+
+
+def add_lora(model: KontextTiny) -> None:
+    """peft LoRA on the DiT's attention and MLP projections; everything else frozen."""
+    from peft import LoraConfig
+
+    cfg = model.config
+    for p in model.parameters():
+        p.requires_grad_(False)
+    model.transformer.add_adapter(LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_rank,
+                                             target_modules=cfg.lora_targets, init_lora_weights="gaussian"))
+    for name, p in model.named_parameters():
+        p.requires_grad_("lora_" in name)
+
+
+def save_base(model: KontextTiny, directory: Path) -> None:
+    directory = Path(directory)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(directory / BASE_WEIGHTS))
+    (directory / CONFIG).write_text(json.dumps(model.config.to_dict(), indent=1))
+
+
+def load_base(directory: Path) -> KontextTiny:
+    directory = Path(directory)
+    model = KontextTiny(KontextTinyConfig(**json.loads((directory / CONFIG).read_text())))
+    model.load_state_dict(load_file(str(directory / BASE_WEIGHTS)))
+    return model.eval()
+
+
+def save_lora(model: KontextTiny, directory: Path) -> None:
+    from peft.utils import get_peft_model_state_dict
+
+    state = get_peft_model_state_dict(model.transformer)
+    save_file({k: v.contiguous() for k, v in state.items()}, str(Path(directory) / LORA_WEIGHTS))
+    (Path(directory) / CONFIG).write_text(json.dumps(model.config.to_dict(), indent=1))
+
+
+def load_lora(model: KontextTiny, directory: Path) -> KontextTiny:
+    from peft.utils import set_peft_model_state_dict
+
+    add_lora(model)
+    result = set_peft_model_state_dict(model.transformer, load_file(str(Path(directory) / LORA_WEIGHTS)))
+    if getattr(result, "unexpected_keys", None):
+        raise ValueError(f"{directory}: LoRA weights do not fit this model: {result.unexpected_keys[:3]}")
+    return model.eval()
+
+
+class KontextTinyPlanner:
+    name = "kontext-tiny"
+
+    def __init__(self, model: KontextTiny, text_encoder: MiniLMTextEncoder | None = None,
+                 num_steps: int | None = None, batch_size: int = 16) -> None:
+        self.model = model.eval()
+        self.text_encoder = text_encoder or MiniLMTextEncoder(max_tokens=model.config.text_tokens)
+        self.num_steps = num_steps or model.config.num_inference_steps
+        self.batch_size = batch_size
+
+    @classmethod
+    def from_pretrained(cls, base_dir: Path, lora_dir: Path | None = None, **kwargs) -> KontextTinyPlanner:
+        model = load_base(base_dir)
+        if lora_dir is not None:
+            load_lora(model, lora_dir)
+        return cls(model, **kwargs)
+
+    def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
+                   seed: int = 0) -> np.ndarray:
+        size = self.model.config.image_size
+        images = np.asarray(images)
+        if images.shape[1:] != (size, size, 3):
+            raise ValueError(f"kontext-tiny was trained at {size} px; got frames of shape {images.shape[1:]}")
+        conditions = np.stack([img if a is None else draw_cue(img, a.start_point, a.end_point,
+                                                               a.gripper_transition, a.cue)
+                               for img, a in zip(images, arrows)])
+        out = []
+        for i in range(0, len(images), self.batch_size):
+            sl = slice(i, i + self.batch_size)
+            tokens, pooled = self.text_encoder(prompts[sl])
+            with torch.no_grad():
+                x = self.model.sample(to_model_space(conditions[sl]), to_model_space(images[sl]), tokens, pooled,
+                                      num_steps=self.num_steps, seed=seed + i)
+            out.append(from_model_space(x))
+        return np.concatenate(out)

@@ -1,0 +1,107 @@
+"""kontext-tiny: editing interface, successive plans, and kill-and-resume training."""
+
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from sweet_pipeline.planner.base import ArrowCue, PlanStep, plan
+from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
+from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner, add_lora, load_lora, save_lora
+from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
+
+TINY = dict(image_size=32, patch_size=8, num_layers=1, num_single_layers=1, num_attention_heads=2,
+            attention_head_dim=16, axes_dims_rope=(4, 6, 6), text_tokens=8, num_inference_steps=2)
+
+
+@pytest.fixture(scope="module")
+def text_encoder():
+    return MiniLMTextEncoder(max_tokens=8)
+
+
+def test_untrained_model_is_the_identity_edit(text_encoder):
+    """proj_out starts at zero: the residual is zero, so an untrained edit returns the source."""
+    planner = KontextTinyPlanner(KontextTiny(KontextTinyConfig(**TINY)), text_encoder)
+    img = np.random.default_rng(0).integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)
+    out = planner.edit_batch(img, ["a", "b"], [None, ArrowCue((0.1, 0.1), (0.9, 0.9), "open->closed")])
+    assert np.array_equal(out, img)
+
+
+def test_plan_edits_each_generated_keyframe_in_turn(text_encoder):
+    torch.manual_seed(0)
+    model = KontextTiny(KontextTinyConfig(**TINY))
+    torch.nn.init.normal_(model.transformer.proj_out.weight, std=0.05)
+    planner = KontextTinyPlanner(model, text_encoder)
+    o0 = np.full((32, 32, 3), 128, dtype=np.uint8)
+    steps = [PlanStep("Step1: grasp", ArrowCue((0.2, 0.2), (0.5, 0.5), "open->closed")), PlanStep("Step2: lift")]
+    keyframes = plan(planner, o0, steps, seed=3)
+    assert len(keyframes) == 3 and np.array_equal(keyframes[0], o0)
+    assert not np.array_equal(keyframes[1], keyframes[0]) and not np.array_equal(keyframes[2], keyframes[1])
+    assert all(np.array_equal(a, b) for a, b in zip(keyframes, plan(planner, o0, steps, seed=3)))  # fixed seed
+
+
+def test_lora_round_trip(tmp_path, text_encoder):
+    model = KontextTiny(KontextTinyConfig(**TINY))
+    add_lora(model)
+    trainable = [n for n, p in model.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in n for n in trainable)
+    with torch.no_grad():
+        for n, p in model.named_parameters():
+            if "lora_B" in n:
+                p.normal_(std=0.02)
+    save_lora(model, tmp_path)
+    base = {k: v for k, v in model.state_dict().items() if "lora" not in k}
+    fresh = KontextTiny(KontextTinyConfig(**TINY))
+    fresh.load_state_dict({k.replace(".base_layer", ""): v for k, v in base.items()}, strict=False)
+    load_lora(fresh, tmp_path)
+    img = np.random.default_rng(1).integers(0, 255, (1, 32, 32, 3), dtype=np.uint8)
+    a = KontextTinyPlanner(model, text_encoder).edit_batch(img, ["x"], [None])
+    b = KontextTinyPlanner(fresh, text_encoder).edit_batch(img, ["x"], [None])
+    assert np.array_equal(a, b)
+
+
+TRAIN_SCRIPT = textwrap.dedent("""
+    import os, signal, sys
+    import numpy as np, torch
+    torch.set_num_threads(1)
+    from sweet_pipeline.planner.data import EditBatch
+    from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
+    from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
+    from sweet_pipeline.planner.training import TrainConfig, train_editor
+    tiny = {tiny}
+    ckpt, kill_at = sys.argv[1], int(sys.argv[2])
+    torch.manual_seed(0)
+    model = KontextTiny(KontextTinyConfig(**tiny))
+    imgs = np.random.default_rng(0).integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)
+    def sample(rng, b):
+        i = rng.integers(0, 5, b)
+        return EditBatch(imgs[i], imgs[i], imgs[i + 1], ["move" if k % 2 else "lift" for k in i])
+    def on_step(step):
+        if step == kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)  # as a session end or OOM killer would
+    train_editor(model, sample, MiniLMTextEncoder(max_tokens=8), TrainConfig(steps=6, batch_size=2,
+                 checkpoint_every=2, warmup=2), ckpt, progress=False, on_step=on_step)
+""").format(tiny=TINY)
+
+
+def test_killed_training_resumes_to_the_same_weights(tmp_path):
+    script = tmp_path / "train.py"
+    script.write_text(TRAIN_SCRIPT)
+
+    def run(ckpt, kill_at):
+        return subprocess.run([sys.executable, str(script), str(ckpt), str(kill_at)], capture_output=True)
+
+    assert run(tmp_path / "straight", 0).returncode == 0
+    killed = run(tmp_path / "resumed", 5)  # killed after step 5; last checkpoint at step 4
+    assert killed.returncode == -signal.SIGKILL
+    assert run(tmp_path / "resumed", 0).returncode == 0
+    a = load_file(str(tmp_path / "straight" / "checkpoint.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "checkpoint.safetensors"))
+    params = [k for k in a if k.startswith("param.")]
+    assert params and all(torch.equal(a[k], b[k]) for k in params)
+    assert torch.equal(a["losses"], b["losses"])
