@@ -28,6 +28,7 @@ rebuild-stale: setup
 
 bench: setup
 	$(PY) -m benchmarks.experts --seeds 50
+	$(PY) -m benchmarks.planner
 
 lint: setup
 	.venv/bin/ruff check .

@@ -9,6 +9,7 @@ import sys
 
 from dagster import DagsterInstance, Definitions
 
+from assets.stale import needs_materialisation
 from sweet_pipeline.tasks import TASK_NAMES
 
 
@@ -18,21 +19,44 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default=",".join(TASK_NAMES),
                         help="comma-separated task partitions of the per-task stages (default: all; the "
                         "planner always trains on every task's materialised data)")
+    parser.add_argument("--stages", default=",".join(STAGES),
+                        help=f"comma-separated stages to run, in order (default: all of {','.join(STAGES)})")
+    parser.add_argument("--force", action="store_true", help="re-materialise everything, fresh or not")
     args = parser.parse_args(argv)
     from assets.definitions import defs
 
-    return 0 if run_pipeline(defs, DagsterInstance.get(), args.tasks.split(",")) else 1
+    ok = run_pipeline(defs, DagsterInstance.get(), args.tasks.split(","), args.stages.split(","), args.force)
+    return 0 if ok else 1
 
 
-def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str]) -> bool:
-    """Per-task data stages for each task, then the planner (all tasks), then per-task edits."""
-    stages = [("sweet_main", tasks), ("sweet_planner", [None]), ("sweet_edits", tasks)]
-    for job_name, partitions in stages:
+STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edits"}
+
+
+def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
+                 stages: list[str] | None = None, force: bool = False) -> bool:
+    """Per-task data stages for each task, then the planner (all tasks), then per-task edits.
+    Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``."""
+    chosen = stages or list(STAGES)
+    unknown = set(chosen) - set(STAGES)
+    if unknown:
+        raise ValueError(f"unknown stages {sorted(unknown)}; choose from {list(STAGES)}")
+    plan = [(STAGES[s], [None] if s == "planner" else tasks) for s in STAGES if s in chosen]
+    graph = defs.resolve_asset_graph()
+    for job_name, partitions in plan:
         job = defs.resolve_job_def(job_name)
+        job_keys = [k for k in graph.toposorted_asset_keys if k in job.asset_layer.executable_asset_keys]
         for partition in partitions:
             label = f"{job.name}[{partition}]" if partition else job.name
-            print(f"== materialising {label}", flush=True)
-            result = job.execute_in_process(instance=instance, partition_key=partition)
+            keys = job_keys if force else needs_materialisation(defs, instance, job_keys, partition)
+            if not keys:
+                print(f"== {label}: up to date, skipped", flush=True)
+                continue
+            print(f"== materialising {label}: {', '.join(k.to_user_string() for k in keys)}", flush=True)
+            if set(keys) != set(job_keys):
+                job_to_run = job.get_subset(asset_selection=set(keys))
+            else:
+                job_to_run = job
+            result = job_to_run.execute_in_process(instance=instance, partition_key=partition)
             if not result.success:
                 print(f"run {result.run_id} ({label}) failed", file=sys.stderr)
                 return False

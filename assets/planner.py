@@ -68,7 +68,7 @@ def _loss_plot(losses: list[float]) -> np.ndarray:
 
 
 @asset(
-    name=PROBE, partitions_def=task_partitions, deps=[EPISODES], code_version="probe-1", group_name="planner",
+    name=PROBE, partitions_def=task_partitions, deps=[EPISODES], code_version="probe-3", group_name="planner",
     kinds={"pytorch"},
     description="Small CNN reading gripper and object image positions and gripper closed/open from a frame, "
     "trained on real training-split frames; scores generated keyframes on task state.",
@@ -93,7 +93,7 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
                                 log=context.log.info)
     held = stack(split["heldout"] or split["train"])
     floor = task_state_error(model, *held, size)  # the probe's own error on real held-out frames
-    with store.write(PROBE, task, inputs=inputs, code_version="probe-1") as tmp:
+    with store.write(PROBE, task, inputs=inputs, code_version="probe-3") as tmp:
         save_probe(model, tmp)
         (tmp / "heldout_real_frames.json").write_text(json.dumps(floor, indent=1))
     return MaterializeResult(

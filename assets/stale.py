@@ -16,6 +16,30 @@ from dagster._core.definitions.data_version import CachingStaleStatusResolver, S
 from dagster._time import get_current_datetime
 
 
+def _resolver(defs: Definitions, instance: DagsterInstance) -> CachingStaleStatusResolver:
+    graph = defs.resolve_asset_graph()
+    view = AssetGraphView(
+        temporal_context=TemporalContext(effective_dt=get_current_datetime(),
+                                         last_event_id=instance.event_log_storage.get_maximum_record_id()),
+        instance=instance,
+        asset_graph=graph,
+    )
+    return CachingStaleStatusResolver(instance, graph, loading_context=view)
+
+
+def needs_materialisation(defs: Definitions, instance: DagsterInstance, keys, partition: str | None) -> list[AssetKey]:
+    """The keys (in the given order) that are missing or stale for ``partition``, or downstream of one
+    that is (it will change them once rebuilt)."""
+    resolver = _resolver(defs, instance)
+    graph = defs.resolve_asset_graph()
+    out: list[AssetKey] = []
+    for key in keys:
+        status = resolver.get_status(key, partition)
+        if status != StaleStatus.FRESH or any(p in out for p in graph.get(key).parent_keys):
+            out.append(key)
+    return out
+
+
 def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple[AssetKey, str | None, list[str]]]:
     """(asset key, partition, causes) for every stale asset partition, in topological order.
 
@@ -25,13 +49,7 @@ def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple
     Never-materialised partitions count as missing, not stale.
     """
     graph = defs.resolve_asset_graph()
-    view = AssetGraphView(
-        temporal_context=TemporalContext(effective_dt=get_current_datetime(),
-                                         last_event_id=instance.event_log_storage.get_maximum_record_id()),
-        instance=instance,
-        asset_graph=graph,
-    )
-    resolver = CachingStaleStatusResolver(instance, graph, loading_context=view)
+    resolver = _resolver(defs, instance)
     stale: dict[tuple[AssetKey, str | None], list[str]] = {}
     for key in graph.toposorted_asset_keys:
         node = graph.get(key)

@@ -28,8 +28,9 @@ CLOSED_WIDTH = 0.07  # finger opening (m) below which the gripper counts as clos
 @dataclass
 class ProbeConfig:
     image_size: int = 128
+    input_size: int | None = None  # None = native size (the cube is ~3 px wide at 64 px: keep 128)
     channels: int = 32
-    steps: int = 1500
+    steps: int = 600
     batch_size: int = 32
     lr: float = 2e-3
     seed: int = 0
@@ -52,6 +53,8 @@ class TaskStateProbe(nn.Module):
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """images (B, 3, H, W) in [0, 1] -> points (B, 2, 2) normalised (x, y), closed logit (B,)."""
+        if self.cfg.input_size and images.shape[-1] != self.cfg.input_size:
+            images = F.interpolate(images, size=(self.cfg.input_size,) * 2, mode="area")
         f = self.features(images)
         b, _, h, w = f.shape
         heat = self.heatmaps(f).flatten(2).softmax(-1).view(b, 2, h, w)
@@ -84,8 +87,9 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
         # brightness jitter: generated frames are slightly off in tone; the probe must not care
         x = (x * torch.empty(len(idx), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)
         p, logit = model(x)
+        # position error in pixels plus the open/closed term weighted up (it is small beside pixels)
         loss = F.smooth_l1_loss(p * cfg.image_size, torch.from_numpy(points[idx]) * cfg.image_size) + \
-            F.binary_cross_entropy_with_logits(logit, torch.from_numpy(closed[idx]))
+            5.0 * F.binary_cross_entropy_with_logits(logit, torch.from_numpy(closed[idx]))
         opt.zero_grad()
         loss.backward()
         opt.step()

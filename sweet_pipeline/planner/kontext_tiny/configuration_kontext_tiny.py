@@ -20,6 +20,10 @@ class KontextTinyConfig:
     # velocity left residual speckle after few Euler steps (STACK feasibility run); x0 as a residual
     # keeps the untouched background exact and the last sampler step returns a clean estimate.
     residual_to_source: bool = True
+    # A small full-resolution conv head over (coarse patch output, source frame): pixel patches
+    # decoded by a linear layer leave 16 px blocks, which SSIM punishes; the head smooths across them
+    # and gates the change per pixel.
+    refine_channels: int = 16
     num_inference_steps: int = 8
     lora_rank: int = 32
     lora_targets: list[str] = field(default_factory=lambda: [

@@ -35,6 +35,16 @@ class KontextTiny(nn.Module):
         # start as the identity edit: zero residual (the final projection is a Linear)
         nn.init.zeros_(self.transformer.proj_out.weight)
         nn.init.zeros_(self.transformer.proj_out.bias)
+        c = config.refine_channels
+        self.refine = nn.Sequential(
+            nn.Conv2d(6, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, c, 3, padding=1), nn.GELU(),
+            nn.Conv2d(c, 4, 3, padding=1),
+        ) if c else None
+        if self.refine is not None:
+            nn.init.zeros_(self.refine[-1].weight)
+            nn.init.zeros_(self.refine[-1].bias)
+            with torch.no_grad():
+                self.refine[-1].bias[3] = -2.0  # change gate starts mostly closed
         side = config.image_size // p
         rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
         ids = torch.stack([torch.zeros_like(rows), rows, cols], -1).reshape(-1, 3).float()
@@ -67,6 +77,11 @@ class KontextTiny(nn.Module):
             timestep=t, img_ids=self.img_ids, txt_ids=self.txt_ids, return_dict=False,
         )[0][:, :n]
         delta = self.unpatchify(out)
+        if self.refine is not None:
+            # correction + a per-pixel change gate: the flat table has almost no variance, so SSIM
+            # collapses under residual speckle; the gate lets the model leave such pixels untouched
+            head = self.refine(torch.cat([delta, source], dim=1))
+            delta = torch.sigmoid(head[:, 3:4]) * (delta + head[:, :3])
         return source + delta if self.config.residual_to_source else delta
 
     def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,

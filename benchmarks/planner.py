@@ -1,0 +1,61 @@
+"""Benchmark: held-out keyframe metrics of the materialised planner (from the edited_targets assets)
+and planning latency on this machine.
+
+    python -m benchmarks.planner [--home .sweet] [--repeats 5] [--threads 2]
+
+Latency: seconds for one 3-keyframe successive plan (batch of one, the model's default steps),
+median over repeats after one warm-up.
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from sweet_pipeline.paths import artifact_dir
+from sweet_pipeline.planner.base import PlanStep, plan
+from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
+from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--home", default=None, help="SWEET_HOME of the materialised run (default $SWEET_HOME)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed plans (default 5)")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    rows = []
+    for task in TASK_NAMES:
+        path = artifact_dir("edited_targets", task, args.home) / "metrics.json"
+        if path.exists():
+            rows += json.loads(path.read_text())
+    print("| task | method | n | MSE | PSNR | SSIM | LPIPS | gripper px | object px | task-state px | gripper state |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        lp = "n/a" if r["lpips"] is None else f"{r['lpips']:.4f}"
+        print(f"| {r['task']} | {r['method']} | {r['n']} | {r['mse']:.4f} | {r['psnr']:.2f} | {r['ssim']:.4f} | {lp} | "
+              f"{r['gripper_px']:.2f} | {r['object_px']:.2f} | {r['task_state_error']:.2f} | "
+              f"{r['gripper_state_agreement']:.2f} |")
+
+    planner = KontextTinyPlanner.from_pretrained(artifact_dir("planner_base", None, args.home),
+                                                 artifact_dir("planner_lora", None, args.home))
+    size = planner.model.config.image_size
+    spec = get_task_spec("can")
+    steps = [PlanStep(spec.subtask_prompt(m)) for m in range(1, 4)]
+    o0 = np.random.default_rng(0).integers(0, 255, (size, size, 3), dtype=np.uint8)
+    plan(planner, o0, steps)  # warm-up (text encodings cached, kernels loaded)
+    times = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        plan(planner, o0, steps)
+        times.append(time.perf_counter() - t0)
+    print(f"\nlatency: {np.median(times):.3f} s per 3-keyframe plan at {size} px "
+          f"({planner.num_steps} steps per edit, {args.threads} threads, CPU), min {min(times):.3f} s")
+
+
+if __name__ == "__main__":
+    main()
