@@ -136,22 +136,30 @@ def planner_base(context: AssetExecutionContext, sweet_config: SweetConfig, stor
         samplers.append(FramePairSampler(episodes, annotations, np.asarray(meta["camera_matrix"]),
                                          arrow_dropout=sweet_config.arrow_dropout))
     model = KontextTiny(_model_config(sweet_config))
-    text = MiniLMTextEncoder(max_tokens=model.config.text_tokens)
     cfg = TrainConfig(steps=sweet_config.planner_base_steps, batch_size=sweet_config.planner_batch_size,
                       lr=sweet_config.planner_lr, seed=sweet_config.planner_seed,
                       checkpoint_every=max(1, min(100, sweet_config.planner_base_steps)))
     ckpt = _checkpoints(store, BASE) / f"run-{sweet_config.planner_seed}-{sweet_config.planner_base_steps}"
-    summary = train_editor(model, MixedSampler(samplers).sample, text, cfg, ckpt, log=context.log.info)
-    with store.write(BASE, None, inputs=inputs, code_version="base-1") as tmp:
-        save_base(model, tmp)
+    return _train_and_store(context, store, BASE, "base-1", model, MixedSampler(samplers), cfg, ckpt, inputs, save_base)
+
+
+def _train_and_store(context, store: ArtifactStore, name: str, code_version: str, model, sampler, cfg: TrainConfig,
+                     checkpoint_dir, inputs: dict, save) -> MaterializeResult:
+    """Train (resuming from ``checkpoint_dir``), store the weights atomically with the loss curve."""
+    text = MiniLMTextEncoder(max_tokens=model.config.text_tokens)
+    summary = train_editor(model, sampler.sample, text, cfg, checkpoint_dir, log=context.log.info)
+    with store.write(name, None, inputs=inputs, code_version=code_version) as tmp:
+        save(model, tmp)
         (tmp / "training.json").write_text(json.dumps(summary))
         preview = preview_metadata(_loss_plot(summary["losses"]), tmp / "loss.png")
     return MaterializeResult(
-        data_version=DataVersion(store.data_version(BASE, None)),
+        data_version=DataVersion(store.data_version(name, None)),
         metadata={"steps": cfg.steps, "resumed_from": summary["resumed_from"],
                   "train_seconds": MetadataValue.float(round(summary["seconds"], 1)),
                   "final_loss": MetadataValue.float(float(np.mean(summary["losses"][-50:]))),
-                  "parameters": sum(p.numel() for p in model.parameters()), **preview},
+                  "parameters": sum(p.numel() for p in model.parameters()),
+                  "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
+                  "inputs": MetadataValue.json(inputs), **preview},
     )
 
 
@@ -167,24 +175,11 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     add_lora(model)
     samplers = [TransitionSampler(*load_triplets(store.path(ARROWS, t)), arrow_dropout=sweet_config.arrow_dropout)
                 for t in TASK_NAMES]
-    text = MiniLMTextEncoder(max_tokens=model.config.text_tokens)
     cfg = TrainConfig(steps=sweet_config.planner_lora_steps, batch_size=sweet_config.planner_batch_size,
                       lr=sweet_config.lora_lr, seed=sweet_config.planner_seed + 1, warmup=20,
                       checkpoint_every=max(1, min(100, sweet_config.planner_lora_steps)))
     ckpt = _checkpoints(store, LORA) / f"run-{inputs[BASE]}-{sweet_config.planner_seed}-{cfg.steps}"
-    summary = train_editor(model, MixedSampler(samplers).sample, text, cfg, ckpt, log=context.log.info)
-    with store.write(LORA, None, inputs=inputs, code_version="lora-1") as tmp:
-        save_lora(model, tmp)
-        (tmp / "training.json").write_text(json.dumps(summary))
-        preview = preview_metadata(_loss_plot(summary["losses"]), tmp / "loss.png")
-    return MaterializeResult(
-        data_version=DataVersion(store.data_version(LORA, None)),
-        metadata={"steps": cfg.steps, "resumed_from": summary["resumed_from"],
-                  "train_seconds": MetadataValue.float(round(summary["seconds"], 1)),
-                  "final_loss": MetadataValue.float(float(np.mean(summary["losses"][-50:]))),
-                  "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
-                  "inputs": MetadataValue.json(inputs), **preview},
-    )
+    return _train_and_store(context, store, LORA, "lora-1", model, MixedSampler(samplers), cfg, ckpt, inputs, save_lora)
 
 
 def load_planner(store: ArtifactStore, sweet_config: SweetConfig) -> KontextTinyPlanner:

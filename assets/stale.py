@@ -59,11 +59,12 @@ def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple
             # or the single partition of an unpartitioned parent
             upstream = [f"upstream {pk.to_user_string()}[{pp}] is stale" for (pk, pp) in stale
                         if pk in node.parent_keys and (pp == partition or pp is None or partition is None)]
-            if resolver.get_status(key, partition) == StaleStatus.STALE:
+            status = resolver.get_status(key, partition)
+            if status == StaleStatus.STALE:
                 root_causes = resolver.get_stale_root_causes(key, partition)
                 causes = [f"{c.category.name.lower()}: {c.reason}" for c in root_causes]
                 stale[(key, partition)] = causes + upstream
-            elif upstream:
+            elif upstream and status != StaleStatus.MISSING:
                 stale[(key, partition)] = upstream
     return [(key, partition, causes) for (key, partition), causes in stale.items()]
 

@@ -21,7 +21,9 @@ def write_robomimic(path, sim, episodes, drop=None):
         data.attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1, "env_kwargs": {"robots": ["Panda"]}})
         for i, ep in enumerate(episodes):
             g = data.create_group(f"demo_{i}")
-            g.attrs["model_file"] = sim.env.sim.model.get_xml()
+            # the task's own MJCF (robosuite's env.model); MuJoCo's get_xml() returns the last model
+            # parsed in the process, which may be another task's
+            g.attrs["model_file"] = sim.env.model.get_xml()
             g.attrs["num_samples"] = len(ep)
             if drop != "states":
                 g.create_dataset("states", data=ep.sim_states)

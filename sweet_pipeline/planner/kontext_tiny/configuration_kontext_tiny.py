@@ -24,6 +24,7 @@ class KontextTinyConfig:
     # decoded by a linear layer leave 16 px blocks, which SSIM punishes; the head smooths across them
     # and gates the change per pixel.
     refine_channels: int = 16
+    change_gate: bool = True
     num_inference_steps: int = 8
     lora_rank: int = 32
     lora_targets: list[str] = field(default_factory=lambda: [

@@ -81,7 +81,8 @@ class KontextTiny(nn.Module):
             # correction + a per-pixel change gate: the flat table has almost no variance, so SSIM
             # collapses under residual speckle; the gate lets the model leave such pixels untouched
             head = self.refine(torch.cat([delta, source], dim=1))
-            delta = torch.sigmoid(head[:, 3:4]) * (delta + head[:, :3])
+            gate = torch.sigmoid(head[:, 3:4]) if self.config.change_gate else 1.0
+            delta = gate * (delta + head[:, :3])
         return source + delta if self.config.residual_to_source else delta
 
     def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,
