@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import torch
-from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
+from dagster import AssetExecutionContext, DataVersion, Failure, MaterializeResult, MetadataValue, asset
 
 from assets.annotations import ANNOTATIONS_FILE
 from assets.annotations import ASSET as ANNOTATIONS
@@ -116,6 +116,14 @@ def _all_inputs(store: ArtifactStore, names: list[str]) -> dict[str, str]:
     return {f"{n}[{t}]": store.data_version(n, t) for n in names for t in TASK_NAMES}
 
 
+def _require_cpu_backend(sweet_config: SweetConfig) -> None:
+    # flux-kontext trains through FluxKontextPlanner.train on a GPU with a local FLUX.1-Kontext-dev;
+    # its asset wiring is not built yet, so say so instead of silently training kontext-tiny
+    if sweet_config.planner_backend != "kontext-tiny":
+        raise Failure(f"planner_backend={sweet_config.planner_backend!r}: only kontext-tiny is wired into the asset "
+                      "graph; use sweet_pipeline.planner.flux_kontext directly on a GPU machine")
+
+
 def _model_config(sweet_config: SweetConfig) -> KontextTinyConfig:
     return KontextTinyConfig(image_size=sweet_config.planner_image_size,
                              patch_size=16 if sweet_config.planner_image_size >= 128 else 8,
@@ -128,6 +136,7 @@ def _model_config(sweet_config: SweetConfig) -> KontextTinyConfig:
     "trained from scratch on temporally related frame pairs of all training episodes, all tasks.",
 )
 def planner_base(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    _require_cpu_backend(sweet_config)
     torch.set_num_threads(sweet_config.torch_threads)
     inputs = _all_inputs(store, [EPISODES, ANNOTATIONS])
     samplers = []
@@ -169,6 +178,7 @@ def _train_and_store(context, store: ArtifactStore, name: str, code_version: str
     "keyframe transitions of all tasks with arrow dropout.",
 )
 def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    _require_cpu_backend(sweet_config)
     torch.set_num_threads(sweet_config.torch_threads)
     inputs = {BASE: store.data_version(BASE, None), **_all_inputs(store, [ARROWS])}
     model = load_base(store.path(BASE, None))
