@@ -89,7 +89,8 @@ def _plan(args: argparse.Namespace) -> int:
 
     from sweet_pipeline.keyframes.arrows import draw_cue, keyframe_strip
     from sweet_pipeline.paths import artifact_dir
-    from sweet_pipeline.planner.base import ArrowCue, PlanStep, plan
+    from sweet_pipeline.planner.arrow_providers import from_user_points
+    from sweet_pipeline.planner.base import plan
     from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
     from sweet_pipeline.tasks import get_task_spec
 
@@ -111,22 +112,7 @@ def _plan(args: argparse.Namespace) -> int:
     if h != w:
         print(f"error: {args.image}: the planner edits square frames, got {w}x{h}", file=sys.stderr)
         return 2
-    arrows = [_parse_arrow(a, w) for a in args.arrow]
-    texts = args.text or []
-    if len(arrows) > spec.editing_horizon or len(texts) > spec.editing_horizon:
-        print(f"error: task {spec.name} has {spec.editing_horizon} edits; got {len(arrows)} arrows, {len(texts)} "
-              "texts", file=sys.stderr)
-        return 2
-    steps = []
-    for m in range(1, spec.editing_horizon + 1):
-        prompt = f"{spec.task_text} Step{m}: {texts[m - 1]}" if m <= len(texts) else spec.subtask_prompt(m)
-        cue = None
-        if m <= len(arrows):
-            x1, y1, x2, y2 = arrows[m - 1]
-            moved = ((x2 - x1) ** 2 + (y2 - y1) ** 2) ** 0.5
-            cue = ArrowCue((x1, y1), (x2, y2), spec.keyframes[m - 1].gripper_transition,
-                           "circle" if moved < 0.035 else "arrow")
-        steps.append(PlanStep(prompt, cue))
+    steps = from_user_points(spec, [_parse_arrow(a, w) for a in args.arrow], args.text)
     o0 = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA) if w != size else frame
     keyframes = plan(planner, o0, steps, seed=args.seed)
     shown = [keyframes[0] if steps[0].arrow is None else draw_cue(keyframes[0], steps[0].arrow.start_point,

@@ -105,3 +105,18 @@ def test_killed_training_resumes_to_the_same_weights(tmp_path):
     params = [k for k in a if k.startswith("param.")]
     assert params and all(torch.equal(a[k], b[k]) for k in params)
     assert torch.equal(a["losses"], b["losses"])
+
+
+def test_user_points_make_cues_from_the_spec():
+    from sweet_pipeline.planner.arrow_providers import from_user_points
+    from sweet_pipeline.tasks import get_task_spec
+
+    spec = get_task_spec("can")
+    steps = from_user_points(spec, [(0.5, 0.1, 0.5, 0.6), None], ["Reach the can."])
+    assert steps[0].prompt.endswith("Step1: Reach the can.") and steps[0].arrow.gripper_transition == "open->closed"
+    assert steps[1].arrow is None and steps[1].prompt == spec.subtask_prompt(2)
+    assert steps[2].arrow is None
+    circle = from_user_points(spec, [None, None, (0.7, 0.5, 0.705, 0.5)])[2].arrow
+    assert circle.cue == "circle" and circle.gripper_transition == "closed->open"
+    with pytest.raises(ValueError, match="plans 3 keyframes"):
+        from_user_points(spec, [None] * 4)

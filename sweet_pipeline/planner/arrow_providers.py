@@ -20,15 +20,24 @@ def language_only(spec: TaskSpec) -> list[PlanStep]:
     return [PlanStep(spec.subtask_prompt(m)) for m in range(1, spec.editing_horizon + 1)]
 
 
-def from_user_points(spec: TaskSpec, points: list[tuple[float, float, float, float]]) -> list[PlanStep]:
-    """User-specified cues: one (x1, y1, x2, y2) normalised segment per step (None-free), gripper
-    classes from the task spec's expected transitions."""
-    if len(points) != spec.editing_horizon:
-        raise ValueError(f"task {spec.name} plans {spec.editing_horizon} keyframes; got {len(points)} arrows")
+def from_user_points(spec: TaskSpec, points: list[tuple[float, float, float, float] | None],
+                     texts: list[str] | None = None) -> list[PlanStep]:
+    """User-specified cues: a normalised (x1, y1, x2, y2) segment per step, or None for a language-only
+    step; steps beyond the lists use the spec's text and no cue. Gripper classes come from the task
+    spec's expected transitions; a short segment becomes a circle."""
+    texts = texts or []
+    if len(points) > spec.editing_horizon or len(texts) > spec.editing_horizon:
+        raise ValueError(f"task {spec.name} plans {spec.editing_horizon} keyframes; got {len(points)} arrows and "
+                         f"{len(texts)} texts")
     steps = []
-    for m, (x1, y1, x2, y2) in enumerate(points, start=1):
-        moved = ((x2 - x1) ** 2 + (y2 - y1) ** 2) ** 0.5
-        cue = "circle" if moved < CIRCLE_THRESHOLD else "arrow"
-        steps.append(PlanStep(spec.subtask_prompt(m),
-                              ArrowCue((x1, y1), (x2, y2), spec.keyframes[m - 1].gripper_transition, cue)))
+    for m in range(1, spec.editing_horizon + 1):
+        prompt = f"{spec.task_text} Step{m}: {texts[m - 1]}" if m <= len(texts) else spec.subtask_prompt(m)
+        segment = points[m - 1] if m <= len(points) else None
+        cue = None
+        if segment is not None:
+            x1, y1, x2, y2 = segment
+            moved = ((x2 - x1) ** 2 + (y2 - y1) ** 2) ** 0.5
+            cue = ArrowCue((x1, y1), (x2, y2), spec.keyframes[m - 1].gripper_transition,
+                           "circle" if moved < CIRCLE_THRESHOLD else "arrow")
+        steps.append(PlanStep(prompt, cue))
     return steps
