@@ -19,7 +19,3 @@ def preview_metadata(image_rgb: np.ndarray, path: Path) -> dict:
     b64 = base64.b64encode(png.tobytes()).decode()
     return {"preview": MetadataValue.md(f"![preview](data:image/png;base64,{b64})")}
 
-
-def final_path(tmp_path: Path, artifact_dir: Path) -> Path:
-    """Where a file written into the store's temp dir will live once the artifact is swapped in."""
-    return artifact_dir / tmp_path.name

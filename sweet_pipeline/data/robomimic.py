@@ -20,7 +20,7 @@ from sweet_pipeline.data.schema import ACTION_DIM, Episode, EpisodeFormatError
 from sweet_pipeline.keyframes.phases import derive_phases
 from sweet_pipeline.sim.env import SimEnv, disable_msaa, make_env
 from sweet_pipeline.sim.rollout import observation_arrays
-from sweet_pipeline.tasks import TaskSpec, task_for_env_name
+from sweet_pipeline.tasks import TaskSpec
 
 
 def _demo_number(name: str) -> int:
@@ -58,10 +58,6 @@ def check_task(path: Path, spec: TaskSpec) -> None:
     if env_name != spec.env_name:
         raise EpisodeFormatError(str(path), "-", "data.attrs['env_args'].env_name",
                                  f"{env_name!r} does not match task {spec.name!r} ({spec.env_name})")
-
-
-def task_of_file(path: Path) -> TaskSpec:
-    return task_for_env_name(read_env_args(path).get("env_name"))
 
 
 def replay_demo(sim: SimEnv, path: Path, demo: str, image_size: int) -> Episode:

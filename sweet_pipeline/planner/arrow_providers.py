@@ -6,8 +6,6 @@ from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotatio
 from sweet_pipeline.planner.base import ArrowCue, PlanStep
 from sweet_pipeline.tasks import TaskSpec
 
-ARROW_PROVIDERS = ("annotations", "user", "none")
-
 
 def from_annotation(annotation: EpisodeAnnotation, with_arrows: bool = True) -> list[PlanStep]:
     """The recorded episode's own cues (ground-truth gripper motion) and prompts."""

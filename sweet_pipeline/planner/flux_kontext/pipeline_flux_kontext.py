@@ -19,6 +19,7 @@ from PIL import Image
 from sweet_pipeline.keyframes.arrows import RULE_PROMPT, draw_cue
 from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.flux_kontext.configuration_flux_kontext import FluxKontextConfig
+from sweet_pipeline.planner.training import to_model_space
 
 
 def full_prompt(subtask_prompt: str) -> str:
@@ -80,10 +81,9 @@ class FluxKontextPlanner:
                       generator: torch.Generator | None = None) -> torch.Tensor:
         pipe = self.pipe
         device, dtype = pipe.transformer.device, pipe.transformer.dtype
-        to_t = lambda x: torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float() / 127.5 - 1  # noqa: E731
         with torch.no_grad():
-            x0 = self._latents(to_t(target))
-            cond = self._latents(to_t(condition))
+            x0 = self._latents(to_model_space(target))
+            cond = self._latents(to_model_space(condition))
             prompt_embeds, pooled, text_ids = pipe.encode_prompt(
                 prompt=[full_prompt(p) for p in prompts], prompt_2=None, device=device,
                 max_sequence_length=self.config.max_sequence_length)
