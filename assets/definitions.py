@@ -7,13 +7,19 @@ from dagster import AssetSelection, Definitions, RunRequest, ScheduleEvaluationC
 
 from assets.annotations import keyframe_annotations
 from assets.arrow_frames import arrow_frames
+from assets.closed_loop import closed_loop_eval
 from assets.episodes import raw_episodes
+from assets.filtered_edits import filter_keeps_true_keyframes, filtered_edits
+from assets.mixed_dataset import mixed_dataset
 from assets.partitions import task_partitions
 from assets.planner import edited_targets, planner_base, planner_lora, task_state_probe
+from assets.predictor import predictor_partitions, trained_predictor
 from resources import resources_for_deployment
 
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
-ALL_ASSETS = [*DATA_ASSETS, planner_base, planner_lora, edited_targets]
+ALL_ASSETS = [*DATA_ASSETS, planner_base, planner_lora, edited_targets, filtered_edits, mixed_dataset,
+              trained_predictor, closed_loop_eval]
+ASSET_CHECKS = [filter_keeps_true_keyframes]
 
 # Per-task stages run per partition; the planner learns from every task at once, so it is one
 # unpartitioned run between them. `python -m assets.main` runs the three in order.
@@ -28,8 +34,18 @@ planner_job = define_asset_job(
     description="Base editor and planner LoRA, trained on all tasks.",
 )
 edits_job = define_asset_job(
-    "sweet_edits", selection=AssetSelection.assets(edited_targets), partitions_def=task_partitions,
-    description="Planner edits and held-out keyframe metrics for one task partition.",
+    "sweet_edits", selection=AssetSelection.assets(edited_targets, filtered_edits, mixed_dataset),
+    partitions_def=task_partitions,
+    description="Planner edits, held-out keyframe metrics, the edit filter and the predictor's mixed dataset "
+    "for one task partition.",
+)
+predictor_job = define_asset_job(
+    "sweet_predictor", selection=AssetSelection.assets(trained_predictor), partitions_def=predictor_partitions,
+    description="One goal-conditioned predictor for one (task, variant) partition.",
+)
+evaluation_job = define_asset_job(
+    "sweet_evaluation", selection=AssetSelection.assets(closed_loop_eval), partitions_def=task_partitions,
+    description="Closed-loop trials (Table 2) for one task partition.",
 )
 
 
@@ -42,7 +58,8 @@ def weekly_retraining(context: ScheduleEvaluationContext):
 def build_definitions(profile: str | None = None, home: str | None = None, assets: list | None = None) -> Definitions:
     return Definitions(
         assets=assets or ALL_ASSETS,
-        jobs=[main_job, planner_job, edits_job],
+        asset_checks=ASSET_CHECKS if assets is None else None,
+        jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job],
         schedules=[weekly_retraining],
         resources=resources_for_deployment(profile, home),
     )

@@ -29,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ok else 1
 
 
-STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edits"}
+STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edits",
+          "predictor": "sweet_predictor", "evaluation": "sweet_evaluation"}
 
 
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
@@ -40,7 +41,16 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     unknown = set(chosen) - set(STAGES)
     if unknown:
         raise ValueError(f"unknown stages {sorted(unknown)}; choose from {list(STAGES)}")
-    plan = [(STAGES[s], [None] if s == "planner" else tasks) for s in STAGES if s in chosen]
+    from assets.predictor import predictor_key
+    from resources import SweetConfig
+    from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
+
+    # the predictor stage is costly on a CPU: the profile names the tasks it runs on
+    config = (defs.resources or {}).get("sweet_config")
+    predictor_tasks = [t for t in tasks if t in config.predictor_tasks] if isinstance(config, SweetConfig) else tasks
+    partitions_of = {"planner": [None], "predictor": [predictor_key(t, v) for t in predictor_tasks for v in VARIANTS],
+                     "evaluation": predictor_tasks}
+    plan = [(STAGES[s], partitions_of.get(s, tasks)) for s in STAGES if s in chosen]
     graph = defs.resolve_asset_graph()
     for job_name, partitions in plan:
         job = defs.resolve_job_def(job_name)

@@ -198,7 +198,7 @@ def load_planner(store: ArtifactStore, sweet_config: SweetConfig) -> KontextTiny
 
 
 @asset(
-    name=EDITS, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE], code_version="edits-1",
+    name=EDITS, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE], code_version="edits-2",
     group_name="planner", kinds={"pytorch"},
     description="For every ground-truth transition: the planner's single-step edit from the real source keyframe "
     "(with and without the cue); for every episode: the full successive plan from its first frame. Stored with "
@@ -248,9 +248,11 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
                        "identity": arrays["source_frames"][held], "nearest training keyframe": nearest}
         rows = metric_rows(predictions, arrays["target_frames"][held], true_pts, true_closed, probe, size,
                            LpipsScorer(sweet_config.lpips_weights), task=task, split="heldout")
-    with store.write(EDITS, task, inputs=inputs, code_version="edits-1") as tmp:
-        save_file({"single_step_with_arrow": with_arrow, "single_step_language_only": language_only,
-                   "plans": np.stack([np.stack(p) for p in plans])}, str(tmp / "edits.safetensors"))
+    with store.write(EDITS, task, inputs=inputs, code_version="edits-2") as tmp:
+        # edits-2: contiguous arrays (edits-1 stored permuted views, which safetensors wrote scrambled)
+        save_file({k: np.ascontiguousarray(v) for k, v in {
+            "single_step_with_arrow": with_arrow, "single_step_language_only": language_only,
+            "plans": np.stack([np.stack(p) for p in plans])}.items()}, str(tmp / "edits.safetensors"))
         records = [{"triplet": k, "episode_index": i.episode_index, "step": i.step, "split": i.split,
                     "prompt": i.prompt, "arrow": [i.start_point, i.end_point, i.gripper_transition, i.cue],
                     "seed": seed, "lora_data_version": inputs[LORA]} for k, i in enumerate(infos)]

@@ -39,6 +39,34 @@ class SweetConfig(ConfigurableResource):
     torch_threads: int = Field(default=2, description="torch CPU threads for training")
     lpips_weights: str | None = Field(default=None, description="AlexNet state dict for LPIPS; absent = LPIPS "
                                       "reported unavailable")
+    filter_background_psnr_min: float = Field(default=24.0, description="edit filter: PSNR (dB) floor outside "
+                                              "the robot/object region (background distortion)")
+    filter_object_match_min: float = Field(default=0.5, description="edit filter: normalised cross-correlation "
+                                           "floor of the object's patch near its true position (disappearance)")
+    filter_robot_region_mse_max: float = Field(default=0.06, description="edit filter: MSE ceiling inside the "
+                                               "robot/object region (robot inconsistency)")
+    filter_gripper_max: float = Field(default=0.1, description="edit filter: probe gripper-position error "
+                                      "ceiling, fraction of the image side (wrong task state)")
+    filter_object_max: float = Field(default=0.2, description="edit filter: probe object-position error ceiling, "
+                                     "fraction of the image side (wrong task state)")
+    filter_require_gripper_state: bool = Field(default=True, description="edit filter: the probe's open/closed "
+                                               "reading of the edit must agree with the truth (wrong task state)")
+    chunk_stride: int = Field(default=8, description="window stride of training chunks inside keyframe intervals")
+    predictor_image_size: int = Field(default=84, description="side the predictor sees frames and goals at")
+    predictor_down_dims: list[int] = Field(default=[64, 128, 256], description="U-Net widths of the predictor")
+    predictor_n_obs_steps: int = Field(default=1, description="observation frames per action chunk")
+    predictor_steps: int = Field(default=1200, description="predictor training steps per variant")
+    predictor_batch_size: int = Field(default=16, description="predictor training batch size")
+    predictor_lr: float = Field(default=1e-4, description="predictor AdamW learning rate")
+    predictor_seed: int = Field(default=0, description="seed of predictor init, batches and diffusion noise")
+    predictor_sampler: str = Field(default="ddim", description="inference sampler: ddim or ddpm (100 steps)")
+    predictor_inference_steps: int = Field(default=10, description="DDIM steps per action chunk")
+    predictor_tasks: list[str] = Field(default=["lift"], description="tasks the predictor stage (training and "
+                                       "closed-loop evaluation) runs on")
+    eval_trials: int = Field(default=50, description="closed-loop trials per (variant, target) cell")
+    eval_workers: int = Field(default=2, description="parallel trial processes (one per core)")
+    eval_videos: int = Field(default=2, description="trials per cell that write an MP4")
+    eval_feedback: bool = Field(default=True, description="also run the Mix predictor with feedback replanning")
     annotations_dir: str | None = Field(
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")

@@ -127,6 +127,42 @@ def _plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rollout(args: argparse.Namespace) -> int:
+    import torch
+
+    from sweet_pipeline.evaluation.closed_loop import run_trial
+    from sweet_pipeline.paths import artifact_dir
+    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
+    from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.tasks import get_task_spec
+
+    torch.set_num_threads(args.threads)
+    spec = get_task_spec(args.task)
+    predictor_dir = Path(args.predictor) if args.predictor else artifact_dir("trained_predictor",
+                                                                             f"{args.task}|{args.variant}")
+    policy = GoalPolicy.from_pretrained(predictor_dir)
+    if args.sampler:
+        policy.set_sampler(args.sampler, args.sampler_steps)
+    planner = None
+    if args.target == "generated" or args.mode == "feedback":
+        base = Path(args.planner) if args.planner else artifact_dir("planner_base")
+        lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
+        if not (base / "config.json").exists():
+            print(f"error: no planner at {base}; materialise planner_base or pass --planner", file=sys.stderr)
+            return 2
+        planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None)
+    sim = make_env(spec, args.image_size)
+    result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
+                       video=Path(args.video) if args.video else None, expert_noise=args.expert_noise)
+    endpoint = "n/a" if result.endpoint_mse is None else f"{1e4 * result.endpoint_mse:.2f} cm^2"
+    print(f"{spec.name} seed {args.seed} ({args.target} targets, {args.mode}, predictor {predictor_dir}): "
+          f"{'SUCCESS' if result.success else 'failure'} after {result.steps} steps; endpoint MSE {endpoint}; "
+          f"{result.seconds:.1f} s (plan {result.plan_seconds:.2f} s)"
+          + (f"; video {args.video}" if args.video else ""))
+    return 0 if result.success else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sweet", description="SWEET pipeline tools (the Dagster graph runs "
                                      "with `dagster dev` or `make run`).")
@@ -181,6 +217,37 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     pl.add_argument("--steps", type=int, default=None, help="denoising steps per edit (default: the model's)")
     pl.set_defaults(func=_plan)
+
+    ro = verbs.add_parser(
+        "rollout", help="run one closed-loop trial in robosuite",
+        description="Reset the task's robosuite env to the initial state of --seed, plan the keyframes once from "
+        "the first frame (or take the expert's real keyframes of that seed), and track each with the "
+        "goal-conditioned predictor under the task's step budgets. Prints success (the env's own check during "
+        "the last subgoal) and the endpoint MSE; exit status 0 on success, 1 on failure.",
+    )
+    ro.add_argument("--task", required=True, choices=TASK_NAMES, help="task to run")
+    ro.add_argument("--seed", type=int, required=True, help="reset seed (held-out seeds start at 900000)")
+    ro.add_argument("--predictor", default=None, help="saved predictor directory (lerobot format; default: the "
+                    "latest materialised trained_predictor of --task and --variant under $SWEET_HOME)")
+    ro.add_argument("--variant", default="mix", choices=["real", "gen", "mix"],
+                    help="which materialised predictor to use when --predictor is not given (default mix)")
+    ro.add_argument("--planner", default=None, help="planner base directory (default: latest planner_base)")
+    ro.add_argument("--lora", default=None, help="planner LoRA directory (default: latest planner_lora)")
+    ro.add_argument("--target", default="generated", choices=["generated", "real"],
+                    help="track the planner's keyframes (generated, default) or the expert's (real)")
+    ro.add_argument("--mode", default="one-shot", choices=["one-shot", "feedback"],
+                    help="plan once from the first frame (default), or replan each next keyframe from the "
+                    "actual frame after every subgoal")
+    ro.add_argument("--video", default=None, help="write an MP4 of the agentview camera with the target keyframe "
+                    "beside it")
+    ro.add_argument("--image-size", type=int, default=128, help="camera side in pixels; must be the planner's "
+                    "(default 128)")
+    ro.add_argument("--sampler", default=None, choices=["ddim", "ddpm"], help="override the predictor's sampler")
+    ro.add_argument("--sampler-steps", type=int, default=None, help="DDIM steps when --sampler ddim")
+    ro.add_argument("--expert-noise", type=float, default=0.08, help="noise of the expert run that gives the "
+                    "seed's real keyframes and cues (default 0.08, as the demonstrations)")
+    ro.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ro.set_defaults(func=_rollout)
     return parser
 
 

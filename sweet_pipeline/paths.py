@@ -12,4 +12,6 @@ def sweet_home() -> Path:
 
 def artifact_dir(asset: str, partition: str | None = None, home: str | Path | None = None) -> Path:
     """``<home>/artifacts/<asset>/<partition or _>``: the last good materialisation of an asset."""
-    return Path(home or sweet_home()).resolve() / "artifacts" / asset / (partition or "_")
+    # multi-partition keys ("lift|mix") become nested folders
+    leaf = partition.replace("|", "/") if partition else "_"
+    return Path(home or sweet_home()).resolve() / "artifacts" / asset / leaf

@@ -1,4 +1,5 @@
-"""The whole graph on the tiny profile: data stages for every task, planner (base + LoRA), edits."""
+"""The whole graph on the tiny profile: data stages for every task, planner (base + LoRA), edits, the
+edit filter and mixed dataset, the three predictor variants and the closed-loop table (lift only)."""
 
 import json
 
@@ -45,3 +46,38 @@ def test_edited_targets_hold_edits_plans_and_heldout_metrics(pipeline, task, hor
         assert r["n"] == horizon and r["split"] == "heldout"  # one held-out episode in the tiny profile
         assert r["lpips"] is None and r["lpips_unavailable"]
         assert 0 <= r["ssim"] <= 1 and r["task_state_error"] >= 0
+
+
+def test_filter_and_mixed_dataset(pipeline):
+    store, _ = pipeline
+    verdict = json.loads((store.path("filtered_edits", "lift") / "filter.json").read_text())
+    assert verdict["summary"]["edits"] == len(verdict["edits"]) > 0
+    assert set(verdict["summary"]["failed"]) == {"background_distortion", "object_disappearance",
+                                                 "robot_inconsistency", "wrong_task_state"}
+    index = json.loads((store.path("mixed_dataset", "lift") / "mixed_dataset.json").read_text())
+    kept = sum(e["passed"] for e in verdict["edits"])
+    assert len(index["edited_goals"]) == kept
+    assert index["chunks_per_variant"]["real"] > 0
+
+
+def test_predictor_variants_and_closed_loop_table(pipeline):
+    from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
+
+    store, instance = pipeline
+    for variant in ("real", "gen", "mix"):
+        manifest = store.manifest("trained_predictor", f"lift|{variant}")
+        assert manifest["inputs"]["mixed_dataset[lift]"] == store.data_version("mixed_dataset", "lift")
+    GoalPolicy.from_pretrained(store.path("trained_predictor", "lift|mix"))
+    eval_dir = store.path("closed_loop_eval", "lift")
+    table = json.loads((eval_dir / "success_rates.json").read_text())
+    cells = {(r["variant"], r["target"], r["mode"]) for r in table}
+    assert cells == {(v, t, "one-shot") for v in ("real", "gen", "mix") for t in ("generated", "real")} | {
+        ("mix", "generated", "feedback")}
+    assert all(r["trials"] == 1 and 0 <= r["success_rate"] <= 1 for r in table)
+    trials = json.loads((eval_dir / "trials.json").read_text())
+    videos = [eval_dir / t["video"] for t in trials if t.get("video")]
+    assert videos and all(v.stat().st_size > 0 for v in videos)
+    manifest = store.manifest("closed_loop_eval", "lift")
+    assert manifest["inputs"]["trained_predictor[lift|mix]"] == store.data_version("trained_predictor", "lift|mix")
+    # the profile runs the predictor stage on lift only
+    assert not store.path("trained_predictor", "can|mix").exists()

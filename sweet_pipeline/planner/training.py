@@ -8,8 +8,6 @@ the step; they are written to a temp file and renamed.
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -17,14 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, save_checkpoint
 from sweet_pipeline.planner.data import EditBatch
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
-
-CHECKPOINT = "checkpoint.safetensors"
-CHECKPOINT_META = "checkpoint.json"
 
 
 @dataclass
@@ -44,40 +39,8 @@ def to_model_space(images: np.ndarray) -> torch.Tensor:
 
 
 def from_model_space(x: torch.Tensor) -> np.ndarray:
-    return ((x.clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).numpy()
-
-
-def _save(path: Path, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer, step: int,
-          losses: list[float]) -> None:
-    tensors = {f"param.{k}": v.detach().contiguous() for k, v in params.items()}
-    for i, p in enumerate(params.values()):
-        state = opt.state.get(p, {})
-        for key in ("exp_avg", "exp_avg_sq"):
-            if key in state:
-                tensors[f"opt.{i}.{key}"] = state[key].contiguous()
-        if "step" in state:
-            tensors[f"opt.{i}.step"] = torch.as_tensor(state["step"], dtype=torch.float64).reshape(1)
-    tensors["losses"] = torch.tensor(losses, dtype=torch.float64) if losses else torch.zeros(0, dtype=torch.float64)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    save_file(tensors, str(tmp))
-    tmp.replace(path)
-    meta_tmp = path.with_name(f".{CHECKPOINT_META}.tmp-{os.getpid()}")
-    meta_tmp.write_text(json.dumps({"step": step}))
-    meta_tmp.replace(path.with_name(CHECKPOINT_META))
-
-
-def _load(path: Path, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer) -> tuple[int, list[float]]:
-    tensors = load_file(str(path))
-    step = json.loads(path.with_name(CHECKPOINT_META).read_text())["step"]
-    with torch.no_grad():
-        for k, p in params.items():
-            p.copy_(tensors[f"param.{k}"])
-    for i, p in enumerate(params.values()):
-        if f"opt.{i}.exp_avg" in tensors:
-            opt.state[p] = {"step": tensors[f"opt.{i}.step"].reshape(()).clone().float(),
-                            "exp_avg": tensors[f"opt.{i}.exp_avg"].clone(),
-                            "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"].clone()}
-    return step, tensors["losses"].tolist()
+    # contiguous: safetensors.numpy writes the raw buffer, so a permuted view would be stored scrambled
+    return ((x.clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).contiguous().numpy()
 
 
 def train_editor(
@@ -101,7 +64,7 @@ def train_editor(
     start, losses = 0, []
     ckpt = checkpoint_dir / CHECKPOINT
     if ckpt.exists() and (checkpoint_dir / CHECKPOINT_META).exists():
-        start, losses = _load(ckpt, params, opt)
+        start, losses = load_checkpoint(ckpt, params, opt)
         if log:
             log(f"resumed from step {start} ({ckpt})")
     model.train()
@@ -122,7 +85,7 @@ def train_editor(
         opt.step()
         losses.append(loss.item())
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            _save(ckpt, params, opt, step + 1, losses)
+            save_checkpoint(ckpt, params, opt, step + 1, losses)
         if log and (step + 1) % max(cfg.checkpoint_every, 1) == 0:
             log(f"step {step + 1}/{cfg.steps}: loss {np.mean(losses[-cfg.checkpoint_every:]):.4f}")
         if on_step:

@@ -1,0 +1,88 @@
+"""Stage 8: closed-loop evaluation in robosuite: the paper's Table 2 for one task (predictor variant x
+target type), plus the feedback-replanning mode, on held-out seeds."""
+
+import json
+import time
+
+from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
+
+from assets.partitions import task_partitions
+from assets.planner import BASE, LORA
+from assets.predictor import ASSET as PREDICTOR
+from assets.predictor import predictor_key
+from resources import ArtifactStore, SweetConfig
+from resources.config import HELD_OUT_SEED_BASE
+from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
+from sweet_pipeline.evaluation.stats import success_table
+from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
+
+ASSET = "closed_loop_eval"
+CODE_VERSION = "closed-loop-1"
+RESULTS_FILE = "trials.json"
+TABLE_FILE = "success_rates.json"
+# trial seeds: held out from every training split and from the planner's held-out episodes
+EVAL_SEED_BASE = HELD_OUT_SEED_BASE + 10_000
+
+
+def trial_plan(sweet_config: SweetConfig, seed_index: int) -> list[TrialSpec]:
+    video = seed_index < sweet_config.eval_videos
+    trials = [TrialSpec(v, t, "one-shot", video) for v in VARIANTS for t in ("generated", "real")]
+    if sweet_config.eval_feedback:
+        trials.append(TrialSpec("mix", "generated", "feedback", video))
+    return trials
+
+
+def _cm2(value: float | None) -> str:
+    return "" if value is None else f"{1e4 * value:.2f}"
+
+
+@asset(
+    name=ASSET, partitions_def=task_partitions, deps=[PREDICTOR, LORA, BASE], code_version=CODE_VERSION,
+    group_name="evaluation", kinds={"robosuite", "mujoco"},
+    description="Closed-loop trials on held-out seeds: each predictor variant (Real/Gen/Mix-trained) tracks "
+    "generated (one-shot plan from the first frame) or real (expert keyframes of the same initial state) "
+    "targets; success by the env's own check in the last subgoal, endpoint MSE for the others. MP4s of the "
+    "first trials with the target keyframe beside the camera.",
+)
+def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    task = context.partition_key
+    keys = {v: predictor_key(task, v) for v in VARIANTS}
+    inputs = {f"{PREDICTOR}[{k}]": store.data_version(PREDICTOR, k) for k in keys.values()}
+    inputs.update({BASE: store.data_version(BASE, None), LORA: store.data_version(LORA, None)})
+    seeds = [EVAL_SEED_BASE + i for i in range(sweet_config.eval_trials)]
+    index_of = {s: i for i, s in enumerate(seeds)}
+    trials = trial_plan(sweet_config, 0)
+    context.log.info(f"{task}: {len(seeds)} seeds x {len(trials)} trials, {sweet_config.eval_workers} workers")
+    t0 = time.perf_counter()
+    with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
+        results = evaluate(
+            task, sweet_config.image_size, {v: str(store.path(PREDICTOR, k)) for v, k in keys.items()}, seeds,
+            lambda s: trial_plan(sweet_config, index_of[s]),
+            planner_dirs=(str(store.path(BASE, None)), str(store.path(LORA, None))),
+            planner_steps=sweet_config.planner_inference_steps, workers=sweet_config.eval_workers,
+            video_dir=tmp / "videos", expert_noise=sweet_config.expert_noise, log=context.log.info)
+        for r in results:  # videos move with the artifact: store them relative to it
+            if r.get("video"):
+                r["video"] = str(r["video"]).replace(str(tmp) + "/", "")
+        table = success_table(results)
+        (tmp / RESULTS_FILE).write_text(json.dumps(results, indent=1))
+        (tmp / TABLE_FILE).write_text(json.dumps(table, indent=1))
+    seconds = time.perf_counter() - t0
+    md = "| variant | target | mode | trials | successes | success % (95% CI) | endpoint MSE (cm²) |\n" \
+         "|---|---|---|---|---|---|---|\n" + "".join(
+             f"| {r['variant']} | {r['target']} | {r['mode']} | {r['trials']} | {r['successes']} | "
+             f"{100 * r['success_rate']:.1f} ({100 * r['ci_low']:.1f}-{100 * r['ci_high']:.1f}) | "
+             f"{_cm2(r['endpoint_mse'])} |\n"
+             for r in table)
+    headline = {f"success_{r['variant']}_{r['target']}_{r['mode']}": MetadataValue.float(round(r["success_rate"], 4))
+                for r in table}
+    return MaterializeResult(
+        data_version=DataVersion(store.data_version(ASSET, task)),
+        metadata={"seeds": len(seeds), "trials": sum(r["trials"] for r in table),
+                  "excluded_seeds": sum("excluded" in r for r in results),
+                  "seconds": MetadataValue.float(round(seconds, 1)),
+                  "seconds_per_trial": MetadataValue.float(round(sum(r.get("seconds", 0) for r in results)
+                                                                 / max(1, len(results)), 2)),
+                  "success_rates": MetadataValue.md(md), **headline, "inputs": MetadataValue.json(inputs),
+                  "path": MetadataValue.path(str(store.path(ASSET, task)))},
+    )

@@ -1,0 +1,125 @@
+"""Stage 5: the quality filter over the planner's single-step edits (the paper's four tests)."""
+
+import json
+
+import numpy as np
+from dagster import (
+    AssetCheckResult,
+    AssetCheckSeverity,
+    AssetExecutionContext,
+    DataVersion,
+    MaterializeResult,
+    MetadataValue,
+    asset,
+    asset_check,
+)
+from safetensors.numpy import load_file
+
+from assets.arrow_frames import ASSET as ARROWS
+from assets.episodes import ASSET as EPISODES
+from assets.episodes import DATASET_DIR
+from assets.metadata import preview_metadata
+from assets.partitions import task_partitions
+from assets.planner import EDITS, PROBE
+from resources import ArtifactStore, SweetConfig
+from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
+from sweet_pipeline.evaluation.edit_filter import (
+    TESTS,
+    FilterThresholds,
+    apply_thresholds,
+    filter_summary,
+    score_edits,
+)
+from sweet_pipeline.evaluation.probe import load_probe, probe_labels
+from sweet_pipeline.keyframes.arrows import keyframe_strip
+from sweet_pipeline.keyframes.triplets import load_triplets
+
+ASSET = "filtered_edits"
+CODE_VERSION = "filter-1"
+FILTER_FILE = "filter.json"
+
+
+def thresholds_from(sweet_config: SweetConfig) -> FilterThresholds:
+    return FilterThresholds(
+        background_psnr_min=sweet_config.filter_background_psnr_min,
+        object_match_min=sweet_config.filter_object_match_min,
+        robot_region_mse_max=sweet_config.filter_robot_region_mse_max,
+        gripper_px_max=sweet_config.filter_gripper_max,
+        object_px_max=sweet_config.filter_object_max,
+        require_gripper_state=sweet_config.filter_require_gripper_state,
+    )
+
+
+def _truth(store: ArtifactStore, task: str, infos):
+    root = store.path(EPISODES, task) / DATASET_DIR
+    meta = read_sweet_meta(root)
+    episodes = {e.meta["episode_index"]: e for e in read_episodes(root, task, with_images=False)}
+    labels = {k: probe_labels(e, np.asarray(meta["camera_matrix"]), meta["image_size"]) for k, e in episodes.items()}
+    end_pts = np.stack([labels[i.episode_index]["points"][i.end_frame] for i in infos])
+    start_pts = np.stack([labels[i.episode_index]["points"][i.start_frame] for i in infos])
+    closed = np.array([labels[i.episode_index]["closed"][i.end_frame] for i in infos])
+    return end_pts, start_pts, closed
+
+
+@asset(
+    name=ASSET, partitions_def=task_partitions, deps=[EDITS, ARROWS, EPISODES, PROBE], code_version=CODE_VERSION,
+    group_name="predictor", kinds={"opencv", "pytorch"},
+    description="The planner's single-step edits (with cue) of the training transitions, scored on background "
+    "distortion, object disappearance, robot inconsistency and wrong task state against the true keyframe; "
+    "an edit is kept when it fails none. Scores, failures and thresholds are stored per edit.",
+)
+def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    task = context.partition_key
+    inputs = store.input_versions([EDITS, ARROWS, EPISODES, PROBE], task)
+    arrays, infos = load_triplets(store.path(ARROWS, task))
+    edits = load_file(str(store.path(EDITS, task) / "edits.safetensors"))["single_step_with_arrow"]
+    train = [k for k, i in enumerate(infos) if i.split == "train"]  # held-out edits never become training data
+    end_pts, start_pts, closed = _truth(store, task, infos)
+    probe = load_probe(store.path(PROBE, task))
+    th = thresholds_from(sweet_config)
+    scores = score_edits(edits[train], arrays["source_frames"][train], arrays["target_frames"][train],
+                         end_pts[train], closed[train], probe, start_pts[train], th)
+    failures = apply_thresholds(scores, th)
+    summary = filter_summary(failures)
+    # the same tests on the true keyframes: how often the filter would reject the truth itself
+    real_scores = score_edits(arrays["target_frames"][train], arrays["source_frames"][train],
+                              arrays["target_frames"][train], end_pts[train], closed[train], probe,
+                              start_pts[train], th)
+    real_summary = filter_summary(apply_thresholds(real_scores, th))
+    context.log.info(f"{task}: {summary['passed']}/{summary['edits']} edits pass; failed per test "
+                     f"{summary['failed']}; true keyframes pass {real_summary['passed']}/{real_summary['edits']}")
+    records = [{"triplet": k, "episode_index": infos[k].episode_index, "step": infos[k].step,
+                "passed": not any(f.values()), "failed_tests": [t for t in TESTS if f[t]], "scores": s}
+               for k, s, f in zip(train, scores, failures)]
+    with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
+        (tmp / FILTER_FILE).write_text(json.dumps({"thresholds": th.__dict__, "summary": summary,
+                                                   "true_keyframes": real_summary, "edits": records}, indent=1))
+        rejected = [r for r in records if not r["passed"]][:4]
+        kept = [r for r in records if r["passed"]][:2]
+        tiles, labels = [], []
+        for r in kept + rejected:
+            tiles += [edits[r["triplet"]], arrays["target_frames"][r["triplet"]]]
+            labels += ["kept" if r["passed"] else "x " + ",".join(t.split("_")[0][:6] for t in r["failed_tests"]),
+                       f"true k{r['step']}"]
+        preview = preview_metadata(keyframe_strip(tiles, labels), tmp / "preview.png") if tiles else {}
+    return MaterializeResult(
+        data_version=DataVersion(store.data_version(ASSET, task)),
+        metadata={"edits": summary["edits"], "passed": summary["passed"],
+                  "pass_rate": MetadataValue.float(round(summary["pass_rate"], 4)),
+                  **{f"failed_{t}": n for t, n in summary["failed"].items()},
+                  "true_keyframe_pass_rate": MetadataValue.float(round(real_summary["pass_rate"], 4)),
+                  "thresholds": MetadataValue.json(th.__dict__), "inputs": MetadataValue.json(inputs), **preview},
+    )
+
+
+@asset_check(asset=ASSET, description="The filter keeps most true keyframes (else its thresholds reject the "
+             "truth, and Gen/Mix would train on whatever slips through by chance).")
+def filter_keeps_true_keyframes(context, store: ArtifactStore) -> AssetCheckResult:
+    rates = {}
+    for task in task_partitions.get_partition_keys():
+        path = store.path(ASSET, task) / FILTER_FILE
+        if path.exists():
+            rates[task] = json.loads(path.read_text())["true_keyframes"]["pass_rate"]
+    worst = min(rates.values()) if rates else 0.0
+    return AssetCheckResult(passed=bool(rates) and worst >= 0.5, severity=AssetCheckSeverity.WARN,
+                            metadata={"true_keyframe_pass_rate": MetadataValue.json(rates)})

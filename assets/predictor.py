@@ -1,0 +1,92 @@
+"""Stage 7: the goal-conditioned diffusion action predictor (lerobot DiffusionPolicy), one per task
+and goal variant (Real / Gen / Mix)."""
+
+import json
+
+import numpy as np
+import torch
+from dagster import (
+    AssetExecutionContext,
+    DataVersion,
+    MaterializeResult,
+    MetadataValue,
+    MultiPartitionsDefinition,
+    StaticPartitionsDefinition,
+    asset,
+)
+
+from assets.metadata import preview_metadata
+from assets.mixed_dataset import ASSET as MIXED
+from assets.mixed_dataset import load_training_set
+from assets.partitions import task_partitions
+from assets.planner import _checkpoints, _loss_plot
+from resources import ArtifactStore, SweetConfig
+from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS, PredictorSettings
+from sweet_pipeline.predictor.dataset import GoalChunkDataset
+from sweet_pipeline.predictor.modeling_goal_diffusion import (
+    PredictorTrainConfig,
+    build_policy,
+    save_predictor,
+    train_predictor,
+)
+
+ASSET = "trained_predictor"
+CODE_VERSION = "predictor-1"
+variant_partitions = StaticPartitionsDefinition(list(VARIANTS))
+predictor_partitions = MultiPartitionsDefinition({"task": task_partitions, "variant": variant_partitions})
+
+
+def predictor_key(task: str, variant: str) -> str:
+    """The multi-partition key string Dagster uses ("lift|mix": dimensions in name order)."""
+    return f"{task}|{variant}"
+
+
+def predictor_settings(sweet_config: SweetConfig) -> PredictorSettings:
+    return PredictorSettings(image_size=sweet_config.predictor_image_size,
+                             down_dims=tuple(sweet_config.predictor_down_dims),
+                             n_obs_steps=sweet_config.predictor_n_obs_steps,
+                             inference_sampler=sweet_config.predictor_sampler,
+                             num_inference_steps=sweet_config.predictor_inference_steps)
+
+
+@asset(
+    name=ASSET, partitions_def=predictor_partitions, deps=[MIXED], code_version=CODE_VERSION, group_name="predictor",
+    kinds={"lerobot", "pytorch"},
+    description="lerobot DiffusionPolicy conditioned on the current frame, proprioception and the interval's "
+    "goal keyframe (separate ResNet-18 per image, from scratch), DDPM-trained on one goal variant of the mixed "
+    "dataset; saved with lerobot's save_pretrained (policy + processors with normalisation stats).",
+)
+def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    keys = context.partition_key.keys_by_dimension
+    task, variant = keys["task"], keys["variant"]
+    torch.set_num_threads(sweet_config.torch_threads)
+    inputs = {f"{MIXED}[{task}]": store.data_version(MIXED, task)}
+    episodes, annotations, edited, stride = load_training_set(store, task)
+    settings = predictor_settings(sweet_config)
+    dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
+    pool = len(dataset.chunk_ids(variant)) if variant != "mix" else len(dataset)
+    context.log.info(f"{task}/{variant}: {len(dataset)} chunks, {len(dataset.edited_chunks)} with an edited goal; "
+                     f"training on {pool}")
+    torch.manual_seed(sweet_config.predictor_seed)
+    policy, pre, post = build_policy(settings, dataset.stats())
+    cfg = PredictorTrainConfig(steps=sweet_config.predictor_steps, batch_size=sweet_config.predictor_batch_size,
+                               lr=sweet_config.predictor_lr, seed=sweet_config.predictor_seed,
+                               warmup=min(200, max(1, sweet_config.predictor_steps // 10)),
+                               checkpoint_every=max(1, min(100, sweet_config.predictor_steps)))
+    ckpt = (_checkpoints(store, ASSET) / f"{task}-{variant}-{inputs[f'{MIXED}[{task}]']}-"
+            f"{sweet_config.predictor_seed}-{cfg.steps}-{cfg.batch_size}")
+    summary = train_predictor(policy, pre, dataset, variant, cfg, ckpt, log=context.log.info)
+    with store.write(ASSET, predictor_key(task, variant), inputs=inputs, code_version=CODE_VERSION) as tmp:
+        save_predictor(tmp, policy, pre, post, settings, extra={"task": task, "variant": variant, "inputs": inputs})
+        (tmp / "training.json").write_text(json.dumps(summary))
+        preview = preview_metadata(_loss_plot(summary["losses"]), tmp / "loss.png")
+    return MaterializeResult(
+        data_version=DataVersion(store.data_version(ASSET, predictor_key(task, variant))),
+        metadata={"task": task, "variant": variant, "steps": cfg.steps, "batch_size": cfg.batch_size,
+                  "training_chunks": pool, "resumed_from": summary["resumed_from"],
+                  "train_seconds": MetadataValue.float(round(summary["seconds"], 1)),
+                  "final_loss": MetadataValue.float(float(np.mean(summary["losses"][-50:]))),
+                  "parameters": sum(p.numel() for p in policy.parameters()),
+                  "settings": MetadataValue.json(settings.to_json()), "inputs": MetadataValue.json(inputs),
+                  **preview},
+    )

@@ -1,0 +1,49 @@
+"""Resumable-training checkpoints in safetensors (never pickle): trainable parameters, AdamW's
+moments and step, the loss history; written to a temp file and renamed so a kill never leaves a
+half-written checkpoint."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+CHECKPOINT = "checkpoint.safetensors"
+CHECKPOINT_META = "checkpoint.json"
+
+
+def save_checkpoint(path: Path, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer, step: int,
+          losses: list[float]) -> None:
+    tensors = {f"param.{k}": v.detach().contiguous() for k, v in params.items()}
+    for i, p in enumerate(params.values()):
+        state = opt.state.get(p, {})
+        for key in ("exp_avg", "exp_avg_sq"):
+            if key in state:
+                tensors[f"opt.{i}.{key}"] = state[key].contiguous()
+        if "step" in state:
+            tensors[f"opt.{i}.step"] = torch.as_tensor(state["step"], dtype=torch.float64).reshape(1)
+    tensors["losses"] = torch.tensor(losses, dtype=torch.float64) if losses else torch.zeros(0, dtype=torch.float64)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    save_file(tensors, str(tmp))
+    tmp.replace(path)
+    meta_tmp = path.with_name(f".{CHECKPOINT_META}.tmp-{os.getpid()}")
+    meta_tmp.write_text(json.dumps({"step": step}))
+    meta_tmp.replace(path.with_name(CHECKPOINT_META))
+
+
+def load_checkpoint(path: Path, params: dict[str, torch.nn.Parameter],
+                    opt: torch.optim.Optimizer) -> tuple[int, list[float]]:
+    tensors = load_file(str(path))
+    step = json.loads(path.with_name(CHECKPOINT_META).read_text())["step"]
+    with torch.no_grad():
+        for k, p in params.items():
+            p.copy_(tensors[f"param.{k}"])
+    for i, p in enumerate(params.values()):
+        if f"opt.{i}.exp_avg" in tensors:
+            opt.state[p] = {"step": tensors[f"opt.{i}.step"].reshape(()).clone().float(),
+                            "exp_avg": tensors[f"opt.{i}.exp_avg"].clone(),
+                            "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"].clone()}
+    return step, tensors["losses"].tolist()

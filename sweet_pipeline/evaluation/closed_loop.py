@@ -1,0 +1,269 @@
+"""Closed-loop execution in robosuite: plan keyframes, then track each with action chunks.
+
+Protocol (paper + release, our seeds): reset to the initial state of ``seed``, 10 zero-action
+warm-up steps, then the subgoals in order, each with the task spec's step budget; the predictor
+sees the current frame, proprioception and the current target keyframe and returns a chunk whose
+first ``n_action_steps`` actions are executed before it is asked again (receding horizon).
+Success = the env's own check at any step of the last subgoal. Endpoint error = squared distance
+(m^2) between the eef at the end of subgoal m and the eef at the ground-truth keyframe k_m, for every
+subgoal but the last.
+
+The ground truth of a seed comes from the scripted expert run from the same initial state (no
+camera; only its keyframe states are rendered). It provides the "real" targets, the cue of each
+transition (the expert's gripper path, standing in for a user's arrow) and the keyframe eef positions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from sweet_pipeline.keyframes.annotate import EpisodeAnnotation, annotate_from_phases
+from sweet_pipeline.planner.arrow_providers import from_annotation
+from sweet_pipeline.planner.base import ArrowCue, PlanStep, edit, plan
+from sweet_pipeline.sim.env import SimEnv, project_points
+from sweet_pipeline.sim.rollout import observation_arrays, run_expert, warm_up
+
+TARGET_TYPES = ("generated", "real")
+MODES = ("one-shot", "feedback")
+
+
+@dataclass
+class Reference:
+    seed: int
+    expert_success: bool
+    annotation: EpisodeAnnotation
+    keyframes: np.ndarray  # (M+1, H, W, 3) rendered real keyframes k_0..k_M
+    keyframe_eef: np.ndarray  # (M+1, 3)
+
+
+def expert_reference(sim: SimEnv, seed: int, noise_std: float = 0.08) -> Reference:
+    """The scripted expert from ``seed``'s initial state: real keyframes, cues and eef positions."""
+    episode, success = run_expert(sim, seed, noise_std=noise_std)
+    camera = sim.camera_matrix()
+    annotation = annotate_from_phases(sim.spec, episode, -1, camera, sim.image_size)
+    idx = annotation.keyframe_indices
+    return Reference(seed, success, annotation, sim.render_states(episode.sim_states[idx]), episode.eef_pos[idx])
+
+
+@dataclass
+class TrialResult:
+    task: str
+    seed: int
+    target: str
+    mode: str
+    success: bool
+    success_step: int | None  # control step (after warm-up) where the check first held
+    endpoint_sq_errors: list[float]  # m^2, one per subgoal but the last
+    steps: int
+    seconds: float
+    plan_seconds: float
+    expert_success: bool
+    video: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def endpoint_mse(self) -> float | None:
+        return float(np.mean(self.endpoint_sq_errors)) if self.endpoint_sq_errors else None
+
+    def to_json(self) -> dict:
+        return {**asdict(self), "endpoint_mse": self.endpoint_mse}
+
+
+class _Video:
+    """agentview | current target keyframe, side by side, MP4 (OpenCV's mp4v, no FFmpeg needed)."""
+
+    def __init__(self, path: Path, size: int, fps: int = 20) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (2 * size, size))
+        self.size = size
+
+    def add(self, frame: np.ndarray, goal: np.ndarray, label: str) -> None:
+        goal = cv2.resize(goal, (self.size, self.size), interpolation=cv2.INTER_AREA)
+        tile = np.concatenate([frame, goal], 1).copy()
+        cv2.putText(tile, label, (self.size + 3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        self.writer.write(cv2.cvtColor(tile, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        self.writer.release()
+
+
+def _state(obs: dict, sim: SimEnv) -> np.ndarray:
+    o = observation_arrays(sim, obs)
+    return np.concatenate([o["eef_pos"], o["eef_quat"], o["gripper_qpos"]]).astype(np.float32)
+
+
+def plan_targets(planner, o0: np.ndarray, reference: Reference, seed: int) -> list[np.ndarray]:
+    """One-shot plan k_1..k_M from the first observation, cues from the seed's expert path."""
+    return plan(planner, o0, from_annotation(reference.annotation), seed=seed)[1:]
+
+
+def _replan_step(planner, sim: SimEnv, frame: np.ndarray, eef: np.ndarray, step: PlanStep, seed: int) -> np.ndarray:
+    # feedback: the next keyframe is edited from the actual frame; the cue starts at the gripper's
+    # actual image position and ends where the reference cue ends
+    start = project_points(eef[None], sim.camera_matrix(), sim.image_size)[0] / sim.image_size
+    cue = step.arrow
+    if cue is not None:
+        cue = ArrowCue((float(start[0]), float(start[1])), cue.end_point, cue.gripper_transition, cue.cue)
+    return edit(planner, frame, step.prompt, cue, seed=seed)
+
+
+def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner=None, mode: str = "one-shot",
+              reference: Reference | None = None, video: Path | None = None, sample_seed: int = 0,
+              expert_noise: float = 0.08, plan: list[np.ndarray] | None = None,
+              plan_seconds: float = 0.0) -> TrialResult:
+    """One closed-loop trial. ``policy`` is a :class:`GoalPolicy`; ``planner`` is needed for generated
+    targets (unless the one-shot ``plan`` k_1..k_M of this seed is given) and for the feedback mode."""
+    if target not in TARGET_TYPES or mode not in MODES:
+        raise ValueError(f"target must be one of {TARGET_TYPES}, mode one of {MODES}; got {target!r}, {mode!r}")
+    if ((target == "generated" and plan is None) or mode == "feedback") and planner is None:
+        raise ValueError(f"target={target!r}, mode={mode!r} needs a planner")
+    spec = sim.spec
+    t_start = time.perf_counter()
+    reference = reference or expert_reference(sim, seed, expert_noise)
+    obs = warm_up(sim, seed)
+    frame = sim.render()
+    if target == "real":
+        targets, plan_seconds = list(reference.keyframes[1:]), 0.0
+    elif plan is not None:
+        targets = list(plan)
+    else:
+        t0 = time.perf_counter()
+        targets = plan_targets(planner, frame, reference, seed=sample_seed)
+        plan_seconds = time.perf_counter() - t0
+    steps_plan = from_annotation(reference.annotation)
+    gen = torch.Generator().manual_seed(sample_seed * 100_003 + seed)
+    writer = _Video(video, sim.image_size) if video else None
+    n_exec = policy.settings.n_action_steps
+    n_obs = policy.settings.n_obs_steps
+    success, success_step, errors, total = False, None, [], 0
+    last = len(spec.subgoal_step_budgets) - 1
+    used_goals = []
+    for m, budget in enumerate(spec.subgoal_step_budgets):
+        goal = targets[m]
+        if mode == "feedback" and m > 0:
+            t0 = time.perf_counter()
+            goal = _replan_step(planner, sim, frame, np.asarray(obs["robot0_eef_pos"]), steps_plan[m],
+                                sample_seed + m)
+            plan_seconds += time.perf_counter() - t0
+        used_goals.append(goal)
+        history_f, history_s = [frame] * n_obs, [_state(obs, sim)] * n_obs
+        t = 0
+        while t < budget and not success:
+            chunk = policy.predict_chunk(np.stack(history_f[-n_obs:]), np.stack(history_s[-n_obs:]), goal, gen)
+            executed = chunk[: min(n_exec, budget - t)]
+            for i, action in enumerate(executed):
+                obs = sim.step(action)
+                t += 1
+                total += 1
+                # render only what is used: the frames the next chunk observes, or every frame for a video
+                if writer is not None or i >= len(executed) - n_obs:
+                    frame = sim.render()
+                    if writer:
+                        writer.add(frame, goal, f"subgoal {m + 1}/{last + 1}")
+                    history_f.append(frame)
+                    history_s.append(_state(obs, sim))
+                if m == last and sim.success():
+                    success, success_step = True, total
+                    break
+        if m < last:
+            errors.append(float(np.sum((np.asarray(obs["robot0_eef_pos"]) - reference.keyframe_eef[m + 1]) ** 2)))
+    if writer:
+        writer.close()
+    return TrialResult(spec.name, seed, target, mode, success, success_step, errors, total,
+                       time.perf_counter() - t_start, plan_seconds, reference.expert_success,
+                       str(video) if video else None)
+
+
+# ---- many trials, one process per core ------------------------------------------------------------
+_WORKER: dict = {}
+
+
+@dataclass
+class TrialSpec:
+    """One cell entry: predictor ``variant`` tracking ``target`` keyframes in ``mode``."""
+
+    variant: str
+    target: str
+    mode: str = "one-shot"
+    video: bool = False
+
+
+def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner_dirs: tuple[str, str] | None,
+                 planner_steps: int, expert_noise: float, sampler: tuple[str, int] | None) -> None:
+    from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.tasks import get_task_spec
+
+    torch.set_num_threads(1)
+    _WORKER["sim"] = make_env(get_task_spec(task), image_size)
+    _WORKER["policies"] = {v: GoalPolicy.from_pretrained(Path(d)) for v, d in predictors.items()}
+    if sampler:
+        for p in _WORKER["policies"].values():
+            p.set_sampler(*sampler)
+    _WORKER["planner"] = None
+    if planner_dirs:
+        from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
+
+        _WORKER["planner"] = KontextTinyPlanner.from_pretrained(Path(planner_dirs[0]), Path(planner_dirs[1]),
+                                                                num_steps=planner_steps)
+    _WORKER["expert_noise"] = expert_noise
+
+
+def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list[dict]:
+    """Every trial of one seed, sharing its expert reference and its one-shot plan."""
+    sim, planner = _WORKER["sim"], _WORKER["planner"]
+    try:
+        reference = expert_reference(sim, seed, _WORKER["expert_noise"])
+    except ValueError as err:  # the expert's run lacks a phase: no ground truth for this seed
+        return [{"seed": seed, "excluded": f"no expert reference: {err}"}]
+    one_shot, plan_seconds = None, 0.0
+    if any(t.target == "generated" for t in trials):
+        t0 = time.perf_counter()
+        # the first observation after warm-up is the expert run's frame 0: same seed, same state
+        one_shot = plan_targets(planner, reference.keyframes[0], reference, seed=0)
+        plan_seconds = time.perf_counter() - t0
+    out = []
+    for t in trials:
+        video = Path(video_dir) / f"{sim.spec.name}-{t.variant}-{t.target}-{t.mode}-{seed}.mp4" \
+            if (t.video and video_dir) else None
+        result = run_trial(sim, _WORKER["policies"][t.variant], seed, t.target, planner, t.mode, reference, video,
+                           plan=one_shot, plan_seconds=plan_seconds)
+        out.append({**result.to_json(), "variant": t.variant})
+    return out
+
+
+def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list[int],
+             trials_for_seed, planner_dirs: tuple[str, str] | None = None, planner_steps: int = 8,
+             workers: int = 2, video_dir: Path | None = None, expert_noise: float = 0.08,
+             sampler: tuple[str, int] | None = None, log=None) -> list[dict]:
+    """Run ``trials_for_seed(seed) -> [TrialSpec]`` for every seed in ``workers`` processes (spawned,
+    one GL context and one torch thread each). Deterministic per seed, whatever the worker count."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    init = (task, image_size, predictors, planner_dirs, planner_steps, expert_noise, sampler)
+    results: list[dict] = []
+    if workers <= 1:
+        _init_worker(*init)
+        for seed in tqdm(seeds, desc=f"{task} trials"):
+            results += _run_seed(seed, trials_for_seed(seed), str(video_dir) if video_dir else None)
+        return results
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                initargs=init) as pool:
+        futures = {pool.submit(_run_seed, s, trials_for_seed(s), str(video_dir) if video_dir else None): s
+                   for s in seeds}
+        for i, fut in enumerate(tqdm(cf.as_completed(futures), total=len(futures), desc=f"{task} seeds")):
+            results += fut.result()
+            if log and (i + 1) % 10 == 0:
+                done = [r for r in results if "success" in r]
+                log(f"{task}: {i + 1}/{len(seeds)} seeds, {sum(r['success'] for r in done)}/{len(done)} successes")
+    return sorted(results, key=lambda r: (r["seed"], r.get("variant", ""), r.get("target", ""), r.get("mode", "")))

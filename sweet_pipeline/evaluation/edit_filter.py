@@ -1,0 +1,125 @@
+"""Quality filter over planner edits, in the paper's four terms, each a measured test against the
+ground-truth keyframe of the transition:
+
+- background distortion: PSNR of the edit outside the region the robot and object occupy (the
+  pixels that change between the source frame and the true target, dilated), must be >= a floor;
+- object disappearance: the object's patch in the source frame (around its projected position) must
+  be found again in the edit near the object's true target position (best normalised
+  cross-correlation, OpenCV template matching, >= a floor); a vanished or smeared object fails;
+- robot inconsistency: inside the robot/object region (outside the object window) the edit must
+  match the true target (MSE <= a ceiling): an arm in the wrong place or smeared fails here;
+- wrong task state: the task-state probe's gripper and object positions read from the edit must lie
+  within a pixel radius of the truth, and its gripper open/closed reading must agree.
+
+Thresholds live in configuration (``FilterThresholds``), and every score is kept, so a threshold can
+be re-chosen without re-running the planner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from sweet_pipeline.evaluation.probe import TaskStateProbe, read_task_state
+
+TESTS = ("background_distortion", "object_disappearance", "robot_inconsistency", "wrong_task_state")
+
+
+@dataclass(frozen=True)
+class FilterThresholds:
+    background_psnr_min: float = 24.0  # dB outside the robot/object region
+    object_match_min: float = 0.5  # best TM_CCOEFF_NORMED of the source's object patch near its target position
+    robot_region_mse_max: float = 0.06  # [0,1]^2; copying the source frame scores ~0.1 on Lift
+    gripper_px_max: float = 0.1  # fraction of the image side
+    object_px_max: float = 0.2  # wide: the Lift probe's own object error on real frames is ~0.07-0.2
+    require_gripper_state: bool = True
+    change_threshold: float = 0.08  # |source - target| in [0,1] that marks a pixel as robot/object motion
+    dilate_fraction: float = 0.04  # dilation of that mask, fraction of the image side
+    object_window_fraction: float = 0.08  # half side of the object window, fraction of the image side
+    object_patch_fraction: float = 0.04  # half side of the object template, fraction of the image side
+
+
+def _region_masks(source: np.ndarray, target: np.ndarray, object_xy: np.ndarray, th: FilterThresholds):
+    size = source.shape[0]
+    change = (np.abs(source.astype(np.float32) - target.astype(np.float32)).max(-1) / 255.0) > th.change_threshold
+    k = max(1, int(round(th.dilate_fraction * size)))
+    moving = cv2.dilate(change.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > 0
+    window = np.zeros((size, size), bool)
+    r = max(1, int(round(th.object_window_fraction * size)))
+    cx, cy = (np.clip(object_xy, 0, 1) * size).astype(int)
+    window[max(0, cy - r):cy + r + 1, max(0, cx - r):cx + r + 1] = True
+    return moving, window
+
+
+def _mse(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    if not mask.any():
+        return 0.0
+    d = (a.astype(np.float32) - b.astype(np.float32)) / 255.0
+    return float((d[mask] ** 2).mean())
+
+
+def _object_match(edit: np.ndarray, source: np.ndarray, source_xy: np.ndarray, target_xy: np.ndarray,
+                  th: FilterThresholds) -> float:
+    size = source.shape[0]
+    r, w = max(2, int(round(th.object_patch_fraction * size))), max(3, int(round(th.object_window_fraction * size)))
+
+    def crop(img, xy, half):
+        cx, cy = (np.clip(xy, 0, 1) * (size - 1)).astype(int)
+        return img[max(0, cy - half):cy + half + 1, max(0, cx - half):cx + half + 1]
+
+    template, region = crop(source, source_xy, r), crop(edit, target_xy, w + r)
+    if template.shape[0] > region.shape[0] or template.shape[1] > region.shape[1] or template.std() < 1e-3:
+        return 0.0
+    return float(cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED).max())
+
+
+def score_edits(edits: np.ndarray, sources: np.ndarray, targets: np.ndarray, true_points: np.ndarray,
+                true_closed: np.ndarray, probe: TaskStateProbe, source_points: np.ndarray,
+                th: FilterThresholds | None = None) -> list[dict[str, float]]:
+    """Per-edit scores of the four tests. ``true_points`` (N, 2, 2): normalised gripper and object
+    image positions at the target keyframe; ``true_closed`` (N,) 0/1; ``source_points`` the same
+    positions at the source frame."""
+    th = th or FilterThresholds()
+    read = read_task_state(probe, edits)
+    rows = []
+    for i, (edit, src, tgt) in enumerate(zip(edits, sources, targets)):
+        moving, window = _region_masks(src, tgt, true_points[i, 1], th)
+        background = ~moving & ~window
+        bg_mse = _mse(edit, tgt, background)
+        err = np.linalg.norm(read["points"][i] - true_points[i], axis=-1)
+        rows.append({
+            "background_psnr": float(10 * np.log10(1.0 / max(bg_mse, 1e-10))),
+            "object_match": _object_match(edit, src, source_points[i, 1], true_points[i, 1], th),
+            "robot_region_mse": _mse(edit, tgt, moving & ~window),
+            "gripper_error": float(err[0]),
+            "object_error": float(err[1]),
+            "gripper_state_agrees": bool(read["closed"][i] == (true_closed[i] > 0.5)),
+        })
+    return rows
+
+
+def apply_thresholds(scores: list[dict], th: FilterThresholds) -> list[dict[str, bool]]:
+    """Which tests each edit *fails* (True = failed); an edit passes when it fails none."""
+    out = []
+    for s in scores:
+        out.append({
+            "background_distortion": s["background_psnr"] < th.background_psnr_min,
+            "object_disappearance": s["object_match"] < th.object_match_min,
+            "robot_inconsistency": s["robot_region_mse"] > th.robot_region_mse_max,
+            "wrong_task_state": (s["gripper_error"] > th.gripper_px_max or s["object_error"] > th.object_px_max
+                                 or (th.require_gripper_state and not s["gripper_state_agrees"])),
+        })
+    return out
+
+
+def filter_summary(failures: list[dict[str, bool]]) -> dict:
+    passed = sum(not any(f.values()) for f in failures)
+    return {"edits": len(failures), "passed": passed,
+            "pass_rate": passed / len(failures) if failures else 0.0,
+            "failed": {t: int(sum(f[t] for f in failures)) for t in TESTS}}
+
+
+def thresholds_json(th: FilterThresholds) -> dict:
+    return asdict(th)

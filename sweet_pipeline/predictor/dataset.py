@@ -1,0 +1,154 @@
+"""Training chunks for the goal-conditioned predictor, and the Real / Gen / Mix goal variants.
+
+A chunk is H actions starting at frame t inside the keyframe interval [k_{m-1}, k_m), observed
+through the frame(s) up to t and conditioned on that interval's end keyframe k_m. Window starts are
+t = k_{m-1}, k_{m-1} + stride, ... < k_m.
+
+Interval-end rule: action i of a chunk is the demonstration's action t+i while t+i < k_m; beyond
+the interval's end it is a copy of the interval's last action a_{k_m - 1} and is marked
+``action_is_pad`` (lerobot's copy-padding, applied at the interval end instead of the episode end),
+so a chunk never contains actions that already head for the next subgoal.
+
+Goal variants share the same chunks and action labels: ``real`` uses the recorded keyframe,
+``gen`` the planner's edit of that transition (only intervals whose edit passed the filter),
+``mix`` draws each batch half real, half edited.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.keyframes.annotate import EpisodeAnnotation
+from sweet_pipeline.predictor.configuration_goal_diffusion import (
+    ACTION,
+    CURRENT_IMAGE,
+    GOAL_IMAGE,
+    STATE,
+    VARIANTS,
+    PredictorSettings,
+)
+
+
+def to_policy_images(frames: np.ndarray, size: int) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, size, size, 3) uint8, area-resized: the one resize used for training
+    frames, goal keyframes and live observations alike."""
+    frames = np.asarray(frames)
+    if frames.shape[1] == size:
+        return frames
+    return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+
+
+def images_to_tensor(images: np.ndarray) -> torch.Tensor:
+    """uint8 (..., H, W, 3) -> float (..., 3, H, W) in [0, 1], lerobot's image convention."""
+    t = torch.from_numpy(np.ascontiguousarray(images)).float() / 255.0
+    return t.movedim(-1, -3)
+
+
+@dataclass(frozen=True)
+class Chunk:
+    episode: int  # position in the dataset's episode list
+    start: int  # frame t
+    step: int  # subgoal m (1-based): the interval [k_{m-1}, k_m)
+    interval_start: int
+    interval_end: int  # frame index of k_m
+
+
+def interval_chunks(annotations: list[EpisodeAnnotation], stride: int) -> list[Chunk]:
+    chunks = []
+    for e, ann in enumerate(annotations):
+        for tr in ann.transitions:
+            for t in range(tr.start_frame, tr.end_frame, stride):
+                chunks.append(Chunk(e, t, tr.step, tr.start_frame, tr.end_frame))
+    return chunks
+
+
+class GoalChunkDataset:
+    """In-memory chunks of one task's training episodes, with real and (optionally) edited goals.
+
+    ``edited_goals`` maps (episode_index, step) to the planner's edit of that transition; transitions
+    missing from it (filtered out) are not used by the ``gen`` variant or the edited half of ``mix``.
+    """
+
+    def __init__(self, episodes: list[Episode], annotations: list[EpisodeAnnotation], settings: PredictorSettings,
+                 stride: int = 8, edited_goals: dict[tuple[int, int], np.ndarray] | None = None) -> None:
+        if len(episodes) != len(annotations):
+            raise ValueError(f"{len(episodes)} episodes but {len(annotations)} annotations")
+        self.settings = settings
+        size = settings.image_size
+        self.frames = [to_policy_images(e.images, size) for e in episodes]
+        self.states = [e.state.astype(np.float32) for e in episodes]
+        self.actions = [e.actions.astype(np.float32) for e in episodes]
+        self.episode_indices = [a.episode_index for a in annotations]
+        self.chunks = interval_chunks(annotations, stride)
+        self.real_goal = {(c.episode, c.step): self.frames[c.episode][c.interval_end] for c in self.chunks}
+        edited_goals = edited_goals or {}
+        self.edited_goal = {}
+        for c in self.chunks:
+            key = (self.episode_indices[c.episode], c.step)
+            if key in edited_goals:
+                self.edited_goal[(c.episode, c.step)] = to_policy_images(edited_goals[key][None], size)[0]
+        self.edited_chunks = [i for i, c in enumerate(self.chunks) if (c.episode, c.step) in self.edited_goal]
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    def chunk_ids(self, variant: str) -> list[int]:
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown predictor variant {variant!r}; known: {', '.join(VARIANTS)}")
+        return list(range(len(self.chunks))) if variant == "real" else self.edited_chunks
+
+    def item(self, chunk_id: int, edited: bool) -> dict[str, np.ndarray]:
+        c = self.chunks[chunk_id]
+        s = self.settings
+        obs_t = np.clip(np.arange(c.start - s.n_obs_steps + 1, c.start + 1), 0, None)
+        act_t = np.arange(c.start, c.start + s.horizon)
+        pad = act_t >= c.interval_end
+        act_t = np.minimum(act_t, c.interval_end - 1)
+        goal = (self.edited_goal if edited else self.real_goal)[(c.episode, c.step)]
+        return {CURRENT_IMAGE: self.frames[c.episode][obs_t], GOAL_IMAGE: np.repeat(goal[None], len(obs_t), 0),
+                STATE: self.states[c.episode][obs_t], ACTION: self.actions[c.episode][act_t], "action_is_pad": pad}
+
+    def sample(self, rng: np.random.Generator, batch_size: int, variant: str) -> dict[str, torch.Tensor]:
+        """A training batch (unnormalised; images in [0, 1]) for one goal variant."""
+        if variant == "mix":
+            n_edit = batch_size // 2
+            ids = list(rng.choice(len(self.chunks), batch_size - n_edit)) + list(
+                rng.choice(self.edited_chunks, n_edit)) if self.edited_chunks else []
+            edited = [False] * (batch_size - n_edit) + [True] * n_edit
+        else:
+            pool = self.chunk_ids(variant)
+            ids = list(rng.choice(pool, batch_size)) if pool else []
+            edited = [variant == "gen"] * batch_size
+        if not ids:
+            raise ValueError(f"variant {variant!r}: no chunk has an edited goal that passed the filter")
+        items = [self.item(int(i), e) for i, e in zip(ids, edited)]
+        batch = {k: np.stack([it[k] for it in items]) for k in items[0]}
+        return {
+            CURRENT_IMAGE: images_to_tensor(batch[CURRENT_IMAGE]),
+            GOAL_IMAGE: images_to_tensor(batch[GOAL_IMAGE]),
+            STATE: torch.from_numpy(batch[STATE]),
+            ACTION: torch.from_numpy(batch[ACTION]),
+            "action_is_pad": torch.from_numpy(batch["action_is_pad"]),
+        }
+
+    def stats(self) -> dict[str, dict[str, torch.Tensor]]:
+        """Normalisation statistics in lerobot's layout (images: per-channel mean/std in [0, 1])."""
+        def image_stats(images: np.ndarray) -> dict[str, torch.Tensor]:
+            x = images.reshape(-1, 3).astype(np.float64) / 255.0
+            return {"mean": torch.tensor(x.mean(0), dtype=torch.float32).reshape(3, 1, 1),
+                    "std": torch.tensor(x.std(0) + 1e-6, dtype=torch.float32).reshape(3, 1, 1),
+                    "min": torch.zeros(3, 1, 1), "max": torch.ones(3, 1, 1)}
+
+        def vector_stats(x: np.ndarray) -> dict[str, torch.Tensor]:
+            return {k: torch.tensor(v, dtype=torch.float32) for k, v in
+                    {"mean": x.mean(0), "std": x.std(0) + 1e-6, "min": x.min(0), "max": x.max(0)}.items()}
+
+        frames = np.concatenate(self.frames)
+        goals = np.stack(list(self.real_goal.values()) + list(self.edited_goal.values()))
+        return {CURRENT_IMAGE: image_stats(frames), GOAL_IMAGE: image_stats(goals),
+                STATE: vector_stats(np.concatenate(self.states)), ACTION: vector_stats(np.concatenate(self.actions))}

@@ -1,0 +1,188 @@
+"""The goal-conditioned predictor: lerobot's DiffusionPolicy plus its pre/post processors, saved and
+loaded with lerobot's own ``save_pretrained`` / ``from_pretrained``; resumable DDPM training; DDIM
+or DDPM sampling at inference."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, save_checkpoint
+from sweet_pipeline.predictor.configuration_goal_diffusion import (
+    CURRENT_IMAGE,
+    GOAL_IMAGE,
+    STATE,
+    PredictorSettings,
+    make_diffusion_config,
+)
+from sweet_pipeline.predictor.dataset import GoalChunkDataset, images_to_tensor, to_policy_images
+
+SETTINGS_FILE = "sweet_predictor.json"
+PREPROCESSOR = "policy_preprocessor.json"
+POSTPROCESSOR = "policy_postprocessor.json"
+
+
+def build_policy(settings: PredictorSettings, stats: dict[str, dict[str, torch.Tensor]]):
+    """(policy, preprocessor, postprocessor) with the dataset's normalisation statistics."""
+    from lerobot.configs.types import NormalizationMode
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
+
+    config = make_diffusion_config(settings)
+    # proprioception by mean/std: the eef quaternion barely varies in the demos, and min/max would
+    # blow a small deviation at test time up to a large input
+    config.normalization_mapping = {**config.normalization_mapping, "STATE": NormalizationMode.MEAN_STD}
+    policy = DiffusionPolicy(config)
+    pre, post = make_diffusion_pre_post_processors(config, dataset_stats=stats)
+    return policy, pre, post
+
+
+@dataclass
+class PredictorTrainConfig:
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 1e-4  # AdamW, betas (0.95, 0.999), weight decay 1e-6: lerobot's Diffusion Policy preset
+    warmup: int = 200
+    seed: int = 0
+    checkpoint_every: int = 200
+    grad_clip: float = 10.0
+
+
+def _lr_at(cfg: PredictorTrainConfig, step: int) -> float:
+    # warm-up then cosine decay, a pure function of the step so a resumed run follows the same curve
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * 0.5 * (1.0 + np.cos(np.pi * min(1.0, progress)))
+
+
+def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: str, cfg: PredictorTrainConfig,
+                    checkpoint_dir: Path, log: Callable[[str], None] | None = None, progress: bool = True) -> dict:
+    """DDPM training of ``policy`` on one goal variant; resumes from ``checkpoint_dir``.
+
+    Batch ``step`` comes from an RNG seeded by (seed, step), and torch's global RNG (random crops,
+    diffusion noise and timesteps) is reseeded per step, so resuming reproduces an uninterrupted run.
+    """
+    checkpoint_dir = Path(checkpoint_dir)
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    params = {n: p for n, p in policy.named_parameters() if p.requires_grad}
+    opt = torch.optim.AdamW(params.values(), lr=cfg.lr, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
+    start, losses = 0, []
+    ckpt = checkpoint_dir / CHECKPOINT
+    if ckpt.exists() and (checkpoint_dir / CHECKPOINT_META).exists():
+        start, losses = load_checkpoint(ckpt, params, opt)
+        if log:
+            log(f"resumed from step {start} ({ckpt})")
+    # denormal floats make CPU convolutions many times slower as weights and gradients shrink
+    torch.set_flush_denormal(True)
+    policy.train()
+    t0 = time.perf_counter()
+    bar = tqdm(range(start, cfg.steps), desc=f"predictor ({variant})", disable=not progress, initial=start,
+               total=cfg.steps)
+    for step in bar:
+        rng = np.random.default_rng([cfg.seed, step])
+        torch.manual_seed(cfg.seed * 1_000_003 + step)
+        batch = preprocessor(dataset.sample(rng, cfg.batch_size, variant))
+        for group in opt.param_groups:
+            group["lr"] = _lr_at(cfg, step)
+        loss, _ = policy.forward(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(list(params.values()), cfg.grad_clip)
+        opt.step()
+        losses.append(loss.item())
+        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+            save_checkpoint(ckpt, params, opt, step + 1, losses)
+            if log:
+                log(f"{variant}: step {step + 1}/{cfg.steps}, loss {np.mean(losses[-cfg.checkpoint_every:]):.4f}, "
+                    f"{time.perf_counter() - t0:.0f} s")
+        if progress and step % 20 == 0:
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+    policy.eval()
+    return {"losses": losses, "seconds": time.perf_counter() - t0, "resumed_from": start, "config": asdict(cfg)}
+
+
+def save_predictor(directory: Path, policy, preprocessor, postprocessor, settings: PredictorSettings,
+                   extra: dict | None = None) -> None:
+    """lerobot's own format: config.json + model.safetensors, processor JSON + safetensors stats."""
+    directory = Path(directory)
+    policy.save_pretrained(directory)
+    preprocessor.save_pretrained(directory, config_filename=PREPROCESSOR)
+    postprocessor.save_pretrained(directory, config_filename=POSTPROCESSOR)
+    (directory / SETTINGS_FILE).write_text(json.dumps({"settings": settings.to_json(), **(extra or {})}, indent=1))
+
+
+class GoalPolicy:
+    """Inference wrapper: frames, proprioception and a goal keyframe in, an action chunk out."""
+
+    def __init__(self, policy, preprocessor, postprocessor, settings: PredictorSettings) -> None:
+        self.policy, self.pre, self.post, self.settings = policy.eval(), preprocessor, postprocessor, settings
+        self.set_sampler(settings.inference_sampler, settings.num_inference_steps)
+
+    @classmethod
+    def from_pretrained(cls, directory: Path) -> GoalPolicy:
+        from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+        from lerobot.processor import PolicyProcessorPipeline
+        from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+
+        directory = Path(directory)
+        for name in ("config.json", "model.safetensors", PREPROCESSOR, POSTPROCESSOR, SETTINGS_FILE):
+            if not (directory / name).exists():
+                raise FileNotFoundError(f"{directory}: not a saved predictor (missing {name})")
+        raw = json.loads((directory / SETTINGS_FILE).read_text())["settings"]
+        settings = PredictorSettings(**{**raw, "down_dims": tuple(raw["down_dims"])})
+        policy = DiffusionPolicy.from_pretrained(str(directory), local_files_only=True)
+        pre = PolicyProcessorPipeline.from_pretrained(str(directory), config_filename=PREPROCESSOR,
+                                                      local_files_only=True)
+        post = PolicyProcessorPipeline.from_pretrained(str(directory), config_filename=POSTPROCESSOR,
+                                                       local_files_only=True, to_transition=policy_action_to_transition,
+                                                       to_output=transition_to_policy_action)
+        return cls(policy, pre, post, settings)
+
+    def set_sampler(self, name: str, steps: int | None = None) -> None:
+        """``ddpm``: the training scheduler, all its steps; ``ddim``: same betas, ``steps`` steps."""
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        model = self.policy.diffusion
+        kwargs = dict(num_train_timesteps=self.settings.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
+                      clip_sample=True, clip_sample_range=1.0, prediction_type="epsilon")
+        if name == "ddpm":
+            model.noise_scheduler = DDPMScheduler(**kwargs)
+            model.num_inference_steps = self.settings.num_train_timesteps
+        elif name == "ddim":
+            model.noise_scheduler = DDIMScheduler(**kwargs)
+            model.num_inference_steps = int(steps or self.settings.num_inference_steps)
+        else:
+            raise ValueError(f"unknown sampler {name!r} (ddpm, ddim)")
+        self.sampler = name
+
+    @property
+    def image_size(self) -> int:
+        return self.settings.image_size
+
+    @torch.no_grad()
+    def predict_chunk(self, frames: np.ndarray, states: np.ndarray, goal: np.ndarray,
+                      generator: torch.Generator | None = None) -> np.ndarray:
+        """frames (n_obs, H, W, 3) uint8 oldest first, states (n_obs, 9), goal (H, W, 3) uint8 ->
+        (n_action_steps, 7) actions to execute now."""
+        from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
+
+        s = self.settings
+        cur = images_to_tensor(to_policy_images(frames, s.image_size))[None]
+        goal_t = images_to_tensor(to_policy_images(goal[None], s.image_size))[None].expand_as(cur)
+        batch = self.pre({CURRENT_IMAGE: cur, GOAL_IMAGE: goal_t,
+                          STATE: torch.as_tensor(np.asarray(states, np.float32))[None]})
+        model_in = {OBS_STATE: batch[STATE],
+                    OBS_IMAGES: torch.stack([batch[k] for k in self.policy.config.image_features], dim=-4)}
+        noise = None
+        if generator is not None:
+            noise = torch.randn((1, s.horizon, self.policy.config.action_feature.shape[0]), generator=generator)
+        actions = self.policy.diffusion.generate_actions(model_in, noise=noise)
+        return self.post(actions)[0].numpy()

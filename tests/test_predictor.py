@@ -1,0 +1,150 @@
+"""Goal-conditioned predictor: chunk rule, goal variants, training resume, lerobot save/load,
+samplers, closed-loop trial, Wilson intervals, the edit filter."""
+
+import numpy as np
+import pytest
+import torch
+
+from sweet_pipeline.evaluation.stats import success_table, wilson_interval
+from sweet_pipeline.keyframes.annotate import annotate_from_phases
+from sweet_pipeline.predictor.configuration_goal_diffusion import ACTION, CURRENT_IMAGE, GOAL_IMAGE, PredictorSettings
+from sweet_pipeline.predictor.dataset import GoalChunkDataset
+from sweet_pipeline.predictor.modeling_goal_diffusion import (
+    GoalPolicy,
+    PredictorTrainConfig,
+    build_policy,
+    save_predictor,
+    train_predictor,
+)
+
+TINY = PredictorSettings(image_size=32, down_dims=(16, 32), diffusion_step_embed_dim=16, num_inference_steps=2,
+                         spatial_softmax_num_keypoints=8)
+
+
+@pytest.fixture(scope="module")
+def annotations(lift_sim, lift_episodes):
+    return [annotate_from_phases(lift_sim.spec, e, i, lift_sim.camera_matrix(), lift_sim.image_size)
+            for i, e in enumerate(lift_episodes)]
+
+
+@pytest.fixture(scope="module")
+def dataset(lift_episodes, annotations):
+    # an "edited" goal for the first transition of episode 0 only: a recognisable constant image
+    edited = {(annotations[0].episode_index, 1): np.full((64, 64, 3), 77, np.uint8)}
+    return GoalChunkDataset(lift_episodes, annotations, TINY, stride=4, edited_goals=edited)
+
+
+def test_chunks_stop_at_the_interval_end_and_see_its_keyframe(dataset, lift_episodes):
+    for cid, c in enumerate(dataset.chunks):
+        item = dataset.item(cid, edited=False)
+        n_real = min(TINY.horizon, c.interval_end - c.start)
+        ep = lift_episodes[c.episode]
+        assert np.allclose(item[ACTION][:n_real], ep.actions[c.start:c.start + n_real])
+        assert not item["action_is_pad"][:n_real].any() and item["action_is_pad"][n_real:].all()
+        # padding repeats the interval's last action, never the next subgoal's
+        assert np.allclose(item[ACTION][n_real:], ep.actions[c.interval_end - 1])
+        assert np.array_equal(item[GOAL_IMAGE][0], dataset.real_goal[(c.episode, c.step)])
+        assert c.interval_start <= c.start < c.interval_end
+
+
+def test_variants_pick_goals(dataset):
+    rng = np.random.default_rng(0)
+    gen = dataset.sample(rng, 6, "gen")
+    assert torch.allclose(gen[GOAL_IMAGE], torch.full_like(gen[GOAL_IMAGE], 77 / 255))
+    mix = dataset.sample(rng, 8, "mix")
+    is_edited = (mix[GOAL_IMAGE] - 77 / 255).abs().amax(dim=(1, 2, 3, 4)) < 1e-6
+    assert is_edited[4:].all() and not is_edited[:4].any()  # half real, half edited
+    real = dataset.sample(rng, 4, "real")
+    assert real[CURRENT_IMAGE].shape == (4, 1, 3, 32, 32) and real[ACTION].shape == (4, 16, 7)
+    with pytest.raises(ValueError, match="unknown predictor variant"):
+        dataset.chunk_ids("both")
+
+
+def test_resumed_training_matches_uninterrupted(dataset, tmp_path):
+    def run(steps_before_kill):
+        torch.manual_seed(0)
+        policy, pre, _ = build_policy(TINY, dataset.stats())
+        ckpt = tmp_path / f"ckpt-{steps_before_kill}"
+        if steps_before_kill:
+            train_predictor(policy, pre, dataset, "mix",
+                            PredictorTrainConfig(steps=steps_before_kill, batch_size=4, warmup=2, checkpoint_every=1),
+                            ckpt, progress=False)
+            torch.manual_seed(123)  # a new process: fresh weights, then the checkpoint restores them
+            policy, pre, _ = build_policy(TINY, dataset.stats())
+        summary = train_predictor(policy, pre, dataset, "mix",
+                                  PredictorTrainConfig(steps=4, batch_size=4, warmup=2, checkpoint_every=1),
+                                  ckpt, progress=False)
+        return policy, summary
+
+    straight, s1 = run(0)
+    resumed, s2 = run(2)
+    assert s2["resumed_from"] == 2 and np.allclose(s1["losses"], s2["losses"])
+    for (n, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), n
+
+
+def test_lerobot_save_load_and_samplers(dataset, tmp_path, lift_episodes):
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(TINY, dataset.stats())
+    save_predictor(tmp_path / "p", policy, pre, post, TINY)
+    assert (tmp_path / "p" / "model.safetensors").exists() and (tmp_path / "p" / "config.json").exists()
+    ep = lift_episodes[0]
+    before = GoalPolicy(policy, pre, post, TINY)
+    loaded = GoalPolicy.from_pretrained(tmp_path / "p")
+    args = (ep.images[:1], ep.state[:1], ep.images[30])
+    a = before.predict_chunk(*args, generator=torch.Generator().manual_seed(1))
+    b = loaded.predict_chunk(*args, generator=torch.Generator().manual_seed(1))
+    assert a.shape == (TINY.n_action_steps, 7) and np.allclose(a, b, atol=1e-5)
+    loaded.set_sampler("ddpm")
+    assert loaded.policy.diffusion.num_inference_steps == 100
+    c = loaded.predict_chunk(*args, generator=torch.Generator().manual_seed(1))
+    assert np.isfinite(c).all() and not np.allclose(c, b)
+    with pytest.raises(FileNotFoundError, match="not a saved predictor"):
+        GoalPolicy.from_pretrained(tmp_path)
+
+
+def test_one_closed_loop_trial(dataset, lift_sim, tmp_path):
+    import cv2
+
+    from sweet_pipeline.evaluation.closed_loop import run_trial
+
+    torch.manual_seed(0)
+    policy = GoalPolicy(*build_policy(TINY, dataset.stats()), TINY)
+    video = tmp_path / "trial.mp4"
+    result = run_trial(lift_sim, policy, seed=900_001, target="real", video=video)
+    assert result.steps == sum(lift_sim.spec.subgoal_step_budgets) or result.success
+    assert len(result.endpoint_sq_errors) == 1 and result.endpoint_sq_errors[0] >= 0
+    assert result.expert_success
+    cap = cv2.VideoCapture(str(video))
+    ok, frame = cap.read()
+    assert ok and frame.shape == (64, 128, 3)  # camera | target keyframe
+
+
+def test_wilson_interval_and_table():
+    lo, hi = wilson_interval(46, 50)
+    assert lo == pytest.approx(0.8114, abs=1e-3) and hi == pytest.approx(0.9683, abs=1e-3)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    rows = success_table([{"task": "lift", "variant": "mix", "target": "real", "mode": "one-shot", "success": s,
+                           "endpoint_mse": 1e-4, "seconds": 1.0, "seed": i} for i, s in enumerate([1, 0, 1, 1])])
+    assert rows[0]["trials"] == 4 and rows[0]["successes"] == 3 and rows[0]["success_rate"] == 0.75
+
+
+def test_edit_filter_keeps_truth_and_rejects_copies(lift_sim, lift_episodes, annotations):
+    from sweet_pipeline.evaluation.edit_filter import FilterThresholds, apply_thresholds, score_edits
+    from sweet_pipeline.evaluation.probe import ProbeConfig, TaskStateProbe, probe_labels
+
+    ep, ann = lift_episodes[0], annotations[0]
+    tr = ann.transitions[0]  # the grasp: the arm moves a long way
+    src, tgt = ep.images[tr.start_frame][None], ep.images[tr.end_frame][None]
+    lab = probe_labels(ep, lift_sim.camera_matrix(), 64)
+    probe = TaskStateProbe(ProbeConfig(image_size=64)).eval()
+    # the probe is untrained here; judge only the pixel tests
+    th = FilterThresholds(gripper_px_max=10, object_px_max=10, require_gripper_state=False)
+    args = (src, tgt, lab["points"][[tr.end_frame]], lab["closed"][[tr.end_frame]], probe,
+            lab["points"][[tr.start_frame]], th)
+    truth = apply_thresholds(score_edits(tgt, *args), th)[0]
+    copy = apply_thresholds(score_edits(src, *args), th)[0]
+    noise = apply_thresholds(score_edits(np.random.default_rng(0).integers(0, 255, tgt.shape, np.uint8), *args), th)[0]
+    assert not any(truth.values())
+    assert copy["robot_inconsistency"] and not copy["background_distortion"]
+    assert noise["background_distortion"]
