@@ -46,7 +46,8 @@ def predictor_settings(sweet_config: SweetConfig) -> PredictorSettings:
                              down_dims=tuple(sweet_config.predictor_down_dims),
                              n_obs_steps=sweet_config.predictor_n_obs_steps,
                              inference_sampler=sweet_config.predictor_sampler,
-                             num_inference_steps=sweet_config.predictor_inference_steps)
+                             num_inference_steps=sweet_config.predictor_inference_steps,
+                             extra={"prediction_type": sweet_config.predictor_prediction_type})
 
 
 @asset(

@@ -58,6 +58,8 @@ class SweetConfig(ConfigurableResource):
     predictor_steps: int = Field(default=1200, description="predictor training steps per variant")
     predictor_batch_size: int = Field(default=16, description="predictor training batch size")
     predictor_lr: float = Field(default=1e-4, description="predictor AdamW learning rate")
+    predictor_prediction_type: str = Field(default="epsilon", description="what the U-Net predicts: epsilon "
+                                           "(the paper) or sample (the clean action chunk)")
     predictor_seed: int = Field(default=0, description="seed of predictor init, batches and diffusion noise")
     predictor_sampler: str = Field(default="ddim", description="inference sampler: ddim or ddpm (100 steps)")
     predictor_inference_steps: int = Field(default=10, description="DDIM steps per action chunk")

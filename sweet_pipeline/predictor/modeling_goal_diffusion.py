@@ -152,7 +152,8 @@ class GoalPolicy:
 
         model = self.policy.diffusion
         kwargs = dict(num_train_timesteps=self.settings.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
-                      clip_sample=True, clip_sample_range=1.0, prediction_type="epsilon")
+                      clip_sample=True, clip_sample_range=1.0,
+                      prediction_type=self.policy.config.prediction_type)
         if name == "ddpm":
             model.noise_scheduler = DDPMScheduler(**kwargs)
             model.num_inference_steps = self.settings.num_train_timesteps

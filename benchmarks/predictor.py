@@ -1,0 +1,119 @@
+"""Benchmark: train one goal-conditioned predictor configuration on a materialised task's training
+episodes (Real goals), then measure it offline (action MAE on training / held-out frames) and in
+closed loop (held-out seeds, real and generated targets). This is how the cpu profile's predictor
+configuration was chosen (docs/BENCHMARKS.md).
+
+    python -m benchmarks.predictor --out /tmp/pred --steps 600 --prediction-type sample --lr 1e-3 \\
+        --image-size 64 --trials 20
+    python -m benchmarks.predictor --out /tmp/pred --evaluate-only --sampler ddpm   # another sampler
+
+Also: ``--predictor DIR`` evaluates an existing saved predictor (e.g. a materialised one) instead.
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sweet_pipeline.data.lerobot_io import read_episodes
+from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
+from sweet_pipeline.evaluation.stats import success_table
+from sweet_pipeline.keyframes.annotation_io import load_annotations
+from sweet_pipeline.paths import artifact_dir
+from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
+from sweet_pipeline.predictor.dataset import GoalChunkDataset
+from sweet_pipeline.predictor.modeling_goal_diffusion import (
+    GoalPolicy,
+    PredictorTrainConfig,
+    build_policy,
+    save_predictor,
+    train_predictor,
+)
+
+EVAL_SEED_BASE = 910_000  # = assets.closed_loop.EVAL_SEED_BASE
+
+
+def _episodes(task: str, home: str | None, split: str):
+    episodes = read_episodes(artifact_dir("raw_episodes", task, home) / "dataset", task)
+    _, annotations = load_annotations(artifact_dir("keyframe_annotations", task, home) / "annotations.json")
+    by_index = {a.episode_index: a for a in annotations}
+    episodes = [e for e in episodes if e.meta["split"] == split]
+    return episodes, [by_index[e.meta["episode_index"]] for e in episodes]
+
+
+def offline_mae(policy: GoalPolicy, episodes, annotations, every: int = 10) -> dict:
+    """Mean |predicted - demonstrated| per action dimension over the executed part of chunks."""
+    errs, mags = [], []
+    for ep, ann in zip(episodes, annotations):
+        for tr in ann.transitions:
+            for t in range(tr.start_frame, tr.end_frame, every):
+                chunk = policy.predict_chunk(ep.images[t:t + 1], ep.state[t:t + 1].astype(np.float32),
+                                             ep.images[tr.end_frame], torch.Generator().manual_seed(t))
+                n = min(len(chunk), tr.end_frame - t)
+                errs.append(np.abs(chunk[:n] - ep.actions[t:t + n]).mean(0))
+                mags.append(np.abs(ep.actions[t:t + n]).mean(0))
+    return {"mae": np.mean(errs, 0).round(4).tolist(), "mean_abs_action": np.mean(mags, 0).round(4).tolist()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="lift", help="materialised task (default lift)")
+    p.add_argument("--home", default=None, help="SWEET_HOME of the materialised run (default $SWEET_HOME)")
+    p.add_argument("--out", default=None, help="where to save the trained predictor (required unless --predictor)")
+    p.add_argument("--predictor", default=None, help="evaluate this saved predictor instead of training one")
+    p.add_argument("--evaluate-only", action="store_true", help="load <out>/predictor instead of training")
+    p.add_argument("--steps", type=int, default=600, help="training steps (default 600)")
+    p.add_argument("--batch-size", type=int, default=16, help="batch size (default 16)")
+    p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
+    p.add_argument("--prediction-type", default="sample", choices=["epsilon", "sample"], help="U-Net target")
+    p.add_argument("--image-size", type=int, default=64, help="predictor image side (default 64)")
+    p.add_argument("--stride", type=int, default=1, help="chunk window stride (default 1)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads for training (default 2)")
+    p.add_argument("--sampler", default="ddim", choices=["ddim", "ddpm"], help="inference sampler (default ddim)")
+    p.add_argument("--sampler-steps", type=int, default=10, help="DDIM steps (default 10)")
+    p.add_argument("--trials", type=int, default=20, help="closed-loop seeds (default 20; 0 skips)")
+    p.add_argument("--workers", type=int, default=2, help="trial processes (default 2)")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+
+    if args.predictor:
+        model_dir = Path(args.predictor)
+    else:
+        if not args.out:
+            p.error("--out is required unless --predictor is given")
+        model_dir = Path(args.out) / "predictor"
+    report = {"args": vars(args)}
+    if not args.predictor and not args.evaluate_only:
+        episodes, annotations = _episodes(args.task, args.home, "train")
+        settings = PredictorSettings(image_size=args.image_size, extra={"prediction_type": args.prediction_type})
+        dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
+        torch.manual_seed(0)
+        policy, pre, post = build_policy(settings, dataset.stats())
+        cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=50,
+                                   checkpoint_every=100)
+        summary = train_predictor(policy, pre, dataset, "real", cfg, Path(args.out) / "checkpoints", log=print)
+        save_predictor(model_dir, policy, pre, post, settings)
+        report.update(train_seconds=summary["seconds"], final_loss=float(np.mean(summary["losses"][-50:])),
+                      chunks=len(dataset))
+    policy = GoalPolicy.from_pretrained(model_dir)
+    policy.set_sampler(args.sampler, args.sampler_steps)
+    for split in ("train", "heldout"):
+        eps, anns = _episodes(args.task, args.home, split)
+        report[f"offline_{split}"] = offline_mae(policy, eps[:3], anns[:3])
+    if args.trials:
+        t0 = time.perf_counter()
+        results = evaluate(args.task, 128, {"real": str(model_dir)}, [EVAL_SEED_BASE + i for i in range(args.trials)],
+                           lambda s: [TrialSpec("real", "generated"), TrialSpec("real", "real")],
+                           planner_dirs=(str(artifact_dir("planner_base", None, args.home)),
+                                         str(artifact_dir("planner_lora", None, args.home))),
+                           workers=args.workers, sampler=(args.sampler, args.sampler_steps))
+        report["closed_loop"] = success_table(results)
+        report["closed_loop_seconds"] = time.perf_counter() - t0
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
