@@ -47,3 +47,16 @@ def load_checkpoint(path: Path, params: dict[str, torch.nn.Parameter],
                             "exp_avg": tensors[f"opt.{i}.exp_avg"].clone(),
                             "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"].clone()}
     return step, tensors["losses"].tolist()
+
+
+def optimizer_step(loss: torch.Tensor, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer,
+                   lr: float, grad_clip: float) -> float:
+    """One clipped AdamW step at learning rate ``lr``; returns the loss value. Shared by the planner's
+    and the predictor's resumable loops so both follow the same update rule."""
+    for group in opt.param_groups:
+        group["lr"] = lr
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(list(params.values()), grad_clip)
+    opt.step()
+    return loss.item()

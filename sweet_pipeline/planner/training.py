@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, save_checkpoint
+from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, optimizer_step, save_checkpoint
 from sweet_pipeline.planner.data import EditBatch
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
 
@@ -75,15 +75,10 @@ def train_editor(
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         batch = sample_batch(rng, cfg.batch_size)
         tokens, pooled = text_encoder(batch.prompts)
-        for group in opt.param_groups:
-            group["lr"] = cfg.lr * min(1.0, (step + 1) / max(cfg.warmup, 1))
         loss = model.loss(to_model_space(batch.target), to_model_space(batch.condition),
                           to_model_space(batch.source), tokens, pooled, generator=gen)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(list(params.values()), cfg.grad_clip)
-        opt.step()
-        losses.append(loss.item())
+        losses.append(optimizer_step(loss, params, opt, cfg.lr * min(1.0, (step + 1) / max(cfg.warmup, 1)),
+                                     cfg.grad_clip))
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
             save_checkpoint(ckpt, params, opt, step + 1, losses)
         if log and (step + 1) % max(cfg.checkpoint_every, 1) == 0:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, save_checkpoint
+from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, optimizer_step, save_checkpoint
 from sweet_pipeline.predictor.configuration_goal_diffusion import (
     CURRENT_IMAGE,
     GOAL_IMAGE,
@@ -90,14 +90,8 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
         rng = np.random.default_rng([cfg.seed, step])
         torch.manual_seed(cfg.seed * 1_000_003 + step)
         batch = preprocessor(dataset.sample(rng, cfg.batch_size, variant))
-        for group in opt.param_groups:
-            group["lr"] = _lr_at(cfg, step)
         loss, _ = policy.forward(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(list(params.values()), cfg.grad_clip)
-        opt.step()
-        losses.append(loss.item())
+        losses.append(optimizer_step(loss, params, opt, _lr_at(cfg, step), cfg.grad_clip))
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
             save_checkpoint(ckpt, params, opt, step + 1, losses)
             if log:
