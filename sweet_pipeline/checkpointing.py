@@ -49,6 +49,21 @@ def load_checkpoint(path: Path, params: dict[str, torch.nn.Parameter],
     return step, tensors["losses"].tolist()
 
 
+def resume(checkpoint_dir: Path, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer,
+           log=None) -> tuple[Path, int, list[float]]:
+    """(checkpoint path, step to start from, losses so far): restores ``params`` and ``opt`` from
+    ``checkpoint_dir`` when a complete checkpoint is there, else starts at step 0."""
+    checkpoint_dir = Path(checkpoint_dir)
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    ckpt = checkpoint_dir / CHECKPOINT
+    if not (ckpt.exists() and (checkpoint_dir / CHECKPOINT_META).exists()):
+        return ckpt, 0, []
+    start, losses = load_checkpoint(ckpt, params, opt)
+    if log:
+        log(f"resumed from step {start} ({ckpt})")
+    return ckpt, start, losses
+
+
 def optimizer_step(loss: torch.Tensor, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer,
                    lr: float, grad_clip: float) -> float:
     """One clipped AdamW step at learning rate ``lr``; returns the loss value. Shared by the planner's

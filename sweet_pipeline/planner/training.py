@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, optimizer_step, save_checkpoint
+from sweet_pipeline.checkpointing import optimizer_step, resume, save_checkpoint
 from sweet_pipeline.planner.data import EditBatch
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
 
@@ -57,16 +57,9 @@ def train_editor(
 
     Returns a summary: losses per step, seconds, steps resumed from.
     """
-    checkpoint_dir = Path(checkpoint_dir)
-    checkpoint_dir.mkdir(parents=True, exist_ok=True)
     params = {n: p for n, p in model.named_parameters() if p.requires_grad}
     opt = torch.optim.AdamW(params.values(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start, losses = 0, []
-    ckpt = checkpoint_dir / CHECKPOINT
-    if ckpt.exists() and (checkpoint_dir / CHECKPOINT_META).exists():
-        start, losses = load_checkpoint(ckpt, params, opt)
-        if log:
-            log(f"resumed from step {start} ({ckpt})")
+    ckpt, start, losses = resume(checkpoint_dir, params, opt, log)
     model.train()
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.steps), desc="editor training", disable=not progress, initial=start, total=cfg.steps)

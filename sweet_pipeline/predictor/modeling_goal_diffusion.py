@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sweet_pipeline.checkpointing import CHECKPOINT, CHECKPOINT_META, load_checkpoint, optimizer_step, save_checkpoint
+from sweet_pipeline.checkpointing import optimizer_step, resume, save_checkpoint
 from sweet_pipeline.predictor.configuration_goal_diffusion import (
     CURRENT_IMAGE,
     GOAL_IMAGE,
@@ -70,16 +70,9 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
     Batch ``step`` comes from an RNG seeded by (seed, step), and torch's global RNG (random crops,
     diffusion noise and timesteps) is reseeded per step, so resuming reproduces an uninterrupted run.
     """
-    checkpoint_dir = Path(checkpoint_dir)
-    checkpoint_dir.mkdir(parents=True, exist_ok=True)
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad}
     opt = torch.optim.AdamW(params.values(), lr=cfg.lr, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
-    start, losses = 0, []
-    ckpt = checkpoint_dir / CHECKPOINT
-    if ckpt.exists() and (checkpoint_dir / CHECKPOINT_META).exists():
-        start, losses = load_checkpoint(ckpt, params, opt)
-        if log:
-            log(f"resumed from step {start} ({ckpt})")
+    ckpt, start, losses = resume(checkpoint_dir, params, opt, log)
     # denormal floats make CPU convolutions many times slower as weights and gradients shrink
     torch.set_flush_denormal(True)
     policy.train()
