@@ -20,6 +20,7 @@ ASSET = "closed_loop_eval"
 CODE_VERSION = "closed-loop-1"
 RESULTS_FILE = "trials.json"
 TABLE_FILE = "success_rates.json"
+CURVE_FILE = "success_curve.json"  # success vs training step of the Mix predictor (its snapshots)
 # trial seeds: held out from every training split and from the planner's held-out episodes
 EVAL_SEED_BASE = HELD_OUT_SEED_BASE + 10_000
 
@@ -34,6 +35,37 @@ def trial_plan(sweet_config: SweetConfig, seed_index: int) -> list[TrialSpec]:
 
 def _cm2(value: float | None) -> str:
     return "" if value is None else f"{1e4 * value:.2f}"
+
+
+def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task: str, seeds: list[int],
+                  final_results: list[dict]) -> list[dict]:
+    """Success of the Mix predictor's training snapshots (generated targets, one-shot) on the first
+    ``eval_curve_trials`` seeds; the last point is the final policy's trials on the same seeds."""
+    from assets.predictor import SNAPSHOTS_DIR
+
+    n = min(sweet_config.eval_curve_trials, len(seeds))
+    root = store.path(PREDICTOR, predictor_key(task, "mix")) / SNAPSHOTS_DIR
+    if not n or not root.exists():
+        return []
+    snapshots = {p.name: str(p) for p in sorted(root.glob("step-*"))}
+    context.log.info(f"{task}: success curve: {len(snapshots)} Mix snapshots x {n} seeds")
+    results = evaluate(task, sweet_config.image_size, snapshots, seeds[:n],
+                       lambda s: [TrialSpec(name, "generated", "one-shot") for name in snapshots],
+                       planner_dirs=(str(store.path(BASE, None)), str(store.path(LORA, None))),
+                       planner_steps=sweet_config.planner_inference_steps, workers=sweet_config.eval_workers,
+                       expert_noise=sweet_config.expert_noise)
+    final = [r for r in final_results if r["seed"] in seeds[:n] and r.get("variant") == "mix"
+             and r["target"] == "generated" and r["mode"] == "one-shot"]
+    rows = []
+    for name, group in [*((k, [r for r in results if r.get("variant") == k]) for k in snapshots),
+                        (f"step-{sweet_config.predictor_steps:06d}", final)]:
+        table = success_table(group)
+        if not table:  # every seed excluded (the expert failed on it)
+            continue
+        cell = table[0]
+        rows.append({"step": int(name.split("-")[1]), "trials": cell["trials"], "successes": cell["successes"],
+                     "success_rate": cell["success_rate"], "ci_low": cell["ci_low"], "ci_high": cell["ci_high"]})
+    return rows
 
 
 @asset(
@@ -67,6 +99,9 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
         table = success_table(results)
         (tmp / RESULTS_FILE).write_text(json.dumps(results, indent=1))
         (tmp / TABLE_FILE).write_text(json.dumps(table, indent=1))
+        curve = success_curve(context, sweet_config, store, task, seeds, results)
+        if curve:
+            (tmp / CURVE_FILE).write_text(json.dumps(curve, indent=1))
     seconds = time.perf_counter() - t0
     md = "| variant | target | mode | trials | successes | success % (95% CI) | endpoint MSE (cm²) |\n" \
          "|---|---|---|---|---|---|---|\n" + "".join(

@@ -14,11 +14,13 @@ from assets.mixed_dataset import mixed_dataset
 from assets.partitions import task_partitions
 from assets.planner import edited_targets, planner_base, planner_lora, task_state_probe
 from assets.predictor import predictor_partitions, trained_predictor
+from assets.report import evaluation_report
+from assets.video_baseline import video_baseline, video_baseline_model
 from resources import resources_for_deployment
 
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
-ALL_ASSETS = [*DATA_ASSETS, planner_base, planner_lora, edited_targets, filtered_edits, mixed_dataset,
-              trained_predictor, closed_loop_eval]
+ALL_ASSETS = [*DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets, video_baseline,
+              filtered_edits, mixed_dataset, trained_predictor, closed_loop_eval, evaluation_report]
 ASSET_CHECKS = [filter_keeps_true_keyframes]
 
 # Per-task stages run per partition; the planner learns from every task at once, so it is one
@@ -30,14 +32,15 @@ main_job = define_asset_job(
     description="Per-task data stages for one task partition: episodes, keyframes, cues, task-state probe.",
 )
 planner_job = define_asset_job(
-    "sweet_planner", selection=AssetSelection.assets(planner_base, planner_lora),
-    description="Base editor and planner LoRA, trained on all tasks.",
+    "sweet_planner", selection=AssetSelection.assets(planner_base, planner_lora, video_baseline_model),
+    description="Base editor and planner LoRA, trained on all tasks; then the video baseline (wan-tiny) in the "
+    "planner's measured training time.",
 )
 edits_job = define_asset_job(
-    "sweet_edits", selection=AssetSelection.assets(edited_targets, filtered_edits, mixed_dataset),
+    "sweet_edits", selection=AssetSelection.assets(edited_targets, video_baseline, filtered_edits, mixed_dataset),
     partitions_def=task_partitions,
-    description="Planner edits, held-out keyframe metrics, the edit filter and the predictor's mixed dataset "
-    "for one task partition.",
+    description="Planner edits, held-out keyframe metrics (planner vs video baseline, seconds per plan), the edit "
+    "filter and the predictor's mixed dataset for one task partition.",
 )
 predictor_job = define_asset_job(
     "sweet_predictor", selection=AssetSelection.assets(trained_predictor), partitions_def=predictor_partitions,
@@ -46,6 +49,10 @@ predictor_job = define_asset_job(
 evaluation_job = define_asset_job(
     "sweet_evaluation", selection=AssetSelection.assets(closed_loop_eval), partitions_def=task_partitions,
     description="Closed-loop trials (Table 2) for one task partition.",
+)
+report_job = define_asset_job(
+    "sweet_report", selection=AssetSelection.assets(evaluation_report),
+    description="The evaluation report (HTML + JSON) over everything the run materialised.",
 )
 
 
@@ -59,7 +66,7 @@ def build_definitions(profile: str | None = None, home: str | None = None, asset
     return Definitions(
         assets=assets or ALL_ASSETS,
         asset_checks=ASSET_CHECKS if assets is None else None,
-        jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job],
+        jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job, report_job],
         schedules=[weekly_retraining],
         resources=resources_for_deployment(profile, home),
     )

@@ -30,12 +30,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edits",
-          "predictor": "sweet_predictor", "evaluation": "sweet_evaluation"}
+          "predictor": "sweet_predictor", "evaluation": "sweet_evaluation", "report": "sweet_report"}
 
 
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                  stages: list[str] | None = None, force: bool = False) -> bool:
-    """Per-task data stages for each task, then the planner (all tasks), then per-task edits.
+    """Per-task data stages for each task, then the planner and video baseline (all tasks), then per-task
+    edits, predictors and closed-loop evaluation, then the report.
     Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``."""
     chosen = stages or list(STAGES)
     unknown = set(chosen) - set(STAGES)
@@ -48,7 +49,8 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     # the predictor stage is costly on a CPU: the profile names the tasks it runs on
     config = (defs.resources or {}).get("sweet_config")
     predictor_tasks = [t for t in tasks if t in config.predictor_tasks] if isinstance(config, SweetConfig) else tasks
-    partitions_of = {"planner": [None], "predictor": [predictor_key(t, v) for t in predictor_tasks for v in VARIANTS],
+    partitions_of = {"planner": [None], "report": [None],
+                     "predictor": [predictor_key(t, v) for t in predictor_tasks for v in VARIANTS],
                      "evaluation": predictor_tasks}
     plan = [(STAGES[s], partitions_of.get(s, tasks)) for s in STAGES if s in chosen]
     graph = defs.resolve_asset_graph()

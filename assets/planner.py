@@ -163,8 +163,8 @@ def _train_and_store(context, store: ArtifactStore, name: str, code_version: str
         preview = preview_metadata(_loss_plot(summary["losses"]), tmp / "loss.png")
     return MaterializeResult(
         data_version=DataVersion(store.data_version(name, None)),
-        metadata={"steps": cfg.steps, "resumed_from": summary["resumed_from"],
-                  "train_seconds": MetadataValue.float(round(summary["seconds"], 1)),
+        metadata={"steps": summary["steps_done"], "resumed_from": summary["resumed_from"],
+                  "train_seconds": MetadataValue.float(round(summary["total_seconds"], 1)),
                   "final_loss": MetadataValue.float(float(np.mean(summary["losses"][-50:]))),
                   "parameters": sum(p.numel() for p in model.parameters()),
                   "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),

@@ -2,6 +2,7 @@
 and goal variant (Real / Gen / Mix)."""
 
 import json
+import shutil
 
 import numpy as np
 import torch
@@ -32,6 +33,7 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
 
 ASSET = "trained_predictor"
 CODE_VERSION = "predictor-1"
+SNAPSHOTS_DIR = "snapshots"  # <artifact>/snapshots/step-NNNNNN: lerobot-format intermediate policies
 variant_partitions = StaticPartitionsDefinition(list(VARIANTS))
 predictor_partitions = MultiPartitionsDefinition({"task": task_partitions, "variant": variant_partitions})
 
@@ -76,9 +78,26 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
                                checkpoint_every=max(1, min(100, sweet_config.predictor_steps)))
     ckpt = (_checkpoints(store, ASSET) / f"{task}-{variant}-{inputs[f'{MIXED}[{task}]']}-"
             f"{sweet_config.predictor_seed}-{cfg.steps}-{cfg.batch_size}")
-    summary = train_predictor(policy, pre, dataset, variant, cfg, ckpt, log=context.log.info)
+    snapshot_steps = set(sweet_config.predictor_snapshot_steps) if variant in sweet_config.predictor_snapshot_variants \
+        else set()
+    snapshots = ckpt / SNAPSHOTS_DIR
+
+    def snapshot(step: int) -> None:
+        # intermediate policies for the success-vs-training-step curve (closed_loop_eval); a kill
+        # after one is written keeps it, as it lives beside the resumable checkpoint
+        if step in snapshot_steps and not (snapshots / f"step-{step:06d}").exists():
+            tmp_dir = snapshots / f".step-{step:06d}.tmp"
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            save_predictor(tmp_dir, policy, pre, post, settings, extra={"task": task, "variant": variant,
+                                                                        "step": step})
+            tmp_dir.rename(snapshots / f"step-{step:06d}")
+
+    summary = train_predictor(policy, pre, dataset, variant, cfg, ckpt, log=context.log.info, on_step=snapshot)
     with store.write(ASSET, predictor_key(task, variant), inputs=inputs, code_version=CODE_VERSION) as tmp:
         save_predictor(tmp, policy, pre, post, settings, extra={"task": task, "variant": variant, "inputs": inputs})
+        for step in sorted(snapshot_steps):
+            if step < cfg.steps and (snapshots / f"step-{step:06d}").exists():
+                shutil.copytree(snapshots / f"step-{step:06d}", tmp / SNAPSHOTS_DIR / f"step-{step:06d}")
         (tmp / "training.json").write_text(json.dumps(summary))
         preview = preview_metadata(_loss_plot(summary["losses"]), tmp / "loss.png")
     return MaterializeResult(

@@ -65,10 +65,26 @@ class SweetConfig(ConfigurableResource):
     predictor_inference_steps: int = Field(default=10, description="DDIM steps per action chunk")
     predictor_tasks: list[str] = Field(default=["lift"], description="tasks the predictor stage (training and "
                                        "closed-loop evaluation) runs on")
+    predictor_snapshot_steps: list[int] = Field(default=[], description="training steps at which an intermediate "
+                                                "policy is kept, for the success-vs-training-step curve")
+    predictor_snapshot_variants: list[str] = Field(default=["mix"], description="variants that keep snapshots")
+    eval_curve_trials: int = Field(default=10, description="seeds per snapshot for the success-vs-step curve "
+                                   "(Mix-trained, generated targets); 0 = no curve")
     eval_trials: int = Field(default=50, description="closed-loop trials per (variant, target) cell")
     eval_workers: int = Field(default=2, description="parallel trial processes (one per core)")
     eval_videos: int = Field(default=2, description="trials per cell that write an MP4")
     eval_feedback: bool = Field(default=True, description="also run the Mix predictor with feedback replanning")
+    video_backend: str = Field(default="wan-tiny", description="video baseline backend (wan-tiny; wan2.2-ti2v "
+                               "runs from sweet_pipeline.video_baseline.wan_ti2v on a GPU)")
+    video_clip_frames: int = Field(default=5, description="frames per generated clip, condition frame included; "
+                                   "the last is the keyframe")
+    video_budget_seconds: float | None = Field(default=None, description="wan-tiny training wall-clock budget; "
+                                               "unset = the planner's measured base + LoRA training seconds "
+                                               "(the paper's controlled comparison)")
+    video_max_steps: int = Field(default=100_000, description="cap on wan-tiny training steps (the budget "
+                                 "normally ends training first)")
+    video_batch_size: int = Field(default=16, description="wan-tiny training batch size (clips)")
+    video_latency_plans: int = Field(default=4, description="held-out plans timed per method for seconds per plan")
     annotations_dir: str | None = Field(
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Install everything on a fresh Debian/Ubuntu machine: Mesa for headless MuJoCo rendering (EGL via
-# llvmpipe; OSMesa as the alternative), then the pinned Python set in .venv. Idempotent and quick
-# when already done.
+# llvmpipe; OSMesa as the alternative), Chromium for the report's browser test, then the pinned Python
+# set in .venv. Idempotent and quick when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
@@ -11,11 +11,15 @@ need_apt=()
 for lib in libEGL.so.1 libGL.so.1 libOSMesa.so.8; do
   ldconfig -p | grep -q "$lib" || need_apt+=("$lib")
 done
-if [ ${#need_apt[@]} -gt 0 ]; then
-  echo "installing Mesa rendering libraries (${need_apt[*]} missing)"
+pkgs=()
+[ ${#need_apt[@]} -gt 0 ] && pkgs+=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)
+# the report test opens the report in Debian's headless Chromium (driven by Playwright)
+command -v chromium >/dev/null || pkgs+=(chromium)
+if [ ${#pkgs[@]} -gt 0 ]; then
+  echo "installing Debian packages: ${pkgs[*]}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${pkgs[@]}" >/dev/null
 fi
 
 if [ ! -x .venv/bin/python ]; then

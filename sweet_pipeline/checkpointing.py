@@ -16,7 +16,8 @@ CHECKPOINT_META = "checkpoint.json"
 
 
 def save_checkpoint(path: Path, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer, step: int,
-          losses: list[float]) -> None:
+                    losses: list[float], meta: dict | None = None) -> None:
+    """``meta``: small JSON facts stored beside the step (e.g. training seconds so far)."""
     tensors = {f"param.{k}": v.detach().contiguous() for k, v in params.items()}
     for i, p in enumerate(params.values()):
         state = opt.state.get(p, {})
@@ -30,7 +31,7 @@ def save_checkpoint(path: Path, params: dict[str, torch.nn.Parameter], opt: torc
     save_file(tensors, str(tmp))
     tmp.replace(path)
     meta_tmp = path.with_name(f".{CHECKPOINT_META}.tmp-{os.getpid()}")
-    meta_tmp.write_text(json.dumps({"step": step}))
+    meta_tmp.write_text(json.dumps({**(meta or {}), "step": step}))
     meta_tmp.replace(path.with_name(CHECKPOINT_META))
 
 
@@ -47,6 +48,12 @@ def load_checkpoint(path: Path, params: dict[str, torch.nn.Parameter],
                             "exp_avg": tensors[f"opt.{i}.exp_avg"].clone(),
                             "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"].clone()}
     return step, tensors["losses"].tolist()
+
+
+def checkpoint_meta(checkpoint_dir: Path) -> dict:
+    """The JSON facts of the checkpoint in ``checkpoint_dir`` ({} when there is none)."""
+    path = Path(checkpoint_dir) / CHECKPOINT_META
+    return json.loads(path.read_text()) if path.exists() else {}
 
 
 def resume(checkpoint_dir: Path, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer,

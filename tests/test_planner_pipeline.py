@@ -1,7 +1,9 @@
-"""The whole graph on the tiny profile: data stages for every task, planner (base + LoRA), edits, the
-edit filter and mixed dataset, the three predictor variants and the closed-loop table (lift only)."""
+"""The whole graph on the tiny profile: data stages for every task, planner (base + LoRA), the video
+baseline, edits, the edit filter and mixed dataset, the three predictor variants, the closed-loop
+table (lift only) and the report, opened in headless Chromium."""
 
 import json
+from pathlib import Path
 
 import pytest
 from dagster import DagsterInstance
@@ -81,3 +83,86 @@ def test_predictor_variants_and_closed_loop_table(pipeline):
     assert manifest["inputs"]["trained_predictor[lift|mix]"] == store.data_version("trained_predictor", "lift|mix")
     # the profile runs the predictor stage on lift only
     assert not store.path("trained_predictor", "can|mix").exists()
+
+
+def test_video_baseline_metrics_and_latency(pipeline):
+    store, _ = pipeline
+    model = store.manifest("video_baseline_model", None)
+    assert model["inputs"]["planner_lora"] == store.data_version("planner_lora", None)
+    assert (store.path("video_baseline_model", None) / "wan_tiny.safetensors").exists()
+    for task in ("lift", "can", "square"):
+        rows = json.loads((store.path("video_baseline", task) / "metrics.json").read_text())
+        methods = {r["method"] for r in rows}
+        assert {"wan-tiny+arrow", "wan-tiny (language only)", "kontext-tiny+arrow", "identity"} <= methods
+        assert all(0 <= r["ssim"] <= 1 and r["lpips"] is None and r["lpips_unavailable"] for r in rows)
+        latency_rows = json.loads((store.path("video_baseline", task) / "latency.json").read_text())
+        latency = {r["method"]: r for r in latency_rows}
+        assert latency["wan-tiny"]["seconds_per_plan"] > 0 and latency["kontext-tiny"]["seconds_per_plan"] > 0
+        clips = load_file(str(store.path("video_baseline", task) / "video.safetensors"))
+        assert clips["clips_with_arrow"].shape[1] == 2  # tiny profile: 3-frame clips = condition + 2 generated
+        assert clips["plans"].shape[:2] == clips["editor_plans"].shape[:2]
+
+
+def test_success_curve_from_snapshots(pipeline):
+    store, _ = pipeline
+    snapshot = store.path("trained_predictor", "lift|mix") / "snapshots" / "step-000002"
+    assert (snapshot / "model.safetensors").exists()
+    assert not (store.path("trained_predictor", "lift|real") / "snapshots").exists()
+    curve = json.loads((store.path("closed_loop_eval", "lift") / "success_curve.json").read_text())
+    assert [c["step"] for c in curve] == [2, 3] and all(c["trials"] == 1 for c in curve)
+
+
+def test_report_json_has_every_table_and_lineage(pipeline):
+    store, _ = pipeline
+    latest = Path(store.root) / "reports" / "latest"
+    assert latest.is_symlink() and (latest / "report.html").exists()
+    report = json.loads((latest / "report.json").read_text())
+    kf = report["keyframe_metrics"]
+    assert {(r["dataset"], r["method"]) for r in kf} >= {(f"robomimic-{t}", m) for t in ("lift", "can", "square")
+                                                         for m in ("wan-tiny+arrow", "kontext-tiny+arrow",
+                                                                   "kontext-tiny (language only)", "identity")}
+    assert all(set(r) >= {"dataset", "split", "method", "mse", "psnr", "ssim", "lpips", "task_state_error"} for r in kf)
+    sr = report["success_rates"]
+    assert {(r["variant"], r["target"]) for r in sr if r["mode"] == "one-shot"} == {
+        (v, t) for v in ("real", "gen", "mix") for t in ("generated", "real")}
+    assert all(set(r) >= {"task", "variant", "target", "trials", "successes", "success_rate", "endpoint_mse"}
+               for r in sr)
+    assert {r["method"] for r in report["latency"]} == {"wan-tiny", "kontext-tiny"}
+    assert all(r["device"] == "cpu" for r in report["latency"])
+    lineage = report["lineage"]
+    assert lineage["trained_predictor[lift|mix]"]["data_version"] == store.data_version("trained_predictor", "lift|mix")
+    assert lineage["closed_loop_eval[lift]"]["run_id"]  # the Dagster run that produced Table 2
+    for row in kf + sr + report["latency"]:
+        assert row["source"] in lineage, row["source"]  # every number is traceable
+
+
+def test_report_opens_in_headless_chromium(pipeline, tmp_path):
+    """Debian's chromium, started by the test through Playwright: every picture and animation loads,
+    the tables are there; a screenshot is saved."""
+    import shutil
+
+    browser_path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser_path is None:
+        pytest.fail("chromium is not installed (scripts/setup.sh installs Debian's chromium)")
+    from playwright.sync_api import sync_playwright
+
+    store, _ = pipeline
+    page_path = Path(store.root) / "reports" / "latest" / "report.html"
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=browser_path, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync"])
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.goto(page_path.resolve().as_uri(), wait_until="load")
+        images = page.evaluate("""() => Array.from(document.images).map(
+            i => ({alt: i.alt, ok: i.complete && i.naturalWidth > 0, type: i.src.slice(5, 15)}))""")
+        tables = page.evaluate("""() => Object.fromEntries(Array.from(document.querySelectorAll('table')).map(
+            t => [t.id, t.querySelectorAll('tbody tr').length]))""")
+        page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
+        browser.close()
+    assert images and all(i["ok"] for i in images), [i for i in images if not i["ok"]]
+    assert any(i["type"].startswith("image/webp") for i in images)  # the rollout animations
+    assert any(i["type"].startswith("image/png") for i in images)
+    for table in ("keyframe-metrics", "success-rates", "latency", "filter-stats", "lineage-table"):
+        assert tables.get(table, 0) > 0, (table, tables)
+    assert (tmp_path / "report.png").stat().st_size > 10_000

@@ -256,7 +256,7 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
         _init_worker(*init)
         for seed in tqdm(seeds, desc=f"{task} trials"):
             results += _run_seed(seed, trials_for_seed(seed), str(video_dir) if video_dir else None)
-        return results
+        return _ordered(results)
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                 initargs=init) as pool:
         futures = {pool.submit(_run_seed, s, trials_for_seed(s), str(video_dir) if video_dir else None): s
@@ -266,4 +266,9 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
             if log and (i + 1) % 10 == 0:
                 done = [r for r in results if "success" in r]
                 log(f"{task}: {i + 1}/{len(seeds)} seeds, {sum(r['success'] for r in done)}/{len(done)} successes")
+    return _ordered(results)
+
+
+def _ordered(results: list[dict]) -> list[dict]:
+    # one order whatever the worker count or completion order, so trials.json is reproducible
     return sorted(results, key=lambda r: (r["seed"], r.get("variant", ""), r.get("target", ""), r.get("mode", "")))

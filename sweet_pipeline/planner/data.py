@@ -1,9 +1,10 @@
-"""Training samples for the editor: (condition frame, plain source, target, prompt) batches.
+"""Training samples for the editor and the video baseline: (condition frame, plain source, target, prompt) batches.
 
 - ``FramePairSampler``: temporally related frame pairs from whole episodes (how editing models are
   pre-trained): a source frame and a later frame of the same subtask, with that subtask's prompt
   and the cue of the gripper's motion between them. Used for the base editor.
 - ``TransitionSampler``: the annotated keyframe transitions (the planner LoRA's data).
+- ``ClipSampler``: dense clips ending at a keyframe (the video baseline's data).
 Both apply arrow dropout: with probability p the condition is the plain frame (text is kept).
 """
 
@@ -70,24 +71,66 @@ class FramePairSampler:
         cond, src, tgt, prompts = [], [], [], []
         for _ in range(batch_size):
             e = int(rng.integers(len(self.episodes)))
-            episode, ann, pts = self.episodes[e], self.annotations[e], self.points[e]
+            episode, ann = self.episodes[e], self.annotations[e]
             tr = ann.transitions[int(rng.integers(len(ann.transitions)))]
             a = int(rng.integers(tr.start_frame, tr.end_frame))
             b = tr.end_frame if rng.random() < self.keyframe_bias else int(rng.integers(a + 1, tr.end_frame + 1))
-            source = episode.images[a]
-            if rng.random() < self.arrow_dropout:
-                condition = source
-            else:
-                cmd = episode.gripper_command
-                moved = float(np.linalg.norm(pts[b] - pts[a]))
-                condition = draw_cue(source, tuple(pts[a]), tuple(pts[b]),
-                                     gripper_transition(gripper_closed(cmd[a]), gripper_closed(cmd[b])),
-                                     "circle" if moved < CIRCLE_THRESHOLD else "arrow")
-            cond.append(condition)
-            src.append(source)
-            tgt.append(episode.images[b])
+            cond.append(self._condition(rng, e, a, b))
+            src.append(episode.images[a])
+            tgt.append(self._target(episode, a, b))
             prompts.append(tr.prompt)
         return EditBatch(np.stack(cond), np.stack(src), np.stack(tgt), prompts)
+
+    def _target(self, episode: Episode, a: int, b: int) -> np.ndarray:
+        return episode.images[b]
+
+    def _condition(self, rng: np.random.Generator, e: int, a: int, b: int) -> np.ndarray:
+        """Frame a with the cue of the gripper's motion a -> b drawn on it, or plain (arrow dropout)."""
+        episode, pts = self.episodes[e], self.points[e]
+        source = episode.images[a]
+        if rng.random() < self.arrow_dropout:
+            return source
+        cmd = episode.gripper_command
+        moved = float(np.linalg.norm(pts[b] - pts[a]))
+        return draw_cue(source, tuple(pts[a]), tuple(pts[b]),
+                        gripper_transition(gripper_closed(cmd[a]), gripper_closed(cmd[b])),
+                        "circle" if moved < CIRCLE_THRESHOLD else "arrow")
+
+
+class ClipSampler(FramePairSampler):
+    """Dense clips for the video baseline: from a start frame a (the transition's start keyframe, or a
+    random frame inside it, as for the base editor's pairs) to the transition's end keyframe, the
+    ``clip_frames - 1`` frames after a, evenly spaced, the last being the end keyframe. The batch's
+    target is (B, clip_frames - 1, H, W, 3); the condition is frame a with its cue (or plain)."""
+
+    def __init__(self, episodes: list[Episode], annotations: list[EpisodeAnnotation], camera_matrix: np.ndarray,
+                 clip_frames: int, arrow_dropout: float = 0.5, keyframe_bias: float = 0.5) -> None:
+        super().__init__(episodes, annotations, camera_matrix, arrow_dropout)
+        if clip_frames < 2:
+            raise ValueError(f"clip_frames must be >= 2 (condition + at least one generated frame), got {clip_frames}")
+        self.clip_frames = clip_frames
+        self.start_bias = keyframe_bias  # probability that a clip starts at the start keyframe
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> EditBatch:
+        cond, src, tgt, prompts = [], [], [], []
+        for _ in range(batch_size):
+            e = int(rng.integers(len(self.episodes)))
+            episode, ann = self.episodes[e], self.annotations[e]
+            tr = ann.transitions[int(rng.integers(len(ann.transitions)))]
+            a = tr.start_frame if rng.random() < self.start_bias else int(rng.integers(tr.start_frame, tr.end_frame))
+            cond.append(self._condition(rng, e, a, tr.end_frame))
+            src.append(episode.images[a])
+            tgt.append(self._target(episode, a, tr.end_frame))
+            prompts.append(tr.prompt)
+        return EditBatch(np.stack(cond), np.stack(src), np.stack(tgt), prompts)
+
+    def _target(self, episode: Episode, a: int, b: int) -> np.ndarray:
+        return episode.images[clip_indices(a, b, self.clip_frames)[1:]]
+
+
+def clip_indices(a: int, b: int, clip_frames: int) -> np.ndarray:
+    """Frame indices of a clip from a to b: ``clip_frames`` evenly spaced, first a, last b."""
+    return np.linspace(a, b, clip_frames).round().astype(int)
 
 
 class MixedSampler:
@@ -97,8 +140,8 @@ class MixedSampler:
         self.samplers = samplers
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> EditBatch:
-        parts = [s.sample(rng, batch_size // len(self.samplers) + (i < batch_size % len(self.samplers)))
-                 for i, s in enumerate(self.samplers)]
-        parts = [p for p in parts if len(p.prompts)]
+        counts = [batch_size // len(self.samplers) + (i < batch_size % len(self.samplers))
+                  for i in range(len(self.samplers))]
+        parts = [s.sample(rng, n) for s, n in zip(self.samplers, counts) if n]
         return EditBatch(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("condition", "source", "target")),
                          [x for p in parts for x in p.prompts])

@@ -64,7 +64,8 @@ def _lr_at(cfg: PredictorTrainConfig, step: int) -> float:
 
 
 def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: str, cfg: PredictorTrainConfig,
-                    checkpoint_dir: Path, log: Callable[[str], None] | None = None, progress: bool = True) -> dict:
+                    checkpoint_dir: Path, log: Callable[[str], None] | None = None, progress: bool = True,
+                    on_step: Callable[[int], None] | None = None) -> dict:
     """DDPM training of ``policy`` on one goal variant; resumes from ``checkpoint_dir``.
 
     Batch ``step`` comes from an RNG seeded by (seed, step), and torch's global RNG (random crops,
@@ -92,6 +93,8 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
                     f"{time.perf_counter() - t0:.0f} s")
         if progress and step % 20 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+        if on_step:
+            on_step(step + 1)  # e.g. a snapshot for the success-vs-training-step curve
     policy.eval()
     return {"losses": losses, "seconds": time.perf_counter() - t0, "resumed_from": start, "config": asdict(cfg)}
 

@@ -1,0 +1,304 @@
+"""Stage 9: the evaluation report: one HTML page a person reads in a browser, and report.json with the
+same numbers, at $SWEET_HOME/reports/<run id>/ (and reports/latest). Gathers whatever the run
+materialised: Table 1 from the video baseline (or the planner's edits), Table 2 from the closed-loop
+evaluation, cost, filter statistics, pictures, and the lineage of every number."""
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from dagster import (
+    AssetExecutionContext,
+    AssetKey,
+    AssetRecordsFilter,
+    DataVersion,
+    MaterializeResult,
+    MetadataValue,
+    asset,
+)
+
+from assets.annotations import ANNOTATIONS_FILE
+from assets.annotations import ASSET as ANNOTATIONS
+from assets.arrow_frames import ASSET as ARROWS
+from assets.closed_loop import ASSET as CLOSED_LOOP
+from assets.closed_loop import CURVE_FILE, TABLE_FILE
+from assets.closed_loop import RESULTS_FILE as TRIALS_FILE
+from assets.episodes import ASSET as EPISODES
+from assets.episodes import DATASET_DIR
+from assets.filtered_edits import ASSET as FILTER
+from assets.mixed_dataset import ASSET as MIXED
+from assets.planner import BASE, EDITS, LORA, PROBE
+from assets.predictor import ASSET as PREDICTOR
+from assets.predictor import predictor_key
+from assets.video_baseline import ASSET as VIDEO
+from assets.video_baseline import LATENCY_FILE, METRICS_FILE
+from assets.video_baseline import MODEL as VIDEO_MODEL
+from resources import ArtifactStore, SweetConfig
+from sweet_pipeline.data.lerobot_io import read_episodes
+from sweet_pipeline.evaluation.report import (
+    Figure,
+    ReportContent,
+    bar_plot,
+    line_plot,
+    png_bytes,
+    video_to_webp,
+    write_report,
+)
+from sweet_pipeline.keyframes.annotation_io import load_annotations
+from sweet_pipeline.keyframes.arrows import draw_transition, keyframe_strip
+from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
+from sweet_pipeline.tasks import TASK_NAMES
+
+ASSET = "evaluation_report"
+CODE_VERSION = "report-1"
+PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, VIDEO, FILTER, MIXED, CLOSED_LOOP]
+SHARED = [BASE, LORA, VIDEO_MODEL]
+
+
+def _key(name: str, partition: str | None) -> str:
+    return f"{name}[{partition}]" if partition else name
+
+
+def _materialised(store: ArtifactStore, name: str, partition: str | None) -> bool:
+    return (store.path(name, partition) / "_sweet_manifest.json").exists()
+
+
+def _lineage(context: AssetExecutionContext, store: ArtifactStore) -> dict[str, dict]:
+    """asset key -> data version, code version, inputs (from the store's manifests) and the Dagster run
+    that materialised it (from the instance's event log)."""
+    entries = [(n, t) for n in PER_TASK for t in TASK_NAMES] + [(n, None) for n in SHARED]
+    entries += [(PREDICTOR, predictor_key(t, v)) for t in TASK_NAMES for v in VARIANTS]
+    lineage = {}
+    for name, partition in entries:
+        if not _materialised(store, name, partition):
+            continue
+        manifest = store.manifest(name, partition)
+        run_id = None
+        try:
+            records = context.instance.fetch_materializations(
+                AssetRecordsFilter(asset_key=AssetKey(name), asset_partitions=[partition] if partition else None),
+                limit=1).records
+            run_id = records[0].run_id if records else None
+        except Exception as exc:  # an instance without this asset's history: say so, keep the versions
+            context.log.warning(f"no run id for {_key(name, partition)}: {exc}")
+        lineage[_key(name, partition)] = {
+            "data_version": manifest.get("data_version"), "code_version": manifest.get("code_version"),
+            "run_id": run_id, "inputs": manifest.get("inputs", {}),
+            "created": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(manifest.get("created_unix", 0)))}
+    return lineage
+
+
+def _keyframe_rows(store: ArtifactStore) -> list[dict]:
+    rows = []
+    for task in TASK_NAMES:
+        # the video baseline's rows hold every method measured in one run; else the planner's own
+        for name in (VIDEO, EDITS):
+            path = store.path(name, task) / METRICS_FILE
+            if path.exists():
+                for r in json.loads(path.read_text()):
+                    rows.append({"dataset": f"robomimic-{task}", "split": r.get("split", "heldout"),
+                                 "method": r["method"], "mse": r["mse"], "psnr": r["psnr"], "ssim": r["ssim"],
+                                 "lpips": r.get("lpips"), "lpips_unavailable": r.get("lpips_unavailable"),
+                                 "task_state_error": r.get("task_state_error"),
+                                 "gripper_state_agreement": r.get("gripper_state_agreement"), "n": r.get("n"),
+                                 "source": _key(name, task)})
+                break
+    return rows
+
+
+def _plan_strips(store: ArtifactStore, task: str, max_episodes: int = 2) -> list[Figure]:
+    """Ground truth vs planner vs video baseline keyframes (with the cues) for held-out episodes."""
+    from safetensors.numpy import load_file
+
+    if not _materialised(store, VIDEO, task):
+        return []
+    index = json.loads((store.path(VIDEO, task) / "index.json").read_text())
+    arrays = load_file(str(store.path(VIDEO, task) / "video.safetensors"))
+    episodes = {e.meta["episode_index"]: e for e in read_episodes(store.path(EPISODES, task) / DATASET_DIR, task)}
+    _, annotations = load_annotations(store.path(ANNOTATIONS, task) / ANNOTATIONS_FILE)
+    by_index = {a.episode_index: a for a in annotations}
+    figures = []
+    for j, episode_index in enumerate(index["plan_episodes"][:max_episodes]):
+        ep, ann = episodes[episode_index], by_index[episode_index]
+        truth = [ep.images[k] for k in ann.keyframe_indices]
+        cues = [ep.images[0]] + [draw_transition(ep.images[tr.start_frame], tr) for tr in ann.transitions]
+        n = len(truth)
+        rows = [keyframe_strip(cues, ["o0"] + [f"cue {m + 1}" for m in range(n - 1)]),
+                keyframe_strip(truth, [f"truth k{m}" for m in range(n)]),
+                keyframe_strip(list(arrays["editor_plans"][j]), [f"kontext-tiny k{m}" for m in range(n)]),
+                keyframe_strip(list(arrays["plans"][j]), [f"wan-tiny k{m}" for m in range(n)])]
+        figures.append(Figure(f"{task}: held-out episode {episode_index}", png_bytes(np.concatenate(rows, 0)),
+                              caption="rows: the cue drawn on each true source keyframe; true keyframes; the "
+                              "planner's successive plan; the video baseline's plan (last frame of each clip)"))
+    return figures
+
+
+def _rollout_figures(store: ArtifactStore, task: str) -> list[Figure]:
+    trials_path = store.path(CLOSED_LOOP, task) / TRIALS_FILE
+    if not trials_path.exists():
+        return []
+    figures, seen = [], set()
+    for trial in json.loads(trials_path.read_text()):
+        cell = (trial["variant"], trial["target"], trial["mode"])
+        if not trial.get("video") or cell in seen:
+            continue
+        seen.add(cell)
+        webp = video_to_webp(store.path(CLOSED_LOOP, task) / trial["video"])
+        outcome = "success" if trial["success"] else "failure"
+        figures.append(Figure(f"{task} seed {trial['seed']}: {cell[0]}-trained, {cell[1]} targets, {cell[2]}",
+                              webp, mime="image/webp", section="rollouts",
+                              caption=f"{outcome}; left: agentview camera, right: current target keyframe"))
+    return figures
+
+
+def _loss_curves(store: ArtifactStore) -> list[Figure]:
+    figures = []
+    editors = {}
+    for name, label in ((BASE, "kontext-tiny base"), (LORA, "kontext-tiny LoRA"), (VIDEO_MODEL, "wan-tiny")):
+        path = store.path(name, None) / "training.json"
+        if path.exists():
+            editors[label] = json.loads(path.read_text())["losses"]
+    if editors:
+        figures.append(Figure("editor and video-baseline training loss", line_plot(editors, "training loss (x0 MSE)",
+                                                                                   "step", "loss"), section="plots"))
+    for task in TASK_NAMES:
+        curves = {}
+        for v in VARIANTS:
+            path = store.path(PREDICTOR, predictor_key(task, v)) / "training.json"
+            if path.exists():
+                curves[v] = json.loads(path.read_text())["losses"]
+        if curves:
+            figures.append(Figure(f"{task}: predictor training loss", line_plot(curves, f"{task} predictor loss",
+                                                                                "step", "loss"), section="plots"))
+    return figures
+
+
+def _success_figures(store: ArtifactStore, success_rows: list[dict]) -> list[Figure]:
+    figures = []
+    for task in TASK_NAMES:
+        rows = [r for r in success_rows if r["task"] == task]
+        if rows:
+            figures.append(Figure(f"{task}: success rate (95% Wilson CI)", bar_plot(rows, f"{task} closed loop"),
+                                  section="plots"))
+        curve_path = store.path(CLOSED_LOOP, task) / CURVE_FILE
+        if curve_path.exists():
+            curve = json.loads(curve_path.read_text())
+            steps = [c["step"] for c in curve]
+            figures.append(Figure(
+                f"{task}: success vs training step (Mix-trained, generated targets, {curve[0]['trials']} seeds each)",
+                _curve_plot(steps, [100 * c["success_rate"] for c in curve],
+                            [(100 * c["ci_low"], 100 * c["ci_high"]) for c in curve]), section="plots"))
+    return figures
+
+
+def _curve_plot(steps: list[int], rates: list[float], cis: list[tuple[float, float]]) -> bytes:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 3.2), dpi=100)
+    lo, hi = np.array(cis).T
+    ax.fill_between(steps, lo, hi, alpha=0.2)
+    ax.plot(steps, rates, marker="o")
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("predictor training step")
+    ax.set_ylabel("success %")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _cost_rows(store: ArtifactStore) -> list[dict]:
+    rows = []
+    for name, what in ((BASE, "kontext-tiny base training"), (LORA, "kontext-tiny LoRA training"),
+                       (VIDEO_MODEL, "wan-tiny training")):
+        path = store.path(name, None) / "training.json"
+        if path.exists():
+            summary = json.loads(path.read_text())
+            rows.append({"what": f"{what} ({summary.get('steps_done', len(summary['losses']))} steps)",
+                         "value": float(summary.get("total_seconds", summary["seconds"])), "unit": "s",
+                         "source": name})
+    for task in TASK_NAMES:
+        for v in VARIANTS:
+            key = predictor_key(task, v)
+            path = store.path(PREDICTOR, key) / "training.json"
+            if path.exists():
+                summary = json.loads(path.read_text())
+                rows.append({"what": f"{task} {v} predictor training ({len(summary['losses'])} steps)",
+                             "value": float(summary["seconds"]), "unit": "s", "source": _key(PREDICTOR, key)})
+        path = store.path(CLOSED_LOOP, task) / TRIALS_FILE
+        if path.exists():
+            trials = json.loads(path.read_text())
+            rows.append({"what": f"{task} closed-loop trial (mean of {len(trials)})",
+                         "value": float(np.mean([t["seconds"] for t in trials])), "unit": "s per trial",
+                         "source": _key(CLOSED_LOOP, task)})
+    return rows
+
+
+@asset(
+    name=ASSET, deps=[EDITS, VIDEO, FILTER, PREDICTOR, CLOSED_LOOP, VIDEO_MODEL], code_version=CODE_VERSION,
+    group_name="evaluation", kinds={"html"},
+    description="The evaluation report: Table 1 (keyframe metrics: video baseline, planner with/without cue, "
+    "identity, nearest keyframe), Table 2 (success with Wilson CIs), cost, filter statistics, plan strips, rollout "
+    "animations, training and success plots, and the lineage (data/code versions, Dagster run) of every number. "
+    "Written to $SWEET_HOME/reports/<run id>/report.{html,json} and reports/latest.",
+)
+def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    keyframe_rows = _keyframe_rows(store)
+    success_rows, latency_rows, filter_rows = [], [], []
+    for task in TASK_NAMES:
+        path = store.path(CLOSED_LOOP, task) / TABLE_FILE
+        if path.exists():
+            success_rows += [{**r, "source": _key(CLOSED_LOOP, task)} for r in json.loads(path.read_text())]
+        path = store.path(VIDEO, task) / LATENCY_FILE
+        if path.exists():
+            latency_rows += [{**r, "source": _key(VIDEO, task)} for r in json.loads(path.read_text())]
+        path = store.path(FILTER, task) / "filter.json"
+        if path.exists():
+            f = json.loads(path.read_text())
+            filter_rows.append({"task": task, **f["summary"], "true_keyframes_passed": f["true_keyframes"]["passed"],
+                                "thresholds": f["thresholds"], "source": _key(FILTER, task)})
+    figures = []
+    for task in TASK_NAMES:
+        figures += _plan_strips(store, task)
+    for task in TASK_NAMES:
+        figures += _rollout_figures(store, task)
+    figures += _loss_curves(store) + _success_figures(store, success_rows)
+    notes = [f"Tasks without a closed-loop evaluation in this profile: "
+             f"{', '.join(t for t in TASK_NAMES if t not in sweet_config.predictor_tasks) or 'none'}."]
+    content = ReportContent(
+        run_id=context.run_id, profile=sweet_config.profile,
+        created=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), keyframe_metrics=keyframe_rows,
+        success_rates=success_rows, latency=latency_rows, filter_stats=filter_rows, lineage=_lineage(context, store),
+        cost=_cost_rows(store), notes=notes)
+    report_dir = write_report(Path(store.root), content, figures)
+    inputs = {k: v["data_version"] for k, v in content.lineage.items()}
+    with store.write(ASSET, None, inputs=inputs, code_version=CODE_VERSION) as tmp:
+        (tmp / "report.json").write_text((report_dir / "report.json").read_text())
+        (tmp / "report.html").write_text((report_dir / "report.html").read_text())
+    context.log.info(f"report: {report_dir / 'report.html'} ({len(figures)} pictures)")
+    headline = {}
+    for r in success_rows:
+        if r.get("mode") == "one-shot":
+            headline[f"success_{r['task']}_{r['variant']}_{r['target']}"] = MetadataValue.float(
+                round(r["success_rate"], 4))
+    for r in keyframe_rows:
+        if r["method"] in ("wan-tiny+arrow", "kontext-tiny+arrow"):
+            headline[f"ssim_{r['dataset']}_{r['method'].split('+')[0]}"] = MetadataValue.float(round(r["ssim"], 4))
+    for r in latency_rows:
+        headline[f"seconds_per_plan_{r['task']}_{r['method']}"] = MetadataValue.float(round(r["seconds_per_plan"], 3))
+    return MaterializeResult(
+        data_version=DataVersion(store.data_version(ASSET, None)),
+        metadata={"report": MetadataValue.path(str(report_dir / "report.html")),
+                  "report_json": MetadataValue.path(str(report_dir / "report.json")),
+                  "latest": MetadataValue.path(str(Path(store.root) / "reports" / "latest" / "report.html")),
+                  "pictures": len(figures), "keyframe_rows": len(keyframe_rows), "success_rows": len(success_rows),
+                  **headline},
+    )
