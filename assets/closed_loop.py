@@ -17,7 +17,7 @@ from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 
 ASSET = "closed_loop_eval"
-CODE_VERSION = "closed-loop-1"
+CODE_VERSION = "closed-loop-2"  # 2: success-vs-step curve from the Mix snapshots
 RESULTS_FILE = "trials.json"
 TABLE_FILE = "success_rates.json"
 CURVE_FILE = "success_curve.json"  # success vs training step of the Mix predictor (its snapshots)

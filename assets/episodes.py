@@ -54,9 +54,9 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     spec = get_task_spec(task)
     sim = make_env(spec, sweet_config.image_size)
     stats = {"attempts": 0, "kept": 0, "sim_s": 0.0, "render_s": 0.0, "lengths": [], "seeds": [], "split": []}
-    quotas = [("train", sweet_config.seed_base, sweet_config.episodes_per_task),
+    quotas = [("train", sweet_config.seed_base, sweet_config.episodes_for(task)),
               ("heldout", HELD_OUT_SEED_BASE, sweet_config.heldout_per_task)]
-    total = sweet_config.episodes_per_task + sweet_config.heldout_per_task
+    total = sweet_config.episodes_for(task) + sweet_config.heldout_per_task
 
     def successful_episodes():
         for split, first_seed, wanted in quotas:

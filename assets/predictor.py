@@ -32,7 +32,7 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
 )
 
 ASSET = "trained_predictor"
-CODE_VERSION = "predictor-1"
+CODE_VERSION = "predictor-2"  # 2: keeps snapshots for the success curve
 SNAPSHOTS_DIR = "snapshots"  # <artifact>/snapshots/step-NNNNNN: lerobot-format intermediate policies
 variant_partitions = StaticPartitionsDefinition(list(VARIANTS))
 predictor_partitions = MultiPartitionsDefinition({"task": task_partitions, "variant": variant_partitions})

@@ -20,6 +20,8 @@ class SweetConfig(ConfigurableResource):
 
     profile: str = Field(default=DEFAULT_PROFILE, description="profile name (tiny, cpu, paper)")
     episodes_per_task: int = Field(description="successful scripted demonstrations to keep per task")
+    task_episodes: dict[str, int] = Field(default={}, description="per-task override of episodes_per_task "
+                                          "(e.g. more Lift demonstrations for the predictor)")
     image_size: int = Field(description="agentview side in pixels (square), stored in the dataset")
     heldout_per_task: int = Field(default=0, description="extra episodes from held-out seeds, for evaluation only")
     seed_base: int = Field(default=1000, description="first reset seed of the training episodes")
@@ -89,9 +91,9 @@ class SweetConfig(ConfigurableResource):
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")
 
-    @property
-    def max_attempts(self) -> int:
-        return max(self.episodes_per_task, int(self.episodes_per_task * self.max_attempts_factor))
+    def episodes_for(self, task: str) -> int:
+        """Training demonstrations kept for ``task``."""
+        return self.task_episodes.get(task, self.episodes_per_task)
 
 
 def load_profile(name: str | None = None) -> SweetConfig:
