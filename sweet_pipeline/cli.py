@@ -154,7 +154,8 @@ def _rollout(args: argparse.Namespace) -> int:
         planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None)
     sim = make_env(spec, args.image_size)
     result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
-                       video=Path(args.video) if args.video else None, expert_noise=args.expert_noise)
+                       video=Path(args.video) if args.video else None, expert_noise=args.expert_noise,
+                       cues=args.cues)
     endpoint = "n/a" if result.endpoint_mse is None else f"{1e4 * result.endpoint_mse:.2f} cm^2"
     print(f"{spec.name} seed {args.seed} ({args.target} targets, {args.mode}, predictor {predictor_dir}): "
           f"{'SUCCESS' if result.success else 'failure'} after {result.steps} steps; endpoint MSE {endpoint}; "
@@ -238,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--mode", default="one-shot", choices=["one-shot", "feedback"],
                     help="plan once from the first frame (default), or replan each next keyframe from the "
                     "actual frame after every subgoal")
+    ro.add_argument("--cues", default="expert", choices=["expert", "scene", "none"],
+                    help="cues of the generated plan: the seed's expert path (default, the tables' protocol), "
+                    "computed from the object and target poses (the user-specified mode), or none (language only)")
     ro.add_argument("--video", default=None, help="write an MP4 of the agentview camera with the target keyframe "
                     "beside it")
     ro.add_argument("--image-size", type=int, default=128, help="camera side in pixels; must be the planner's "

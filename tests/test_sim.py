@@ -44,3 +44,25 @@ def test_pick_place_experts_succeed(task):
             assert np.ptp(episode.gripper_command) == 2.0
     finally:
         sim.close()
+
+
+@pytest.mark.parametrize("task", ["lift", "can", "square"])
+def test_scene_cues_point_where_the_expert_goes(task):
+    """The user-specified cue mode in simulation: cues computed from the object and target poses end
+    near the gripper's image position at the keyframes of an expert run from the same state."""
+    from sweet_pipeline.evaluation.closed_loop import cue_steps, expert_reference
+
+    sim = make_env(get_task_spec(task), 64)
+    try:
+        reference = expert_reference(sim, 1000, noise_std=0.0)
+        obs = warm_up(sim, 1000)
+        steps = cue_steps(sim, obs, reference, "scene")
+        truth = [t.end_point for t in reference.annotation.transitions]
+        assert len(steps) == sim.spec.editing_horizon
+        for step, true_end, kf in zip(steps, truth, sim.spec.keyframes):
+            assert step.arrow.gripper_transition == kf.gripper_transition
+            assert np.linalg.norm(np.subtract(step.arrow.end_point, true_end)) < 0.05, (task, step.prompt)
+        assert steps[-1].arrow.cue == ("circle" if task != "lift" else "arrow")
+        assert [s.arrow for s in cue_steps(sim, obs, reference, "none")] == [None] * len(steps)
+    finally:
+        sim.close()

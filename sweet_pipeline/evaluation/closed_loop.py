@@ -24,13 +24,14 @@ import numpy as np
 import torch
 
 from sweet_pipeline.keyframes.annotate import EpisodeAnnotation, annotate_from_phases
-from sweet_pipeline.planner.arrow_providers import from_annotation
+from sweet_pipeline.planner.arrow_providers import from_annotation, from_scene, language_only
 from sweet_pipeline.planner.base import ArrowCue, PlanStep, edit, plan
 from sweet_pipeline.sim.env import SimEnv, project_points
-from sweet_pipeline.sim.rollout import observation_arrays, run_expert, warm_up
+from sweet_pipeline.sim.rollout import observation_arrays, run_expert, scene_gripper_points, warm_up
 
 TARGET_TYPES = ("generated", "real")
 MODES = ("one-shot", "feedback")
+CUE_SOURCES = ("expert", "scene", "none")  # the seed's expert path, the scene's poses, language only
 
 
 @dataclass
@@ -99,9 +100,24 @@ def _state(obs: dict, sim: SimEnv) -> np.ndarray:
     return np.concatenate([o["eef_pos"], o["eef_quat"], o["gripper_qpos"]]).astype(np.float32)
 
 
-def plan_targets(planner, o0: np.ndarray, reference: Reference, seed: int) -> list[np.ndarray]:
-    """One-shot plan k_1..k_M from the first observation, cues from the seed's expert path."""
-    return plan(planner, o0, from_annotation(reference.annotation), seed=seed)[1:]
+def plan_targets(planner, o0: np.ndarray, reference: Reference, seed: int,
+                 steps: list[PlanStep] | None = None) -> list[np.ndarray]:
+    """One-shot plan k_1..k_M from the first observation; cues from the seed's expert path unless
+    ``steps`` are given."""
+    return plan(planner, o0, steps or from_annotation(reference.annotation), seed=seed)[1:]
+
+
+def cue_steps(sim: SimEnv, obs: dict, reference: Reference, cues: str = "expert") -> list[PlanStep]:
+    """The plan's prompts and cues: ``expert`` = the seed's recorded expert path (the protocol of the
+    tables), ``scene`` = computed from the object and target poses now (the user-specified mode in
+    simulation), ``none`` = language only."""
+    if cues == "expert":
+        return from_annotation(reference.annotation)
+    if cues == "scene":
+        return from_scene(sim.spec, scene_gripper_points(sim, obs))
+    if cues == "none":
+        return language_only(sim.spec)
+    raise ValueError(f"cues must be one of {CUE_SOURCES}; got {cues!r}")
 
 
 def _replan_step(planner, sim: SimEnv, frame: np.ndarray, eef: np.ndarray, step: PlanStep, seed: int) -> np.ndarray:
@@ -117,7 +133,7 @@ def _replan_step(planner, sim: SimEnv, frame: np.ndarray, eef: np.ndarray, step:
 def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner=None, mode: str = "one-shot",
               reference: Reference | None = None, video: Path | None = None, sample_seed: int = 0,
               expert_noise: float = 0.08, plan: list[np.ndarray] | None = None,
-              plan_seconds: float = 0.0) -> TrialResult:
+              plan_seconds: float = 0.0, cues: str = "expert") -> TrialResult:
     """One closed-loop trial. ``policy`` is a :class:`GoalPolicy`; ``planner`` is needed for generated
     targets (unless the one-shot ``plan`` k_1..k_M of this seed is given) and for the feedback mode."""
     if target not in TARGET_TYPES or mode not in MODES:
@@ -129,15 +145,15 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
     reference = reference or expert_reference(sim, seed, expert_noise)
     obs = warm_up(sim, seed)
     frame = sim.render()
+    steps_plan = cue_steps(sim, obs, reference, cues)
     if target == "real":
         targets, plan_seconds = list(reference.keyframes[1:]), 0.0
     elif plan is not None:
         targets = list(plan)
     else:
         t0 = time.perf_counter()
-        targets = plan_targets(planner, frame, reference, seed=sample_seed)
+        targets = plan_targets(planner, frame, reference, seed=sample_seed, steps=steps_plan)
         plan_seconds = time.perf_counter() - t0
-    steps_plan = from_annotation(reference.annotation)
     gen = torch.Generator().manual_seed(sample_seed * 100_003 + seed)
     writer = _Video(video, sim.image_size) if video else None
     n_exec = policy.settings.n_action_steps

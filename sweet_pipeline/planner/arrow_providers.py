@@ -1,4 +1,5 @@
-"""Where cues come from at planning time: recorded annotations, a user's image points, or none."""
+"""Where cues come from at planning time: recorded annotations, a user's image points, the scene's
+poses in simulation (``from_scene``: the user-specified mode computed from object and target), or none."""
 
 from __future__ import annotations
 
@@ -39,3 +40,14 @@ def from_user_points(spec: TaskSpec, points: list[tuple[float, float, float, flo
                            "circle" if moved < CIRCLE_THRESHOLD else "arrow")
         steps.append(PlanStep(prompt, cue))
     return steps
+
+
+def from_scene(spec: TaskSpec, gripper_points: list[tuple[float, float]]) -> list[PlanStep]:
+    """Cues from the gripper's image position now and where it should be at each keyframe
+    (normalised image points, M + 1 of them), e.g. projected from ``PhaseExpert.keyframe_waypoints``:
+    step m's arrow runs from point m-1 to point m."""
+    if len(gripper_points) != spec.editing_horizon + 1:
+        raise ValueError(f"task {spec.name} plans {spec.editing_horizon} keyframes: need "
+                         f"{spec.editing_horizon + 1} gripper points, got {len(gripper_points)}")
+    segments = [(*gripper_points[m], *gripper_points[m + 1]) for m in range(spec.editing_horizon)]
+    return from_user_points(spec, segments)

@@ -99,6 +99,12 @@ class PhaseExpert:
         return 0.0
 
     # control law ----------------------------------------------------------------------------
+    def keyframe_waypoints(self, obs: dict) -> list[np.ndarray]:
+        """World positions the gripper should reach at keyframes k_1..k_M, computed from the scene's
+        poses in ``obs`` (object, place target): the task's spatial target in simulation, from
+        which user-style cues are drawn without running the expert."""
+        raise NotImplementedError
+
     def act(self, obs: dict) -> ExpertStep:
         eef = obs["robot0_eef_pos"]
         if self.target_rot is None:
@@ -159,6 +165,10 @@ class PickLiftExpert(PhaseExpert):
             return t, GRIPPER_CLOSED, eef[2] > t[2] - 0.01 or self.steps_in_phase > 60
         # hold
         return eef.copy(), GRIPPER_CLOSED, self.steps_in_phase >= self.hold_steps
+
+    def keyframe_waypoints(self, obs: dict) -> list[np.ndarray]:
+        obj = np.asarray(obs[self.sim.spec.object_obs[0]], dtype=np.float64)
+        return [obj.copy(), obj + [0, 0, self.lift_height]]
 
 
 @dataclass
@@ -230,6 +240,18 @@ class PickPlaceExpert(PhaseExpert):
     def yaw_ok(self, obs: dict) -> bool:
         return True
 
+    def keyframe_waypoints(self, obs: dict) -> list[np.ndarray]:
+        grasp = self.grasp_point(obs) + [0, 0, self.grasp_offset_z]
+        place = self.place_target(obs)
+        # the gripper holds the object where it grasped it: keep that xy offset over the target
+        xy = place[:2] + self.carried_offset(obs, grasp[:2] - self.object_xy(obs))
+        lowered = np.array([xy[0], xy[1], place[2] + self.lower_height])
+        return [grasp, lowered, lowered.copy()]  # release: in place (a circle cue)
+
+    def carried_offset(self, obs: dict, offset_xy: np.ndarray) -> np.ndarray:
+        """Gripper-minus-object xy offset once the object is over its target (no turn by default)."""
+        return offset_xy
+
 
 @dataclass
 class CanExpert(PickPlaceExpert):
@@ -271,6 +293,11 @@ class SquareExpert(PickPlaceExpert):
         goals = (np.pi / 2, np.pi, -np.pi / 2)
         turns = [float(np.angle(np.exp(1j * (g - heading)))) for g in goals]
         return min(turns, key=abs)
+
+    def carried_offset(self, obs: dict, offset_xy: np.ndarray) -> np.ndarray:
+        turn = self._turn_to_place(obs)  # the ring turns on the way (see _turn_to_place)
+        c, s = np.cos(turn), np.sin(turn)
+        return np.array([c * offset_xy[0] - s * offset_xy[1], s * offset_xy[0] + c * offset_xy[1]])
 
     def target_yaw(self, obs: dict) -> float:
         if self.phase_name in ("approach", "descend"):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from sweet_pipeline.data.schema import Episode
-from sweet_pipeline.sim.env import SimEnv
+from sweet_pipeline.sim.env import SimEnv, project_points
 from sweet_pipeline.sim.experts import make_expert
 
 WARMUP_STEPS = 10  # zero-action steps after reset, as in the authors' evaluation
@@ -68,3 +68,12 @@ def render_episode(sim: SimEnv, episode: Episode, size: int | None = None) -> Ep
     """Fill ``episode.images`` by re-rendering its recorded states (the only frames we pay for)."""
     episode.images = sim.render_states(episode.sim_states, size)
     return episode
+
+
+def scene_gripper_points(sim: SimEnv, obs: dict) -> list[tuple[float, float]]:
+    """Normalised image points of the gripper now and at each keyframe, from the scene's poses (the
+    task geometry of its scripted expert, which is not run): the user-specified cue mode in simulation."""
+    expert = make_expert(sim, seed=0, noise_std=0.0)
+    world = np.stack([np.asarray(obs["robot0_eef_pos"], dtype=np.float64), *expert.keyframe_waypoints(obs)])
+    points = project_points(world, sim.camera_matrix(), sim.image_size) / sim.image_size
+    return [(float(x), float(y)) for x, y in points]
