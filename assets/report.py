@@ -40,6 +40,7 @@ from sweet_pipeline.evaluation.report import (
     Figure,
     ReportContent,
     bar_plot,
+    curve_plot,
     line_plot,
     png_bytes,
     video_to_webp,
@@ -187,32 +188,9 @@ def _success_figures(store: ArtifactStore, success_rows: list[dict]) -> list[Fig
             steps = [c["step"] for c in curve]
             figures.append(Figure(
                 f"{task}: success vs training step (Mix-trained, generated targets, {curve[0]['trials']} seeds each)",
-                _curve_plot(steps, [100 * c["success_rate"] for c in curve],
+                curve_plot(steps, [100 * c["success_rate"] for c in curve],
                             [(100 * c["ci_low"], 100 * c["ci_high"]) for c in curve]), section="plots"))
     return figures
-
-
-def _curve_plot(steps: list[int], rates: list[float], cis: list[tuple[float, float]]) -> bytes:
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.0, 3.2), dpi=100)
-    lo, hi = np.array(cis).T
-    ax.fill_between(steps, lo, hi, alpha=0.2)
-    ax.plot(steps, rates, marker="o")
-    ax.set_ylim(0, 100)
-    ax.set_xlabel("predictor training step")
-    ax.set_ylabel("success %")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
 
 
 def _cost_rows(store: ArtifactStore) -> list[dict]:

@@ -103,15 +103,29 @@ def video_to_webp(path: Path, max_frames: int = 48, fps: float = 10.0) -> bytes:
     return buf.getvalue()
 
 
+def _axes():
+    import matplotlib
+
+    matplotlib.use("Agg")  # no display: render to memory
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(figsize=(6.0, 3.2), dpi=100)
+
+
+def _png(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def line_plot(curves: dict[str, list[float]], title: str, xlabel: str, ylabel: str, smooth: int = 20,
               log_y: bool = True) -> bytes:
     """PNG of one or more curves (moving average over ``smooth`` points)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.0, 3.2), dpi=100)
+    fig, ax = _axes()
     for label, ys in curves.items():
         y = np.asarray(ys, dtype=float)
         if len(y) == 0:
@@ -126,21 +140,12 @@ def line_plot(curves: dict[str, list[float]], title: str, xlabel: str, ylabel: s
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
+    return _png(fig)
 
 
 def bar_plot(rows: list[dict], title: str) -> bytes:
     """Success rate with Wilson 95 % intervals per (variant, target) cell of one task."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.0, 3.2), dpi=100)
+    fig, ax = _axes()
     labels = [f"{r['variant']}/{r['target'][0].upper()}" + ("+fb" if r.get("mode") == "feedback" else "") for r in rows]
     rates = np.array([100 * r["success_rate"] for r in rows])
     err = np.array([[100 * (r["success_rate"] - r["ci_low"]) for r in rows],
@@ -150,11 +155,20 @@ def bar_plot(rows: list[dict], title: str) -> bytes:
     ax.set_ylabel("success %")
     ax.set_title(title, fontsize=10)
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
+    return _png(fig)
+
+
+def curve_plot(steps: list[int], rates: list[float], cis: list[tuple[float, float]]) -> bytes:
+    """Success % against training step, with its 95 % band."""
+    fig, ax = _axes()
+    lo, hi = np.array(cis).T
+    ax.fill_between(steps, lo, hi, alpha=0.2)
+    ax.plot(steps, rates, marker="o")
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("predictor training step")
+    ax.set_ylabel("success %")
+    ax.grid(alpha=0.3)
+    return _png(fig)
 
 
 # --- HTML ------------------------------------------------------------------------------------------------

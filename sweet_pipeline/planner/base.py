@@ -35,6 +35,14 @@ class Planner(Protocol):
         ...
 
 
+def cue_frames(images: np.ndarray, arrows: list[ArrowCue | None]) -> np.ndarray:
+    """Each frame with its cue drawn (OpenCV), or unchanged where there is none: a model's condition."""
+    from sweet_pipeline.keyframes.arrows import draw_cue
+
+    return np.stack([img if a is None else draw_cue(img, a.start_point, a.end_point, a.gripper_transition, a.cue)
+                     for img, a in zip(images, arrows)])
+
+
 def edit(planner: Planner, image: np.ndarray, text: str, arrow: ArrowCue | None = None, seed: int = 0) -> np.ndarray:
     return planner.edit_batch(image[None], [text], [arrow], seed=seed)[0]
 

@@ -73,13 +73,18 @@ class FramePairSampler:
             e = int(rng.integers(len(self.episodes)))
             episode, ann = self.episodes[e], self.annotations[e]
             tr = ann.transitions[int(rng.integers(len(ann.transitions)))]
-            a = int(rng.integers(tr.start_frame, tr.end_frame))
-            b = tr.end_frame if rng.random() < self.keyframe_bias else int(rng.integers(a + 1, tr.end_frame + 1))
+            a, b = self._frames(rng, tr)
             cond.append(self._condition(rng, e, a, b))
             src.append(episode.images[a])
             tgt.append(self._target(episode, a, b))
             prompts.append(tr.prompt)
         return EditBatch(np.stack(cond), np.stack(src), np.stack(tgt), prompts)
+
+    def _frames(self, rng: np.random.Generator, tr) -> tuple[int, int]:
+        """Source frame a and target frame b inside transition ``tr``."""
+        a = int(rng.integers(tr.start_frame, tr.end_frame))
+        b = tr.end_frame if rng.random() < self.keyframe_bias else int(rng.integers(a + 1, tr.end_frame + 1))
+        return a, b
 
     def _target(self, episode: Episode, a: int, b: int) -> np.ndarray:
         return episode.images[b]
@@ -111,18 +116,9 @@ class ClipSampler(FramePairSampler):
         self.clip_frames = clip_frames
         self.start_bias = keyframe_bias  # probability that a clip starts at the start keyframe
 
-    def sample(self, rng: np.random.Generator, batch_size: int) -> EditBatch:
-        cond, src, tgt, prompts = [], [], [], []
-        for _ in range(batch_size):
-            e = int(rng.integers(len(self.episodes)))
-            episode, ann = self.episodes[e], self.annotations[e]
-            tr = ann.transitions[int(rng.integers(len(ann.transitions)))]
-            a = tr.start_frame if rng.random() < self.start_bias else int(rng.integers(tr.start_frame, tr.end_frame))
-            cond.append(self._condition(rng, e, a, tr.end_frame))
-            src.append(episode.images[a])
-            tgt.append(self._target(episode, a, tr.end_frame))
-            prompts.append(tr.prompt)
-        return EditBatch(np.stack(cond), np.stack(src), np.stack(tgt), prompts)
+    def _frames(self, rng: np.random.Generator, tr) -> tuple[int, int]:
+        a = tr.start_frame if rng.random() < self.start_bias else int(rng.integers(tr.start_frame, tr.end_frame))
+        return a, tr.end_frame
 
     def _target(self, episode: Episode, a: int, b: int) -> np.ndarray:
         return episode.images[clip_indices(a, b, self.clip_frames)[1:]]

@@ -8,68 +8,31 @@ predicts the velocity (noise - x0). The LoRA is saved in diffusers' LoRA format,
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from sweet_pipeline.keyframes.arrows import RULE_PROMPT, draw_cue
+from sweet_pipeline.keyframes.arrows import draw_cue
 from sweet_pipeline.planner.base import ArrowCue
+from sweet_pipeline.planner.diffusers_lora import DiffusersLoraBackend, full_prompt, local_model_dir
 from sweet_pipeline.planner.flux_kontext.configuration_flux_kontext import FluxKontextConfig
 from sweet_pipeline.planner.training import to_model_space
-
-
-def full_prompt(subtask_prompt: str) -> str:
-    """The release's form: the rule prompt, then the subtask text."""
-    return f"{RULE_PROMPT} {subtask_prompt}"
 
 
 def load_pipeline(model_path: str, dtype: torch.dtype = torch.bfloat16, device: str = "cuda"):
     from diffusers import FluxKontextPipeline
 
-    path = Path(model_path)
-    if not (path / "model_index.json").exists():
-        raise FileNotFoundError(f"{path}: not a diffusers FLUX.1-Kontext directory (no model_index.json); "
-                                "download FLUX.1-Kontext-dev elsewhere and give its local path")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    path = local_model_dir(model_path, "FLUX.1-Kontext", "FLUX.1-Kontext-dev")
     return FluxKontextPipeline.from_pretrained(str(path), torch_dtype=dtype, local_files_only=True).to(device)
 
 
-class FluxKontextPlanner:
+class FluxKontextPlanner(DiffusersLoraBackend):
     name = "flux-kontext"
 
     def __init__(self, pipe, config: FluxKontextConfig) -> None:
         self.pipe = pipe
         self.config = config
-
-    # --- LoRA -----------------------------------------------------------------------------------
-    def add_lora(self) -> None:
-        from peft import LoraConfig
-
-        transformer = self.pipe.transformer
-        transformer.requires_grad_(False)
-        transformer.add_adapter(LoraConfig(r=self.config.lora_rank, lora_alpha=self.config.lora_rank,
-                                           target_modules=self.config.lora_targets, init_lora_weights="gaussian"))
-        for name, p in transformer.named_parameters():
-            p.requires_grad_("lora_" in name)
-        if self.config.gradient_checkpointing:
-            transformer.enable_gradient_checkpointing()
-
-    def save_lora(self, directory: Path) -> Path:
-        from diffusers import FluxKontextPipeline
-        from peft.utils import get_peft_model_state_dict
-
-        Path(directory).mkdir(parents=True, exist_ok=True)
-        FluxKontextPipeline.save_lora_weights(
-            str(directory), transformer_lora_layers=get_peft_model_state_dict(self.pipe.transformer),
-            weight_name=self.config.lora_weight_name, safe_serialization=True)
-        return Path(directory) / self.config.lora_weight_name
-
-    def load_lora(self, directory: Path) -> None:
-        self.pipe.load_lora_weights(str(directory), weight_name=self.config.lora_weight_name)
 
     # --- training ---------------------------------------------------------------------------------
     def _latents(self, images: torch.Tensor) -> torch.Tensor:
@@ -104,24 +67,6 @@ class FluxKontextPlanner:
             img_ids=torch.cat([ids, cond_ids], dim=0), return_dict=False)[0][:, : packed.shape[1]]
         velocity = pipe._pack_latents(noise - x0, b, c, h, w)
         return F.mse_loss(pred.float(), velocity.float())
-
-    def train(self, sample_batch, steps: int, seed: int = 0, log=None) -> list[float]:
-        params = [p for p in self.pipe.transformer.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=self.config.lr)
-        losses = []
-        self.pipe.transformer.train()
-        for step in range(steps):
-            batch = sample_batch(np.random.default_rng([seed, step]), self.config.batch_size)
-            loss = self.training_loss(batch.condition, batch.target, batch.prompts,
-                                      generator=torch.Generator().manual_seed(seed * 1_000_003 + step))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-            if log and (step + 1) % 100 == 0:
-                log(f"flux-kontext LoRA step {step + 1}/{steps}: loss {np.mean(losses[-100:]):.4f}")
-        self.pipe.transformer.eval()
-        return losses
 
     # --- inference ---------------------------------------------------------------------------------
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],

@@ -16,6 +16,31 @@ from diffusers import FlowMatchEulerDiscreteScheduler, FluxTransformer2DModel
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 
 
+def make_change_head(channels: int) -> nn.Sequential | None:
+    """A small full-resolution conv head over (coarse change, source frame) -> (correction, gate
+    logit). It starts as "no correction, gate mostly closed"."""
+    if not channels:
+        return None
+    head = nn.Sequential(nn.Conv2d(6, channels, 3, padding=1), nn.GELU(), nn.Conv2d(channels, channels, 3, padding=1),
+                         nn.GELU(), nn.Conv2d(channels, 4, 3, padding=1))
+    nn.init.zeros_(head[-1].weight)
+    nn.init.zeros_(head[-1].bias)
+    with torch.no_grad():
+        head[-1].bias[3] = -2.0
+    return head
+
+
+def apply_change_head(head: nn.Sequential | None, delta: torch.Tensor, source: torch.Tensor,
+                      change_gate: bool = True) -> torch.Tensor:
+    """Correction + a per-pixel change gate: the flat table has almost no variance, so SSIM
+    collapses under residual speckle; the gate lets the model leave such pixels untouched."""
+    if head is None:
+        return delta
+    out = head(torch.cat([delta, source], dim=1))
+    gate = torch.sigmoid(out[:, 3:4]) if change_gate else 1.0
+    return gate * (delta + out[:, :3])
+
+
 class KontextTiny(nn.Module):
     def __init__(self, config: KontextTinyConfig) -> None:
         super().__init__()
@@ -35,16 +60,7 @@ class KontextTiny(nn.Module):
         # start as the identity edit: zero residual (the final projection is a Linear)
         nn.init.zeros_(self.transformer.proj_out.weight)
         nn.init.zeros_(self.transformer.proj_out.bias)
-        c = config.refine_channels
-        self.refine = nn.Sequential(
-            nn.Conv2d(6, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, c, 3, padding=1), nn.GELU(),
-            nn.Conv2d(c, 4, 3, padding=1),
-        ) if c else None
-        if self.refine is not None:
-            nn.init.zeros_(self.refine[-1].weight)
-            nn.init.zeros_(self.refine[-1].bias)
-            with torch.no_grad():
-                self.refine[-1].bias[3] = -2.0  # change gate starts mostly closed
+        self.refine = make_change_head(config.refine_channels)
         side = config.image_size // p
         rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
         ids = torch.stack([torch.zeros_like(rows), rows, cols], -1).reshape(-1, 3).float()
@@ -76,13 +92,7 @@ class KontextTiny(nn.Module):
             hidden_states=tokens, encoder_hidden_states=text_tokens, pooled_projections=pooled,
             timestep=t, img_ids=self.img_ids, txt_ids=self.txt_ids, return_dict=False,
         )[0][:, :n]
-        delta = self.unpatchify(out)
-        if self.refine is not None:
-            # correction + a per-pixel change gate: the flat table has almost no variance, so SSIM
-            # collapses under residual speckle; the gate lets the model leave such pixels untouched
-            head = self.refine(torch.cat([delta, source], dim=1))
-            gate = torch.sigmoid(head[:, 3:4]) if self.config.change_gate else 1.0
-            delta = gate * (delta + head[:, :3])
+        delta = apply_change_head(self.refine, self.unpatchify(out), source, self.config.change_gate)
         return source + delta if self.config.residual_to_source else delta
 
     def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,

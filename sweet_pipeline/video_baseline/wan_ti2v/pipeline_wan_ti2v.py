@@ -9,32 +9,22 @@ predicts the velocity (noise - x0) of the other frames. The last decoded frame i
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from sweet_pipeline.keyframes.arrows import RULE_PROMPT, draw_cue
+from sweet_pipeline.keyframes.arrows import draw_cue
 from sweet_pipeline.planner.base import ArrowCue
+from sweet_pipeline.planner.diffusers_lora import DiffusersLoraBackend, full_prompt, local_model_dir
 from sweet_pipeline.planner.training import to_model_space
 from sweet_pipeline.video_baseline.wan_ti2v.configuration_wan_ti2v import WanTI2VConfig
-
-
-def full_prompt(subtask_prompt: str) -> str:
-    return f"{RULE_PROMPT} {subtask_prompt}"
 
 
 def load_pipeline(model_path: str, dtype: torch.dtype = torch.bfloat16, device: str = "cuda"):
     from diffusers import AutoencoderKLWan, WanImageToVideoPipeline
 
-    path = Path(model_path)
-    if not (path / "model_index.json").exists():
-        raise FileNotFoundError(f"{path}: not a diffusers Wan2.2 TI2V directory (no model_index.json); download "
-                                "Wan2.2-TI2V-5B-Diffusers elsewhere and give its local path")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    path = local_model_dir(model_path, "Wan2.2 TI2V", "Wan2.2-TI2V-5B-Diffusers")
     # the VAE in float32 (diffusers' advice for Wan); TI2V = the I2V pipeline with expand_timesteps
     vae = AutoencoderKLWan.from_pretrained(str(path), subfolder="vae", torch_dtype=torch.float32, local_files_only=True)
     pipe = WanImageToVideoPipeline.from_pretrained(str(path), vae=vae, torch_dtype=dtype, local_files_only=True,
@@ -42,7 +32,7 @@ def load_pipeline(model_path: str, dtype: torch.dtype = torch.bfloat16, device: 
     return pipe.to(device)
 
 
-class WanTI2VPlanner:
+class WanTI2VPlanner(DiffusersLoraBackend):
     name = "wan2.2-ti2v"
 
     def __init__(self, pipe, config: WanTI2VConfig) -> None:
@@ -50,32 +40,6 @@ class WanTI2VPlanner:
             raise ValueError("the pipeline must be built with expand_timesteps=True (Wan2.2 TI2V)")
         self.pipe = pipe
         self.config = config
-
-    # --- LoRA -----------------------------------------------------------------------------------
-    def add_lora(self) -> None:
-        from peft import LoraConfig
-
-        transformer = self.pipe.transformer
-        transformer.requires_grad_(False)
-        transformer.add_adapter(LoraConfig(r=self.config.lora_rank, lora_alpha=self.config.lora_rank,
-                                           target_modules=self.config.lora_targets, init_lora_weights="gaussian"))
-        for name, p in transformer.named_parameters():
-            p.requires_grad_("lora_" in name)
-        if self.config.gradient_checkpointing:
-            transformer.enable_gradient_checkpointing()
-
-    def save_lora(self, directory: Path) -> Path:
-        from diffusers import WanImageToVideoPipeline
-        from peft.utils import get_peft_model_state_dict
-
-        Path(directory).mkdir(parents=True, exist_ok=True)
-        WanImageToVideoPipeline.save_lora_weights(
-            str(directory), transformer_lora_layers=get_peft_model_state_dict(self.pipe.transformer),
-            weight_name=self.config.lora_weight_name, safe_serialization=True)
-        return Path(directory) / self.config.lora_weight_name
-
-    def load_lora(self, directory: Path) -> None:
-        self.pipe.load_lora_weights(str(directory), weight_name=self.config.lora_weight_name)
 
     # --- training ---------------------------------------------------------------------------------
     def _latents(self, video: torch.Tensor) -> torch.Tensor:
@@ -108,24 +72,6 @@ class WanTI2VPlanner:
         pred = pipe.transformer(hidden_states=x_t, timestep=timestep, encoder_hidden_states=prompt_embeds,
                                 return_dict=False)[0]
         return F.mse_loss(pred[:, :, 1:].float(), (noise - x0)[:, :, 1:].float())
-
-    def train(self, sample_clips, steps: int, seed: int = 0, log=None) -> list[float]:
-        params = [p for p in self.pipe.transformer.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=self.config.lr)
-        losses = []
-        self.pipe.transformer.train()
-        for step in range(steps):
-            batch = sample_clips(np.random.default_rng([seed, step]), self.config.batch_size)
-            loss = self.training_loss(batch.condition, batch.target, batch.prompts,
-                                      generator=torch.Generator().manual_seed(seed * 1_000_003 + step))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-            if log and (step + 1) % 100 == 0:
-                log(f"wan2.2-ti2v LoRA step {step + 1}/{steps}: loss {np.mean(losses[-100:]):.4f}")
-        self.pipe.transformer.eval()
-        return losses
 
     # --- inference ---------------------------------------------------------------------------------
     def rollout_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],

@@ -12,6 +12,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from diffusers import FlowMatchEulerDiscreteScheduler, WanTransformer3DModel
 
+from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import apply_change_head, make_change_head
 from sweet_pipeline.video_baseline.wan_tiny.configuration_wan_tiny import WanTinyConfig
 
 
@@ -37,16 +38,7 @@ class WanTiny(nn.Module):
         # start as "nothing moves": zero change of the source (the final projection is a Linear)
         nn.init.zeros_(self.transformer.proj_out.weight)
         nn.init.zeros_(self.transformer.proj_out.bias)
-        c = config.refine_channels
-        self.refine = nn.Sequential(
-            nn.Conv2d(6, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, c, 3, padding=1), nn.GELU(),
-            nn.Conv2d(c, 4, 3, padding=1),
-        ) if c else None
-        if self.refine is not None:
-            nn.init.zeros_(self.refine[-1].weight)
-            nn.init.zeros_(self.refine[-1].bias)
-            with torch.no_grad():
-                self.refine[-1].bias[3] = -2.0  # change gate starts mostly closed
+        self.refine = make_change_head(config.refine_channels)  # kontext-tiny's head, per frame
 
     def predict_x0(self, x_t: torch.Tensor, t: torch.Tensor, condition: torch.Tensor, source: torch.Tensor,
                    text_tokens: torch.Tensor) -> torch.Tensor:
@@ -61,11 +53,9 @@ class WanTiny(nn.Module):
                                encoder_hidden_states=text_tokens, return_dict=False)[0]
         delta = out.permute(0, 2, 1, 3, 4)[:, 1:]  # (B, T-1, 3, S, S); the condition frame is not read out
         src = source[:, None].expand_as(delta)
-        if self.refine is not None:
-            flat_delta, flat_src = delta.reshape(-1, *delta.shape[2:]), src.reshape(-1, *src.shape[2:])
-            head = self.refine(torch.cat([flat_delta, flat_src], dim=1))
-            gate = torch.sigmoid(head[:, 3:4]) if self.config.change_gate else 1.0
-            delta = (gate * (flat_delta + head[:, :3])).reshape(delta.shape)
+        flat = apply_change_head(self.refine, delta.reshape(-1, *delta.shape[2:]), src.reshape(-1, *src.shape[2:]),
+                                 self.config.change_gate)
+        delta = flat.reshape(delta.shape)
         return src + delta if self.config.residual_to_source else delta
 
     def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,

@@ -10,8 +10,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from sweet_pipeline.keyframes.arrows import draw_cue
-from sweet_pipeline.planner.base import ArrowCue
+from sweet_pipeline.planner.base import ArrowCue, cue_frames
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
 from sweet_pipeline.planner.training import from_model_space, to_model_space
 from sweet_pipeline.video_baseline.wan_tiny.configuration_wan_tiny import WanTinyConfig
@@ -60,9 +59,7 @@ class WanTinyPlanner:
         images = np.asarray(images)
         if images.shape[1:] != (size, size, 3):
             raise ValueError(f"wan-tiny was trained at {size} px; got frames of shape {images.shape[1:]}")
-        conditions = np.stack([img if a is None else draw_cue(img, a.start_point, a.end_point,
-                                                               a.gripper_transition, a.cue)
-                               for img, a in zip(images, arrows)])
+        conditions = cue_frames(images, arrows)
         out = []
         for i in range(0, len(images), self.batch_size):
             sl = slice(i, i + self.batch_size)
