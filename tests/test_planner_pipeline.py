@@ -139,27 +139,11 @@ def test_report_json_has_every_table_and_lineage(pipeline):
 def test_report_opens_in_headless_chromium(pipeline, tmp_path):
     """Debian's chromium, started by the test through Playwright: every picture and animation loads,
     the tables are there; a screenshot is saved."""
-    import shutil
-
-    browser_path = shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser_path is None:
-        pytest.fail("chromium is not installed (scripts/setup.sh installs Debian's chromium)")
-    from playwright.sync_api import sync_playwright
+    from sweet_pipeline.evaluation.browser import inspect_page
 
     store, _ = pipeline
-    page_path = Path(store.root) / "reports" / "latest" / "report.html"
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=browser_path, args=[
-            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync"])
-        page = browser.new_page(viewport={"width": 1280, "height": 900})
-        page.goto(page_path.resolve().as_uri(), wait_until="load")
-        images = page.evaluate("""() => Array.from(document.images).map(
-            i => ({alt: i.alt, ok: i.complete && i.naturalWidth > 0, type: i.src.slice(5, 15)}))""")
-        tables = page.evaluate("""() => Object.fromEntries(Array.from(document.querySelectorAll('table')).map(
-            t => [t.id, t.querySelectorAll('tbody tr').length]))""")
-        page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
-        browser.close()
+    info = inspect_page(Path(store.root) / "reports" / "latest" / "report.html", tmp_path / "report.png")
+    images, tables = info["images"], info["tables"]
     assert images and all(i["ok"] for i in images), [i for i in images if not i["ok"]]
     assert any(i["type"].startswith("image/webp") for i in images)  # the rollout animations
     assert any(i["type"].startswith("image/png") for i in images)
