@@ -1,5 +1,6 @@
 """Stage 4: the image-editing planner: task-state probe, base editor, planner LoRA, edited targets."""
 
+import hashlib
 import json
 import time
 
@@ -52,6 +53,13 @@ def _checkpoints(store: ArtifactStore, name: str):
     path = store.path(name, None).parent / "_checkpoints"
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def run_key(inputs: dict[str, str], *settings) -> str:
+    """Name of a training run's checkpoint directory: a hash of every input data version and the
+    settings, so a resumed checkpoint is always one of the same data (new data = a new run)."""
+    blob = json.dumps([sorted(inputs.items()), [str(s) for s in settings]])
+    return "run-" + hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
 def _loss_plot(losses: list[float]) -> np.ndarray:
@@ -148,7 +156,7 @@ def planner_base(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     cfg = TrainConfig(steps=sweet_config.planner_base_steps, batch_size=sweet_config.planner_batch_size,
                       lr=sweet_config.planner_lr, seed=sweet_config.planner_seed,
                       checkpoint_every=max(1, min(100, sweet_config.planner_base_steps)))
-    ckpt = _checkpoints(store, BASE) / f"run-{sweet_config.planner_seed}-{sweet_config.planner_base_steps}"
+    ckpt = _checkpoints(store, BASE) / run_key(inputs, sweet_config.planner_seed, cfg.steps, cfg.batch_size, cfg.lr)
     return _train_and_store(context, store, BASE, "base-1", model, MixedSampler(samplers), cfg, ckpt, inputs, save_base)
 
 
@@ -188,7 +196,7 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     cfg = TrainConfig(steps=sweet_config.planner_lora_steps, batch_size=sweet_config.planner_batch_size,
                       lr=sweet_config.lora_lr, seed=sweet_config.planner_seed + 1, warmup=20,
                       checkpoint_every=max(1, min(100, sweet_config.planner_lora_steps)))
-    ckpt = _checkpoints(store, LORA) / f"run-{inputs[BASE]}-{sweet_config.planner_seed}-{cfg.steps}"
+    ckpt = _checkpoints(store, LORA) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr)
     return _train_and_store(context, store, LORA, "lora-1", model, MixedSampler(samplers), cfg, ckpt, inputs, save_lora)
 
 

@@ -20,7 +20,7 @@ from assets.metadata import preview_metadata
 from assets.mixed_dataset import ASSET as MIXED
 from assets.mixed_dataset import load_training_set
 from assets.partitions import task_partitions
-from assets.planner import _checkpoints, _loss_plot
+from assets.planner import _checkpoints, _loss_plot, run_key
 from resources import ArtifactStore, SweetConfig
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS, PredictorSettings
 from sweet_pipeline.predictor.dataset import GoalChunkDataset
@@ -76,8 +76,8 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
                                lr=sweet_config.predictor_lr, seed=sweet_config.predictor_seed,
                                warmup=min(200, max(1, sweet_config.predictor_steps // 10)),
                                checkpoint_every=max(1, min(100, sweet_config.predictor_steps)))
-    ckpt = (_checkpoints(store, ASSET) / f"{task}-{variant}-{inputs[f'{MIXED}[{task}]']}-"
-            f"{sweet_config.predictor_seed}-{cfg.steps}-{cfg.batch_size}")
+    ckpt = _checkpoints(store, ASSET) / f"{task}-{variant}-" \
+        f"{run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, json.dumps(settings.to_json()))}"
     snapshot_steps = set(sweet_config.predictor_snapshot_steps) if variant in sweet_config.predictor_snapshot_variants \
         else set()
     snapshots = ckpt / SNAPSHOTS_DIR

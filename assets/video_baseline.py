@@ -24,6 +24,7 @@ from assets.planner import (
     _load_task_data,
     _train_and_store,
     load_planner,
+    run_key,
 )
 from resources import ArtifactStore, SweetConfig
 from sweet_pipeline.evaluation.keyframe_eval import metric_rows, nearest_training_keyframe
@@ -85,7 +86,8 @@ def video_baseline_model(context: AssetExecutionContext, sweet_config: SweetConf
                       checkpoint_every=max(1, min(25, sweet_config.video_max_steps)))
     context.log.info(f"wan-tiny: training for {budget:.0f} s (the planner's base + LoRA training time), "
                      f"clips of {cfg.batch_size} x {sweet_config.video_clip_frames} frames")
-    ckpt = _checkpoints(store, MODEL) / f"run-{inputs[LORA]}-{sweet_config.planner_seed}-{round(budget)}"
+    ckpt = _checkpoints(store, MODEL) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr,
+                                                sweet_config.video_clip_frames, round(budget))
     result = _train_and_store(context, store, MODEL, MODEL_CODE_VERSION, model, MixedSampler(samplers), cfg, ckpt,
                               inputs, save_wan_tiny)
     result.metadata["budget_seconds"] = MetadataValue.float(round(budget, 1))

@@ -101,4 +101,8 @@ def load_profile(name: str | None = None) -> SweetConfig:
     profiles = tomllib.loads(importlib_resources.files(__package__).joinpath("profiles.toml").read_text())
     if name not in profiles:
         raise KeyError(f"unknown profile {name!r}; known: {', '.join(profiles)} (set SWEET_PROFILE)")
-    return SweetConfig(profile=name, **profiles[name])
+    values = dict(profiles[name])
+    if os.environ.get("SWEET_TORCH_THREADS"):
+        # per-process override, e.g. two 1-thread trainings side by side on 2 cores
+        values["torch_threads"] = int(os.environ["SWEET_TORCH_THREADS"])
+    return SweetConfig(profile=name, **values)

@@ -27,3 +27,13 @@ def test_write_is_atomic_and_failures_keep_the_last_good_artifact(tmp_path):
 def test_missing_artifact_says_what_to_do(tmp_path):
     with pytest.raises(ArtifactMissing, match="materialise it first"):
         ArtifactStore(root=str(tmp_path)).manifest("raw_episodes", "can")
+
+
+def test_training_run_key_changes_with_inputs_and_settings():
+    """A checkpoint is resumed only by a run of the same inputs and settings: new data = new run."""
+    from assets.planner import run_key
+
+    a = run_key({"raw_episodes[lift]": "v1", "raw_episodes[can]": "v2"}, 0, 700)
+    assert a == run_key({"raw_episodes[can]": "v2", "raw_episodes[lift]": "v1"}, 0, 700)  # order-free
+    assert a != run_key({"raw_episodes[lift]": "v9", "raw_episodes[can]": "v2"}, 0, 700)
+    assert a != run_key({"raw_episodes[lift]": "v1", "raw_episodes[can]": "v2"}, 0, 800)
