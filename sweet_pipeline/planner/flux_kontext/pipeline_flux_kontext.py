@@ -13,8 +13,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from sweet_pipeline.keyframes.arrows import draw_cue
-from sweet_pipeline.planner.base import ArrowCue
+from sweet_pipeline.planner.base import ArrowCue, cue_frames
 from sweet_pipeline.planner.diffusers_lora import DiffusersLoraBackend, full_prompt, local_model_dir
 from sweet_pipeline.planner.flux_kontext.configuration_flux_kontext import FluxKontextConfig
 from sweet_pipeline.planner.training import to_model_space
@@ -73,9 +72,7 @@ class FluxKontextPlanner(DiffusersLoraBackend):
                    seed: int = 0) -> np.ndarray:
         size = self.config.image_size
         out = []
-        for i, (img, prompt, arrow) in enumerate(zip(images, prompts, arrows)):
-            cond = img if arrow is None else draw_cue(img, arrow.start_point, arrow.end_point,
-                                                     arrow.gripper_transition, arrow.cue)
+        for i, (img, cond, prompt) in enumerate(zip(images, cue_frames(images, arrows), prompts)):
             result = self.pipe(
                 image=Image.fromarray(cond).resize((size, size)), prompt=full_prompt(prompt), height=size, width=size,
                 max_area=size * size, _auto_resize=False, num_inference_steps=self.config.num_inference_steps,

@@ -14,8 +14,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from sweet_pipeline.keyframes.arrows import draw_cue
-from sweet_pipeline.planner.base import ArrowCue
+from sweet_pipeline.planner.base import ArrowCue, cue_frames
 from sweet_pipeline.planner.diffusers_lora import DiffusersLoraBackend, full_prompt, local_model_dir
 from sweet_pipeline.planner.training import to_model_space
 from sweet_pipeline.video_baseline.wan_ti2v.configuration_wan_ti2v import WanTI2VConfig
@@ -79,9 +78,7 @@ class WanTI2VPlanner(DiffusersLoraBackend):
         """(N, H, W, 3) uint8 -> (N, num_frames - 1, H, W, 3) uint8: the clip after the condition frame."""
         size = self.config.image_size
         out = []
-        for i, (img, prompt, arrow) in enumerate(zip(images, prompts, arrows)):
-            cond = img if arrow is None else draw_cue(img, arrow.start_point, arrow.end_point,
-                                                     arrow.gripper_transition, arrow.cue)
+        for i, (img, cond, prompt) in enumerate(zip(images, cue_frames(images, arrows), prompts)):
             frames = self.pipe(
                 image=Image.fromarray(cond).resize((size, size)), prompt=full_prompt(prompt), height=size,
                 width=size, num_frames=self.config.num_frames, num_inference_steps=self.config.num_inference_steps,
