@@ -2,6 +2,7 @@
 and planning latency on this machine.
 
     python -m benchmarks.planner [--home .sweet] [--repeats 5] [--threads 2]
+    python -m benchmarks.planner --sampling-steps 1,2,4,8,16 --task lift   # held-out SSIM per Euler steps
 
 Latency: seconds for one 3-keyframe successive plan (batch of one, the model's default steps),
 median over repeats after one warm-up.
@@ -20,13 +21,38 @@ from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTin
 from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 
+def sweep_sampling_steps(args) -> None:
+    from sweet_pipeline.evaluation.metrics import keyframe_metrics
+    from sweet_pipeline.keyframes.triplets import load_triplets
+    from sweet_pipeline.planner.base import ArrowCue
+
+    planner = KontextTinyPlanner.from_pretrained(artifact_dir("planner_base", None, args.home),
+                                                 artifact_dir("planner_lora", None, args.home))
+    arrays, infos = load_triplets(artifact_dir("arrow_frames", args.task, args.home))
+    ks = [k for k, i in enumerate(infos) if i.split == "heldout"]
+    cues = [ArrowCue(infos[k].start_point, infos[k].end_point, infos[k].gripper_transition, infos[k].cue) for k in ks]
+    src, tgt = arrays["source_frames"][ks], arrays["target_frames"][ks]
+    m = keyframe_metrics(src, tgt)
+    print(f"{args.task}, {len(ks)} held-out transitions; identity: SSIM {m['ssim']:.4f} PSNR {m['psnr']:.2f}")
+    for n in (int(x) for x in args.sampling_steps.split(",")):
+        planner.num_steps = n
+        m = keyframe_metrics(planner.edit_batch(src, [infos[k].prompt for k in ks], cues, seed=0), tgt)
+        print(f"{n:>3} Euler steps: SSIM {m['ssim']:.4f} PSNR {m['psnr']:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--home", default=None, help="SWEET_HOME of the materialised run (default $SWEET_HOME)")
     parser.add_argument("--repeats", type=int, default=5, help="timed plans (default 5)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    parser.add_argument("--sampling-steps", default=None, help="comma-separated Euler step counts: re-edit the "
+                        "held-out transitions of --task with each and print SSIM / PSNR (instead of the tables)")
+    parser.add_argument("--task", default="lift", help="task of the --sampling-steps sweep (default lift)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.sampling_steps:
+        sweep_sampling_steps(args)
+        return
 
     rows = []
     for task in TASK_NAMES:

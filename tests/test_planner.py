@@ -120,3 +120,36 @@ def test_user_points_make_cues_from_the_spec():
     assert circle.cue == "circle" and circle.gripper_transition == "closed->open"
     with pytest.raises(ValueError, match="plans 3 keyframes"):
         from_user_points(spec, [None] * 4)
+
+
+def test_latent_mode_edits_autoencoder_latents_and_round_trips(tmp_path, text_encoder):
+    """Latent mode (FLUX's layout on the small autoencoder): the untrained edit is still the source
+    exactly (the decoded change cancels), the autoencoder trains in the shared resumable loop without
+    text, and the base weights saved with it load back to the same edits."""
+    from sweet_pipeline.planner.data import EditBatch
+    from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoder, TinyAutoencoderConfig
+    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import load_base, save_base
+    from sweet_pipeline.planner.training import TrainConfig, train_editor
+
+    torch.manual_seed(0)
+    imgs = np.random.default_rng(0).integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)
+    ae = TinyAutoencoder(TinyAutoencoderConfig(latent_channels=4, width=8, crop=16, downsample=4))
+    summary = train_editor(ae, lambda rng, b: EditBatch(imgs[:b], imgs[:b], imgs[1:b + 1], [""] * b), None,
+                           TrainConfig(steps=3, batch_size=2, warmup=1, checkpoint_every=3), tmp_path / "ae",
+                           progress=False)
+    assert summary["steps_done"] == 3 and np.isfinite(summary["losses"]).all()
+    config = KontextTinyConfig(**{**TINY, "patch_size": 2, "latent_channels": 4, "autoencoder": ae.config.to_dict()})
+    assert config.tokens_per_image == 16  # 32 px / 4 (autoencoder) / 2 (patch), squared
+    model = KontextTiny(config)
+    model.autoencoder.load_state_dict(ae.state_dict())
+    assert not any(p.requires_grad for p in model.autoencoder.parameters())
+    planner = KontextTinyPlanner(model, text_encoder)
+    assert np.array_equal(planner.edit_batch(imgs[:2], ["a", "b"], [None, None]), imgs[:2])
+    torch.nn.init.normal_(model.transformer.proj_out.weight, std=0.05)
+    edited = planner.edit_batch(imgs[:2], ["a", "b"], [None, None])
+    assert not np.array_equal(edited, imgs[:2])
+    (tmp_path / "base").mkdir()
+    save_base(model, tmp_path / "base")
+    again = KontextTinyPlanner(load_base(tmp_path / "base"), text_encoder).edit_batch(imgs[:2], ["a", "b"],
+                                                                                     [None, None])
+    assert np.array_equal(edited, again)

@@ -50,7 +50,7 @@ def from_model_space(x: torch.Tensor) -> np.ndarray:
 def train_editor(
     model: torch.nn.Module,
     sample_batch: Callable[[np.random.Generator, int], EditBatch],
-    text_encoder: MiniLMTextEncoder,
+    text_encoder: MiniLMTextEncoder | None,
     cfg: TrainConfig,
     checkpoint_dir: Path,
     log: Callable[[str], None] | None = None,
@@ -75,7 +75,8 @@ def train_editor(
         rng = np.random.default_rng([cfg.seed, step])
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         batch = sample_batch(rng, cfg.batch_size)
-        tokens, pooled = text_encoder(batch.prompts)
+        # no text for models that ignore it (the autoencoder)
+        tokens, pooled = text_encoder(batch.prompts) if text_encoder is not None else (None, None)
         loss = model.loss(to_model_space(batch.target), to_model_space(batch.condition),
                           to_model_space(batch.source), tokens, pooled, generator=gen)
         losses.append(optimizer_step(loss, params, opt, cfg.lr * min(1.0, (step + 1) / max(cfg.warmup, 1)),

@@ -26,6 +26,14 @@ class KontextTinyConfig:
     refine_channels: int = 16
     change_gate: bool = True
     num_inference_steps: int = 8
+    # Latent mode (FLUX's design: the DiT edits VAE latents): 0 = pixel patches; > 0 = the channels of
+    # the autoencoder (autoencoder_kontext_tiny) whose latents the transformer edits, patch_size then
+    # being in latent cells. Chosen by measurement (docs/BENCHMARKS.md).
+    latent_channels: int = 0
+    autoencoder: dict = field(default_factory=dict)  # TinyAutoencoderConfig fields
+    # decoded changes below this (in [-1, 1] units) are dropped: the edit is source + D(z) - D(z_source),
+    # and the flat table would otherwise carry the decoder's small differences as speckle
+    difference_floor: float = 0.03
     lora_rank: int = 32
     lora_targets: list[str] = field(default_factory=lambda: [
         "to_q", "to_k", "to_v", "to_out.0", "add_q_proj", "add_k_proj", "add_v_proj", "to_add_out",
@@ -34,6 +42,9 @@ class KontextTinyConfig:
     ])
 
     def __post_init__(self) -> None:
+        if self.latent_channels and self.image_size % (self.downsample * self.patch_size):
+            raise ValueError(f"image_size {self.image_size} is not a multiple of {self.downsample} x patch_size "
+                             f"{self.patch_size} (latent mode: the autoencoder's downsampling, then patches)")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if sum(self.axes_dims_rope) != self.attention_head_dim:
@@ -42,8 +53,21 @@ class KontextTinyConfig:
         self.axes_dims_rope = tuple(self.axes_dims_rope)
 
     @property
+    def downsample(self) -> int:
+        return int(self.autoencoder.get("downsample", 8)) if self.latent_channels else 1
+
+    @property
+    def token_side(self) -> int:
+        side = self.image_size // self.downsample
+        return side // self.patch_size
+
+    @property
     def tokens_per_image(self) -> int:
-        return (self.image_size // self.patch_size) ** 2
+        return self.token_side ** 2
+
+    @property
+    def token_channels(self) -> int:
+        return self.latent_channels or 3
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -1,9 +1,14 @@
-"""kontext-tiny model: diffusers' FluxTransformer2DModel on pixel patches, Kontext-style.
+"""kontext-tiny model: diffusers' FluxTransformer2DModel on pixel patches or on the latents of a small
+autoencoder (FLUX's own layout), Kontext-style.
 
 Target tokens (the noisy keyframe being generated) and condition tokens (the source frame, with the
 cue drawn when there is one) form one sequence; the condition tokens' position ids have first
 component 1, as ``FluxKontextPipeline`` builds them, so the transformer tells them apart by RoPE.
 Only target tokens are read out. Training is rectified flow: x_t = (1 - t) x0 + t noise.
+
+Latent mode (``latent_channels > 0``): target, condition and source are encoded by the frozen
+autoencoder, the flow runs on normalised latents, and the edit is decoded as a change of the source
+frame, ``source + D(z) - D(z_source)`` (the decoder's own error cancels where nothing changed).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from diffusers import FlowMatchEulerDiscreteScheduler, FluxTransformer2DModel
 
+from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoder, TinyAutoencoderConfig
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 
 
@@ -48,7 +54,7 @@ class KontextTiny(nn.Module):
         p = config.patch_size
         self.transformer = FluxTransformer2DModel(
             patch_size=1,
-            in_channels=3 * p * p,
+            in_channels=config.token_channels * p * p,
             num_layers=config.num_layers,
             num_single_layers=config.num_single_layers,
             attention_head_dim=config.attention_head_dim,
@@ -60,8 +66,12 @@ class KontextTiny(nn.Module):
         # start as the identity edit: zero residual (the final projection is a Linear)
         nn.init.zeros_(self.transformer.proj_out.weight)
         nn.init.zeros_(self.transformer.proj_out.bias)
-        self.refine = make_change_head(config.refine_channels)
-        side = config.image_size // p
+        self.autoencoder = None
+        if config.latent_channels:
+            ae_config = TinyAutoencoderConfig(**{**config.autoencoder, "latent_channels": config.latent_channels})
+            self.autoencoder = TinyAutoencoder(ae_config).requires_grad_(False)
+        self.refine = make_change_head(config.refine_channels) if not config.latent_channels else None
+        side = config.token_side
         rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
         ids = torch.stack([torch.zeros_like(rows), rows, cols], -1).reshape(-1, 3).float()
         cond_ids = ids.clone()
@@ -77,15 +87,30 @@ class KontextTiny(nn.Module):
         return x.reshape(b, (h // p) * (w // p), c * p * p)
 
     def unpatchify(self, tokens: torch.Tensor) -> torch.Tensor:
-        p, s = self.config.patch_size, self.config.image_size
+        p, n, c = self.config.patch_size, self.config.token_side, self.config.token_channels
         b = tokens.shape[0]
-        x = tokens.reshape(b, s // p, s // p, 3, p, p).permute(0, 3, 1, 4, 2, 5)
-        return x.reshape(b, 3, s, s)
+        x = tokens.reshape(b, n, n, c, p, p).permute(0, 3, 1, 4, 2, 5)
+        return x.reshape(b, c, n * p, n * p)
+
+    # --- latent space (latent mode only) --------------------------------------------------------
+    @torch.no_grad()
+    def to_latent(self, images: torch.Tensor) -> torch.Tensor:
+        return self.autoencoder.encode(images) if self.autoencoder is not None else images
+
+    @torch.no_grad()
+    def to_image(self, latents: torch.Tensor, source: torch.Tensor, source_latents: torch.Tensor) -> torch.Tensor:
+        """Decode an edit as a change of the plain source frame (pixel mode: the latents are pixels)."""
+        if self.autoencoder is None:
+            return latents
+        change = self.autoencoder.decode(latents) - self.autoencoder.decode(source_latents)
+        change = torch.where(change.abs().amax(1, keepdim=True) < self.config.difference_floor, 0.0, change)
+        return (source + change).clamp(-1, 1)
 
     # --- prediction -----------------------------------------------------------------------------
     def predict_x0(self, x_t: torch.Tensor, t: torch.Tensor, condition: torch.Tensor, source: torch.Tensor,
                    text_tokens: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
-        """Clean target estimate. Images in [-1, 1], (B, 3, S, S); t in [0, 1] (1 = pure noise)."""
+        """Clean target estimate. Images in [-1, 1], (B, 3, S, S), or their latents in latent mode;
+        t in [0, 1] (1 = pure noise)."""
         n = self.config.tokens_per_image
         tokens = torch.cat([self.patchify(x_t), self.patchify(condition)], dim=1)
         out = self.transformer(
@@ -97,6 +122,7 @@ class KontextTiny(nn.Module):
 
     def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,
              pooled: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        target, condition, source = (self.to_latent(x) for x in (target, condition, source))
         b = target.shape[0]
         # logit-normal timesteps (SD3/FLUX training practice): most weight on mid noise levels
         t = torch.sigmoid(torch.randn(b, generator=generator))
@@ -113,6 +139,8 @@ class KontextTiny(nn.Module):
         scheduler = FlowMatchEulerDiscreteScheduler(num_train_timesteps=1000, shift=1.0)
         scheduler.set_timesteps(num_steps or self.config.num_inference_steps)
         gen = torch.Generator().manual_seed(seed)
+        source_image = source
+        condition, source = self.to_latent(condition), self.to_latent(source)
         x = torch.randn(condition.shape, generator=gen)
         for timestep in scheduler.timesteps:
             sigma = timestep / 1000.0
@@ -120,4 +148,4 @@ class KontextTiny(nn.Module):
             x0 = self.predict_x0(x, t, condition, source, text_tokens, pooled)
             velocity = (x - x0) / max(float(sigma), 1e-4)
             x = scheduler.step(velocity, timestep, x, return_dict=False)[0]
-        return x.clamp(-1, 1)
+        return self.to_image(x, source_image, source).clamp(-1, 1)
