@@ -1,4 +1,6 @@
-"""Stage 5: the quality filter over the planner's single-step edits (the paper's four tests)."""
+"""Stage 5: the quality filter over the planner's edits of the training transitions (the paper's four
+tests). Candidates: the single-step edit of each real source keyframe (the paper's edited target) and
+the keyframe of each training episode's successive plan (what the predictor sees at run time)."""
 
 import json
 
@@ -35,8 +37,26 @@ from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.keyframes.triplets import load_triplets
 
 ASSET = "filtered_edits"
-CODE_VERSION = "filter-1"
+CODE_VERSION = "filter-2"  # 2: relative robot test, plan keyframes as candidates
 FILTER_FILE = "filter.json"
+SOURCES = ("single_step", "plan")
+
+
+def plan_episode_order(store: ArtifactStore, task: str) -> list[int]:
+    """Episode index of each row of edited_targets' stacked plans."""
+    return [p["episode_index"] for p in json.loads((store.path(EDITS, task) / "edits.json").read_text())["plans"]]
+
+
+def candidate_edits(edits: dict[str, np.ndarray], plan_episodes: list[int], infos, triplets: list[int],
+                    source: str) -> np.ndarray:
+    """The candidate goal of each triplet from one source: its single-step edit (with cue) or the
+    keyframe at the triplet's step in its episode's successive plan."""
+    if source == "single_step":
+        return edits["single_step_with_arrow"][triplets]
+    if source == "plan":
+        row = {e: r for r, e in enumerate(plan_episodes)}
+        return np.stack([edits["plans"][row[infos[k].episode_index], infos[k].step] for k in triplets])
+    raise ValueError(f"unknown edited-goal source {source!r}; known: {', '.join(SOURCES)}")
 
 
 def thresholds_from(sweet_config: SweetConfig) -> FilterThresholds:
@@ -44,6 +64,7 @@ def thresholds_from(sweet_config: SweetConfig) -> FilterThresholds:
         background_psnr_min=sweet_config.filter_background_psnr_min,
         object_match_min=sweet_config.filter_object_match_min,
         robot_region_mse_max=sweet_config.filter_robot_region_mse_max,
+        robot_region_ratio_max=sweet_config.filter_robot_region_ratio_max,
         gripper_px_max=sweet_config.filter_gripper_max,
         object_px_max=sweet_config.filter_object_max,
         require_gripper_state=sweet_config.filter_require_gripper_state,
@@ -64,23 +85,33 @@ def _truth(store: ArtifactStore, task: str, infos):
 @asset(
     name=ASSET, partitions_def=task_partitions, deps=[EDITS, ARROWS, EPISODES, PROBE], code_version=CODE_VERSION,
     group_name="predictor", kinds={"opencv", "pytorch"},
-    description="The planner's single-step edits (with cue) of the training transitions, scored on background "
-    "distortion, object disappearance, robot inconsistency and wrong task state against the true keyframe; "
-    "an edit is kept when it fails none. Scores, failures and thresholds are stored per edit.",
+    description="The planner's edits of the training transitions (single-step edits with cue, and the keyframes "
+    "of each episode's successive plan), scored on background distortion, object disappearance, robot "
+    "inconsistency and wrong task state against the true keyframe; an edit is kept when it fails none. Scores, "
+    "failures and thresholds are stored per edit.",
 )
 def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
     inputs = store.input_versions([EDITS, ARROWS, EPISODES, PROBE], task)
     arrays, infos = load_triplets(store.path(ARROWS, task))
-    edits = load_file(str(store.path(EDITS, task) / "edits.safetensors"))["single_step_with_arrow"]
+    edits = load_file(str(store.path(EDITS, task) / "edits.safetensors"))
+    plan_episodes = plan_episode_order(store, task)
     train = [k for k, i in enumerate(infos) if i.split == "train"]  # held-out edits never become training data
     end_pts, start_pts, closed = _truth(store, task, infos)
     probe = load_probe(store.path(PROBE, task))
     th = thresholds_from(sweet_config)
-    scores = score_edits(edits[train], arrays["source_frames"][train], arrays["target_frames"][train],
-                         end_pts[train], closed[train], probe, start_pts[train], th)
-    failures = apply_thresholds(scores, th)
-    summary = filter_summary(failures)
+    candidates = {src: candidate_edits(edits, plan_episodes, infos, train, src) for src in SOURCES}
+    scores, failures, per_source = {}, {}, {}
+    for src, images in candidates.items():
+        scores[src] = score_edits(images, arrays["source_frames"][train], arrays["target_frames"][train],
+                                  end_pts[train], closed[train], probe, start_pts[train], th)
+        failures[src] = apply_thresholds(scores[src], th)
+        per_source[src] = filter_summary(failures[src])
+        context.log.info(f"{task} {src}: {per_source[src]['passed']}/{per_source[src]['edits']} pass; failed per "
+                         f"test {per_source[src]['failed']}")
+    summary = filter_summary([f for src in SOURCES for f in failures[src]])
+    per_step = {f"{src} k{m}": sum(not any(f.values()) for k, f in zip(train, failures[src]) if infos[k].step == m)
+                for src in SOURCES for m in sorted({infos[k].step for k in train})}
     # the same tests on the true keyframes: how often the filter would reject the truth itself
     real_scores = score_edits(arrays["target_frames"][train], arrays["source_frames"][train],
                               arrays["target_frames"][train], end_pts[train], closed[train], probe,
@@ -88,17 +119,19 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
     real_summary = filter_summary(apply_thresholds(real_scores, th))
     context.log.info(f"{task}: {summary['passed']}/{summary['edits']} edits pass; failed per test "
                      f"{summary['failed']}; true keyframes pass {real_summary['passed']}/{real_summary['edits']}")
-    records = [{"triplet": k, "episode_index": infos[k].episode_index, "step": infos[k].step,
+    records = [{"triplet": k, "source": src, "episode_index": infos[k].episode_index, "step": infos[k].step,
                 "passed": not any(f.values()), "failed_tests": [t for t in TESTS if f[t]], "scores": s}
-               for k, s, f in zip(train, scores, failures)]
+               for src in SOURCES for k, s, f in zip(train, scores[src], failures[src])]
     with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
         (tmp / FILTER_FILE).write_text(json.dumps({"thresholds": th.__dict__, "summary": summary,
+                                                   "per_source": per_source, "passed_per_step": per_step,
                                                    "true_keyframes": real_summary, "edits": records}, indent=1))
         rejected = [r for r in records if not r["passed"]][:4]
         kept = [r for r in records if r["passed"]][:2]
         tiles, labels = [], []
         for r in kept + rejected:
-            tiles += [edits[r["triplet"]], arrays["target_frames"][r["triplet"]]]
+            image = candidates[r["source"]][train.index(r["triplet"])]
+            tiles += [image, arrays["target_frames"][r["triplet"]]]
             labels += ["kept" if r["passed"] else "x " + ",".join(t.split("_")[0][:6] for t in r["failed_tests"]),
                        f"true k{r['step']}"]
         preview = preview_metadata(keyframe_strip(tiles, labels), tmp / "preview.png") if tiles else {}
@@ -107,6 +140,8 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
         metadata={"edits": summary["edits"], "passed": summary["passed"],
                   "pass_rate": MetadataValue.float(round(summary["pass_rate"], 4)),
                   **{f"failed_{t}": n for t, n in summary["failed"].items()},
+                  **{f"passed_{src}": per_source[src]["passed"] for src in SOURCES},
+                  "passed_per_step": MetadataValue.json(per_step),
                   "true_keyframe_pass_rate": MetadataValue.float(round(real_summary["pass_rate"], 4)),
                   "thresholds": MetadataValue.json(th.__dict__), "inputs": MetadataValue.json(inputs), **preview},
     )

@@ -269,8 +269,10 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
                 s.arrow.__dict__.values())] for s in st]} for a, st in zip(annotations, plan_steps)]}, indent=1))
         (tmp / "metrics.json").write_text(json.dumps(rows, indent=1))
         k = held[0] if held else 0
-        ep_plan = plans[[a.episode_index for a in annotations].index(infos[k].episode_index)]
-        gt = [by_index[infos[k].episode_index].images[j] for j in annotations[0].keyframe_indices]
+        row = [a.episode_index for a in annotations].index(infos[k].episode_index)
+        ep_plan = plans[row]
+        # the truth at this episode's own keyframes (the first annotation's indices mis-framed it)
+        gt = [by_index[infos[k].episode_index].images[j] for j in annotations[row].keyframe_indices]
         strip = np.concatenate([keyframe_strip(gt, [f"gt k{j}" for j in range(len(gt))]),
                                 keyframe_strip(ep_plan, [f"plan k{j}" for j in range(len(ep_plan))])], 0)
         preview = preview_metadata(strip, tmp / "preview.png")

@@ -241,8 +241,11 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
         path = store.path(FILTER, task) / "filter.json"
         if path.exists():
             f = json.loads(path.read_text())
-            filter_rows.append({"task": task, **f["summary"], "true_keyframes_passed": f["true_keyframes"]["passed"],
-                                "thresholds": f["thresholds"], "source": _key(FILTER, task)})
+            # one row per candidate source (single-step edits, plan keyframes) when the filter has them
+            for name, summary in (f.get("per_source") or {"": f["summary"]}).items():
+                filter_rows.append({"task": f"{task} {name.replace('_', '-')}".strip(), **summary,
+                                    "true_keyframes_passed": f["true_keyframes"]["passed"],
+                                    "thresholds": f["thresholds"], "source": _key(FILTER, task)})
     figures = []
     for task in TASK_NAMES:
         figures += _plan_strips(store, task)

@@ -7,7 +7,11 @@ configuration was chosen (docs/BENCHMARKS.md).
         --image-size 64 --trials 20
     python -m benchmarks.predictor --out /tmp/pred --evaluate-only --sampler ddpm   # another sampler
 
-Also: ``--predictor DIR`` evaluates an existing saved predictor (e.g. a materialised one) instead.
+Also: ``--predictor DIR`` evaluates an existing saved predictor (e.g. a materialised one) instead;
+``--variant gen|mix`` trains on the materialised mixed_dataset's kept edited goals (its chunk stride)
+instead of Real goals, e.g. a longer Mix run than the profile's:
+
+    python -m benchmarks.predictor --out /tmp/mix2000 --variant mix --steps 2000 --trials 50
 """
 
 import argparse
@@ -70,7 +74,9 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
     p.add_argument("--prediction-type", default="sample", choices=["epsilon", "sample"], help="U-Net target")
     p.add_argument("--image-size", type=int, default=64, help="predictor image side (default 64)")
-    p.add_argument("--stride", type=int, default=1, help="chunk window stride (default 1)")
+    p.add_argument("--stride", type=int, default=1, help="chunk window stride for --variant real (default 1)")
+    p.add_argument("--variant", default="real", choices=["real", "gen", "mix"],
+                   help="goal variant to train on (gen/mix: the materialised mixed_dataset; default real)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training (default 2)")
     p.add_argument("--sampler", default="ddim", choices=["ddim", "ddpm"], help="inference sampler (default ddim)")
     p.add_argument("--sampler-steps", type=int, default=10, help="DDIM steps (default 10)")
@@ -87,14 +93,23 @@ def main() -> None:
         model_dir = Path(args.out) / "predictor"
     report = {"args": vars(args)}
     if not args.predictor and not args.evaluate_only:
-        episodes, annotations = _episodes(args.task, args.home, "train")
         settings = PredictorSettings(image_size=args.image_size, extra={"prediction_type": args.prediction_type})
-        dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
+        if args.variant == "real":
+            episodes, annotations = _episodes(args.task, args.home, "train")
+            dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
+        else:
+            from assets.mixed_dataset import load_training_set
+            from resources import ArtifactStore
+
+            store = ArtifactStore(root=args.home) if args.home else ArtifactStore()
+            episodes, annotations, edited, stride = load_training_set(store, args.task)
+            dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
         torch.manual_seed(0)
         policy, pre, post = build_policy(settings, dataset.stats())
-        cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup=50,
+        cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                   warmup=min(200, max(1, args.steps // 10)),  # the asset's rule
                                    checkpoint_every=100)
-        summary = train_predictor(policy, pre, dataset, "real", cfg, Path(args.out) / "checkpoints", log=print)
+        summary = train_predictor(policy, pre, dataset, args.variant, cfg, Path(args.out) / "checkpoints", log=print)
         save_predictor(model_dir, policy, pre, post, settings)
         report.update(train_seconds=summary["seconds"], final_loss=float(np.mean(summary["losses"][-50:])),
                       chunks=len(dataset))

@@ -45,8 +45,15 @@ class SweetConfig(ConfigurableResource):
                                               "the robot/object region (background distortion)")
     filter_object_match_min: float = Field(default=0.5, description="edit filter: normalised cross-correlation "
                                            "floor of the object's patch near its true position (disappearance)")
-    filter_robot_region_mse_max: float = Field(default=0.06, description="edit filter: MSE ceiling inside the "
-                                               "robot/object region (robot inconsistency)")
+    filter_robot_region_ratio_max: float = Field(default=0.8, description="edit filter: MSE(edit) / MSE(unedited "
+                                                 "source) ceiling inside the robot/object region (robot "
+                                                 "inconsistency: the edit must move the robot clearly closer)")
+    filter_robot_region_mse_max: float = Field(default=1.0, description="edit filter: absolute MSE ceiling inside "
+                                               "the robot/object region (robot inconsistency); 1.0 = off")
+    edited_goal_sources: list[str] = Field(default=["single_step", "plan"], description="which planner outputs "
+                                           "are candidate edited goals: single_step (the edit of the real source "
+                                           "keyframe, the paper's) and/or plan (the keyframe of the successive plan "
+                                           "from the episode's first frame, what the predictor sees at run time)")
     filter_gripper_max: float = Field(default=0.1, description="edit filter: probe gripper-position error "
                                       "ceiling, fraction of the image side (wrong task state)")
     filter_object_max: float = Field(default=0.2, description="edit filter: probe object-position error ceiling, "

@@ -59,6 +59,9 @@ def test_filter_and_mixed_dataset(pipeline):
     index = json.loads((store.path("mixed_dataset", "lift") / "mixed_dataset.json").read_text())
     kept = sum(e["passed"] for e in verdict["edits"])
     assert len(index["edited_goals"]) == kept
+    # both candidate sources are scored: single-step edits and the successive plans' keyframes
+    assert {e["source"] for e in verdict["edits"]} == {"single_step", "plan"} == set(verdict["per_source"])
+    assert {g["source"] for g in index["edited_goals"]} <= set(index["edited_goal_sources"])
     assert index["chunks_per_variant"]["real"] > 0
 
 

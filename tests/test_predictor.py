@@ -60,6 +60,15 @@ def test_variants_pick_goals(dataset):
         dataset.chunk_ids("both")
 
 
+def test_several_edited_goals_per_interval_are_all_drawn(lift_episodes, annotations):
+    """Single-step edit and plan keyframe of the same transition: each sample draws one of them."""
+    key = (annotations[0].episode_index, 1)
+    goals = np.stack([np.full((64, 64, 3), 77, np.uint8), np.full((64, 64, 3), 99, np.uint8)])
+    ds = GoalChunkDataset(lift_episodes, annotations, TINY, stride=4, edited_goals={key: goals})
+    seen = ds.sample(np.random.default_rng(0), 32, "gen")[GOAL_IMAGE][:, 0, 0, 0, 0] * 255
+    assert set(seen.round().int().tolist()) == {77, 99}
+
+
 def test_resumed_training_matches_uninterrupted(dataset, tmp_path):
     def run(steps_before_kill):
         torch.manual_seed(0)
@@ -148,3 +157,9 @@ def test_edit_filter_keeps_truth_and_rejects_copies(lift_sim, lift_episodes, ann
     assert not any(truth.values())
     assert copy["robot_inconsistency"] and not copy["background_distortion"]
     assert noise["background_distortion"]
+    # the robot test is relative to the unedited frame: an arm halfway there is a quarter of the copy's error
+    halfway = ((src.astype(np.float32) + tgt) / 2).round().astype(np.uint8)
+    score = score_edits(halfway, *args)[0]
+    assert score["robot_region_ratio"] == pytest.approx(0.25, abs=0.03)
+    assert not apply_thresholds([score], th)[0]["robot_inconsistency"]
+    assert score_edits(src, *args)[0]["robot_region_ratio"] == pytest.approx(1.0)

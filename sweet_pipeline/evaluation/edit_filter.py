@@ -6,8 +6,12 @@ ground-truth keyframe of the transition:
 - object disappearance: the object's patch in the source frame (around its projected position) must
   be found again in the edit near the object's true target position (best normalised
   cross-correlation, OpenCV template matching, >= a floor); a vanished or smeared object fails;
-- robot inconsistency: inside the robot/object region (outside the object window) the edit must
-  match the true target (MSE <= a ceiling): an arm in the wrong place or smeared fails here;
+- robot inconsistency: inside the robot/object region (outside the object window) the edit must be
+  clearly closer to the true target than the unedited source frame is: MSE(edit) / MSE(source) <= a
+  ratio (and MSE(edit) <= an absolute ceiling, off by default). An arm left where it was, or smeared
+  over the scene, fails here. The ratio adapts to how far the robot moves in a subtask: with one
+  absolute ceiling the long reach of Lift's first subtask (copying the source scores ~0.1) failed
+  every edit, so Gen and Mix had no edited goal for that subtask at all (docs/BENCHMARKS.md);
 - wrong task state: the task-state probe's gripper and object positions read from the edit must lie
   within a pixel radius of the truth, and its gripper open/closed reading must agree.
 
@@ -31,7 +35,8 @@ TESTS = ("background_distortion", "object_disappearance", "robot_inconsistency",
 class FilterThresholds:
     background_psnr_min: float = 24.0  # dB outside the robot/object region
     object_match_min: float = 0.5  # best TM_CCOEFF_NORMED of the source's object patch near its target position
-    robot_region_mse_max: float = 0.06  # [0,1]^2; copying the source frame scores ~0.1 on Lift
+    robot_region_ratio_max: float = 0.8  # MSE(edit) / MSE(source copy) inside the robot region
+    robot_region_mse_max: float = 1.0  # [0,1]^2 absolute ceiling; 1.0 = off (copying the source scores ~0.1 on Lift)
     gripper_px_max: float = 0.1  # fraction of the image side
     object_px_max: float = 0.2  # wide: the Lift probe's own object error on real frames is ~0.07-0.2
     require_gripper_state: bool = True
@@ -88,11 +93,14 @@ def score_edits(edits: np.ndarray, sources: np.ndarray, targets: np.ndarray, tru
         moving, window = _region_masks(src, tgt, true_points[i, 1], th)
         background = ~moving & ~window
         bg_mse = _mse(edit, tgt, background)
+        robot = moving & ~window
+        robot_mse = _mse(edit, tgt, robot)
         err = np.linalg.norm(read["points"][i] - true_points[i], axis=-1)
         rows.append({
             "background_psnr": float(10 * np.log10(1.0 / max(bg_mse, 1e-10))),
             "object_match": _object_match(edit, src, source_points[i, 1], true_points[i, 1], th),
-            "robot_region_mse": _mse(edit, tgt, moving & ~window),
+            "robot_region_mse": robot_mse,
+            "robot_region_ratio": robot_mse / max(_mse(src, tgt, robot), 1e-8),
             "gripper_error": float(err[0]),
             "object_error": float(err[1]),
             "gripper_state_agrees": bool(read["closed"][i] == (true_closed[i] > 0.5)),
@@ -107,7 +115,8 @@ def apply_thresholds(scores: list[dict], th: FilterThresholds) -> list[dict[str,
         out.append({
             "background_distortion": s["background_psnr"] < th.background_psnr_min,
             "object_disappearance": s["object_match"] < th.object_match_min,
-            "robot_inconsistency": s["robot_region_mse"] > th.robot_region_mse_max,
+            "robot_inconsistency": (s["robot_region_mse"] > th.robot_region_mse_max
+                                    or s["robot_region_ratio"] > th.robot_region_ratio_max),
             "wrong_task_state": (s["gripper_error"] > th.gripper_px_max or s["object_error"] > th.object_px_max
                                  or (th.require_gripper_state and not s["gripper_state_agrees"])),
         })

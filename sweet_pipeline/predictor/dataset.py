@@ -10,7 +10,8 @@ the interval's end it is a copy of the interval's last action a_{k_m - 1} and is
 so a chunk never contains actions that already head for the next subgoal.
 
 Goal variants share the same chunks and action labels: ``real`` uses the recorded keyframe,
-``gen`` the planner's edit of that transition (only intervals whose edit passed the filter),
+``gen`` a planner edit of that transition (only intervals with an edit that passed the filter; when
+several passed, e.g. the single-step edit and the plan's keyframe, one is drawn per sample),
 ``mix`` draws each batch half real, half edited.
 """
 
@@ -70,8 +71,9 @@ def interval_chunks(annotations: list[EpisodeAnnotation], stride: int) -> list[C
 class GoalChunkDataset:
     """In-memory chunks of one task's training episodes, with real and (optionally) edited goals.
 
-    ``edited_goals`` maps (episode_index, step) to the planner's edit of that transition; transitions
-    missing from it (filtered out) are not used by the ``gen`` variant or the edited half of ``mix``.
+    ``edited_goals`` maps (episode_index, step) to the planner's edit(s) of that transition, (H, W, 3)
+    or (n, H, W, 3); transitions missing from it (filtered out) are not used by the ``gen`` variant or
+    the edited half of ``mix``.
     """
 
     def __init__(self, episodes: list[Episode], annotations: list[EpisodeAnnotation], settings: PredictorSettings,
@@ -90,8 +92,9 @@ class GoalChunkDataset:
         self.edited_goal = {}
         for c in self.chunks:
             key = (self.episode_indices[c.episode], c.step)
-            if key in edited_goals:
-                self.edited_goal[(c.episode, c.step)] = to_policy_images(edited_goals[key][None], size)[0]
+            if key in edited_goals and (c.episode, c.step) not in self.edited_goal:
+                goals = np.asarray(edited_goals[key])
+                self.edited_goal[(c.episode, c.step)] = to_policy_images(goals.reshape(-1, *goals.shape[-3:]), size)
         self.edited_chunks = [i for i, c in enumerate(self.chunks) if (c.episode, c.step) in self.edited_goal]
 
     def __len__(self) -> int:
@@ -102,14 +105,18 @@ class GoalChunkDataset:
             raise ValueError(f"unknown predictor variant {variant!r}; known: {', '.join(VARIANTS)}")
         return list(range(len(self.chunks))) if variant == "real" else self.edited_chunks
 
-    def item(self, chunk_id: int, edited: bool) -> dict[str, np.ndarray]:
+    def item(self, chunk_id: int, edited: bool, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
         c = self.chunks[chunk_id]
         s = self.settings
         obs_t = np.clip(np.arange(c.start - s.n_obs_steps + 1, c.start + 1), 0, None)
         act_t = np.arange(c.start, c.start + s.horizon)
         pad = act_t >= c.interval_end
         act_t = np.minimum(act_t, c.interval_end - 1)
-        goal = (self.edited_goal if edited else self.real_goal)[(c.episode, c.step)]
+        if edited:
+            goals = self.edited_goal[(c.episode, c.step)]
+            goal = goals[int(rng.integers(len(goals))) if rng is not None and len(goals) > 1 else 0]
+        else:
+            goal = self.real_goal[(c.episode, c.step)]
         return {CURRENT_IMAGE: self.frames[c.episode][obs_t], GOAL_IMAGE: np.repeat(goal[None], len(obs_t), 0),
                 STATE: self.states[c.episode][obs_t], ACTION: self.actions[c.episode][act_t], "action_is_pad": pad}
 
@@ -126,7 +133,7 @@ class GoalChunkDataset:
             edited = [variant == "gen"] * batch_size
         if not ids:
             raise ValueError(f"variant {variant!r}: no chunk has an edited goal that passed the filter")
-        items = [self.item(int(i), e) for i, e in zip(ids, edited)]
+        items = [self.item(int(i), e, rng) for i, e in zip(ids, edited)]
         batch = {k: np.stack([it[k] for it in items]) for k in items[0]}
         return {
             CURRENT_IMAGE: images_to_tensor(batch[CURRENT_IMAGE]),
@@ -149,6 +156,6 @@ class GoalChunkDataset:
                     {"mean": x.mean(0), "std": x.std(0) + 1e-6, "min": x.min(0), "max": x.max(0)}.items()}
 
         frames = np.concatenate(self.frames)
-        goals = np.stack(list(self.real_goal.values()) + list(self.edited_goal.values()))
+        goals = np.concatenate([np.stack(list(self.real_goal.values()))] + list(self.edited_goal.values()))
         return {CURRENT_IMAGE: image_stats(frames), GOAL_IMAGE: image_stats(goals),
                 STATE: vector_stats(np.concatenate(self.states)), ACTION: vector_stats(np.concatenate(self.actions))}
