@@ -10,14 +10,12 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from sweet_pipeline.planner.base import ArrowCue, cue_frames
-from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoder, TinyAutoencoderConfig
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import KontextTiny
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
 from sweet_pipeline.planner.training import from_model_space, to_model_space
 
 BASE_WEIGHTS = "kontext_tiny.safetensors"
-AUTOENCODER_WEIGHTS = "autoencoder.safetensors"
 LORA_WEIGHTS = "kontext_tiny_lora.safetensors"
 CONFIG = "config.json"
 
@@ -33,19 +31,6 @@ def add_lora(model: KontextTiny) -> None:
                                              target_modules=cfg.lora_targets, init_lora_weights="gaussian"))
     for name, p in model.named_parameters():
         p.requires_grad_("lora_" in name)
-
-
-def save_autoencoder(autoencoder: TinyAutoencoder, directory: Path) -> None:
-    directory = Path(directory)
-    save_file({k: v.contiguous() for k, v in autoencoder.state_dict().items()}, str(directory / AUTOENCODER_WEIGHTS))
-    (directory / CONFIG).write_text(json.dumps(autoencoder.config.to_dict(), indent=1))
-
-
-def load_autoencoder(directory: Path) -> TinyAutoencoder:
-    directory = Path(directory)
-    autoencoder = TinyAutoencoder(TinyAutoencoderConfig(**json.loads((directory / CONFIG).read_text())))
-    autoencoder.load_state_dict(load_file(str(directory / AUTOENCODER_WEIGHTS)))
-    return autoencoder.eval().requires_grad_(False)
 
 
 def save_base(model: KontextTiny, directory: Path) -> None:
