@@ -13,7 +13,7 @@ from assets.arrow_frames import ASSET as ARROWS
 from assets.episodes import ASSET as EPISODES
 from assets.episodes import DATASET_DIR
 from assets.filtered_edits import ASSET as FILTERED
-from assets.filtered_edits import FILTER_FILE, candidate_edits, plan_episode_order
+from assets.filtered_edits import FILTER_FILE, SOURCES, candidate_edits, plan_episode_order
 from assets.metadata import preview_metadata
 from assets.partitions import task_partitions
 from assets.planner import EDITS
@@ -59,8 +59,11 @@ def mixed_dataset(context: AssetExecutionContext, sweet_config: SweetConfig, sto
     task = context.partition_key
     inputs = store.input_versions([FILTERED, EDITS, EPISODES, ANNOTATIONS, ARROWS], task)
     sources = list(sweet_config.edited_goal_sources)
+    unknown = set(sources) - set(SOURCES)
+    if unknown:
+        raise ValueError(f"config field edited_goal_sources: unknown {sorted(unknown)}; known: {', '.join(SOURCES)}")
     verdicts = [v for v in json.loads((store.path(FILTERED, task) / FILTER_FILE).read_text())["edits"]
-                if v.get("source", "single_step") in sources]
+                if v["source"] in sources]
     edits = load_file(str(store.path(EDITS, task) / "edits.safetensors"))
     plan_episodes = plan_episode_order(store, task)
     _, infos = load_triplets(store.path(ARROWS, task))
@@ -73,25 +76,24 @@ def mixed_dataset(context: AssetExecutionContext, sweet_config: SweetConfig, sto
     kept_keys = {(v["episode_index"], v["step"]) for v in kept}
     edited_chunks = sum((train_annotations[c.episode].episode_index, c.step) in kept_keys for c in chunks)
     counts = {"real": len(chunks), "gen": edited_chunks, "mix": len(chunks) + edited_chunks}
-    per_step = {f"k{m}": len({(v["episode_index"]) for v in kept if v["step"] == m})
+    per_step = {f"k{m}": len({v["episode_index"] for v in kept if v["step"] == m})
                 for m in sorted({v["step"] for v in verdicts})}
     context.log.info(f"{task}: {len(chunks)} chunks in {len(train_annotations)} episodes; {len(kept)}/{len(verdicts)} "
                      f"candidate edits ({', '.join(sources)}) kept; intervals with one, per step {per_step} "
                      f"({edited_chunks} chunks)")
     with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
         shape = edits["single_step_with_arrow"].shape[1:]
-        goals = np.concatenate([candidate_edits(edits, plan_episodes, infos, [v["triplet"]],
-                                                v.get("source", "single_step")) for v in kept]) \
-            if kept else np.zeros((0, *shape), np.uint8)
+        goals = np.concatenate([candidate_edits(edits, plan_episodes, infos, [v["triplet"]], v["source"])
+                                for v in kept]) if kept else np.zeros((0, *shape), np.uint8)
         save_file({"edited_goals": np.ascontiguousarray(goals)}, str(tmp / GOALS_FILE))
         (tmp / INDEX_FILE).write_text(json.dumps({
             "chunk_stride": sweet_config.chunk_stride, "episodes": sorted(train_ids),
             "edited_goal_sources": sources,
             "edited_goals": [{"row": r, "episode_index": v["episode_index"], "step": v["step"],
-                              "triplet": v["triplet"], "source": v.get("source", "single_step")}
+                              "triplet": v["triplet"], "source": v["source"]}
                              for r, v in enumerate(kept)],
             "chunks_per_variant": counts}, indent=1))
-        preview = preview_metadata(keyframe_strip(list(goals[:6]), [f"kept k{v['step']} {v.get('source', '')[:6]}"
+        preview = preview_metadata(keyframe_strip(list(goals[:6]), [f"kept k{v['step']} {v['source'][:6]}"
                                                                   for v in kept[:6]]),
                                    tmp / "preview.png") if kept else {}
     return MaterializeResult(

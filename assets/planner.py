@@ -225,7 +225,7 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
     episodes, annotations, meta = _load_task_data(store, task)
     size = meta["image_size"]
     seed = sweet_config.planner_seed
-    cues = [ArrowCue(i.start_point, i.end_point, i.gripper_transition, i.cue) for i in infos]
+    cues = [ArrowCue.of_transition(i) for i in infos]
     prompts = [i.prompt for i in infos]
     t0 = time.perf_counter()
     with_arrow = planner.edit_batch(arrays["source_frames"], prompts, cues, seed=seed)

@@ -126,8 +126,7 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
     size, seed = meta["image_size"], sweet_config.planner_seed
     sources, targets = arrays["source_frames"][held], arrays["target_frames"][held]
     prompts = [infos[k].prompt for k in held]
-    cues = [ArrowCue(infos[k].start_point, infos[k].end_point, infos[k].gripper_transition, infos[k].cue)
-            for k in held]
+    cues = [ArrowCue.of_transition(infos[k]) for k in held]
     t0 = time.perf_counter()
     clips = video.rollout_batch(sources, prompts, cues, seed=seed)
     video_language_only = video.edit_batch(sources, prompts, [None] * len(held), seed=seed)

@@ -30,7 +30,7 @@ def sweep_sampling_steps(args) -> None:
                                                  artifact_dir("planner_lora", None, args.home))
     arrays, infos = load_triplets(artifact_dir("arrow_frames", args.task, args.home))
     ks = [k for k, i in enumerate(infos) if i.split == "heldout"]
-    cues = [ArrowCue(infos[k].start_point, infos[k].end_point, infos[k].gripper_transition, infos[k].cue) for k in ks]
+    cues = [ArrowCue.of_transition(infos[k]) for k in ks]
     src, tgt = arrays["source_frames"][ks], arrays["target_frames"][ks]
     m = keyframe_metrics(src, tgt)
     print(f"{args.task}, {len(ks)} held-out transitions; identity: SSIM {m['ssim']:.4f} PSNR {m['psnr']:.2f}")

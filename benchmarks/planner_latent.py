@@ -97,8 +97,7 @@ def main() -> None:
     planner = KontextTinyPlanner(model.eval(), text)
     for task, (arrays, infos) in transitions.items():
         ks = [k for k, i in enumerate(infos) if i.split == "heldout"]
-        cues = [ArrowCue(infos[k].start_point, infos[k].end_point, infos[k].gripper_transition, infos[k].cue)
-                for k in ks]
+        cues = [ArrowCue.of_transition(infos[k]) for k in ks]
         src, tgt = arrays["source_frames"][ks], arrays["target_frames"][ks]
         row = {"identity_ssim": keyframe_metrics(src, tgt)["ssim"]}
         for steps in (2, 8):

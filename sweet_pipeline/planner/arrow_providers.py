@@ -10,9 +10,7 @@ from sweet_pipeline.tasks import TaskSpec
 
 def from_annotation(annotation: EpisodeAnnotation, with_arrows: bool = True) -> list[PlanStep]:
     """The recorded episode's own cues (ground-truth gripper motion) and prompts."""
-    return [PlanStep(t.prompt,
-                     ArrowCue(t.start_point, t.end_point, t.gripper_transition, t.cue) if with_arrows else None)
-            for t in annotation.transitions]
+    return [PlanStep(t.prompt, ArrowCue.of_transition(t) if with_arrows else None) for t in annotation.transitions]
 
 
 def language_only(spec: TaskSpec) -> list[PlanStep]:

@@ -17,6 +17,12 @@ class ArrowCue:
     gripper_transition: str
     cue: str = "arrow"
 
+    @classmethod
+    def of_transition(cls, info) -> ArrowCue:
+        """The annotated cue of a keyframe transition: anything with its start/end points, gripper
+        transition and cue kind (an annotation's transition, a ``keyframes.triplets.TripletInfo``)."""
+        return cls(info.start_point, info.end_point, info.gripper_transition, info.cue)
+
 
 @dataclass(frozen=True)
 class PlanStep:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoderConfig
+
 
 @dataclass
 class KontextTinyConfig:
@@ -52,9 +54,13 @@ class KontextTinyConfig:
                              f"{self.attention_head_dim}")
         self.axes_dims_rope = tuple(self.axes_dims_rope)
 
+    def autoencoder_config(self) -> TinyAutoencoderConfig:
+        """The autoencoder of latent mode (its fields from ``autoencoder``, channels from ``latent_channels``)."""
+        return TinyAutoencoderConfig(**{**self.autoencoder, "latent_channels": self.latent_channels})
+
     @property
     def downsample(self) -> int:
-        return int(self.autoencoder.get("downsample", 8)) if self.latent_channels else 1
+        return self.autoencoder_config().downsample if self.latent_channels else 1
 
     @property
     def token_side(self) -> int:

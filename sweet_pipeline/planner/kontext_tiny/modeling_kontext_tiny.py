@@ -18,7 +18,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from diffusers import FlowMatchEulerDiscreteScheduler, FluxTransformer2DModel
 
-from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoder, TinyAutoencoderConfig
+from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoder
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 
 
@@ -68,8 +68,7 @@ class KontextTiny(nn.Module):
         nn.init.zeros_(self.transformer.proj_out.bias)
         self.autoencoder = None
         if config.latent_channels:
-            ae_config = TinyAutoencoderConfig(**{**config.autoencoder, "latent_channels": config.latent_channels})
-            self.autoencoder = TinyAutoencoder(ae_config).requires_grad_(False)
+            self.autoencoder = TinyAutoencoder(config.autoencoder_config()).requires_grad_(False)
         self.refine = make_change_head(config.refine_channels) if not config.latent_channels else None
         side = config.token_side
         rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
