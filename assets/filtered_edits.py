@@ -55,6 +55,10 @@ def candidate_edits(edits: dict[str, np.ndarray], plan_episodes: list[int], info
         return edits["single_step_with_arrow"][triplets]
     if source == "plan":
         row = {e: r for r, e in enumerate(plan_episodes)}
+        missing = sorted({infos[k].episode_index for k in triplets} - set(row))
+        if missing:
+            raise ValueError(f"edited_targets edits.json field 'plans' has no plan for episode(s) {missing[:5]}: "
+                             "re-materialise edited_targets for this task")
         return np.stack([edits["plans"][row[infos[k].episode_index], infos[k].step] for k in triplets])
     raise ValueError(f"unknown edited-goal source {source!r}; known: {', '.join(SOURCES)}")
 
