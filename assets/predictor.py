@@ -46,10 +46,28 @@ def predictor_key(task: str, variant: str) -> str:
 def predictor_settings(sweet_config: SweetConfig) -> PredictorSettings:
     return PredictorSettings(image_size=sweet_config.predictor_image_size,
                              down_dims=tuple(sweet_config.predictor_down_dims),
+                             goal_resolution=sweet_config.predictor_goal_resolution,
                              n_obs_steps=sweet_config.predictor_n_obs_steps,
                              inference_sampler=sweet_config.predictor_sampler,
                              num_inference_steps=sweet_config.predictor_inference_steps,
                              extra={"prediction_type": sweet_config.predictor_prediction_type})
+
+
+def _goal_strip(dataset: GoalChunkDataset, rows: int = 4) -> np.ndarray:
+    """Rows of (a chunk's current frame, real goal, edited goal) exactly as the predictor's encoders get them
+    (goal low-pass included), for intervals that have a kept edit, 2x enlarged."""
+    seen, picked = set(), []
+    for cid in dataset.edited_chunks:
+        c = dataset.chunks[cid]
+        if (c.episode, c.step) not in seen:
+            seen.add((c.episode, c.step))
+            picked.append(c)
+        if len(picked) == rows:
+            break
+    strip = np.concatenate([np.concatenate([dataset.frames[c.episode][c.start],
+                                            dataset.real_goal[(c.episode, c.step)],
+                                            dataset.edited_goal[(c.episode, c.step)][0]], axis=1) for c in picked])
+    return strip.repeat(2, 0).repeat(2, 1)
 
 
 @asset(
@@ -100,6 +118,8 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
                 shutil.copytree(snapshots / f"step-{step:06d}", tmp / SNAPSHOTS_DIR / f"step-{step:06d}")
         (tmp / "training.json").write_text(json.dumps(summary))
         preview = preview_metadata(_loss_plot(summary["losses"]), tmp / "loss.png")
+        if dataset.edited_chunks:
+            preview |= preview_metadata(_goal_strip(dataset), tmp / "goals.png", key="goals_seen_by_predictor")
     return MaterializeResult(
         data_version=DataVersion(store.data_version(ASSET, predictor_key(task, variant))),
         metadata={"task": task, "variant": variant, "steps": cfg.steps, "batch_size": cfg.batch_size,

@@ -74,6 +74,10 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
     p.add_argument("--prediction-type", default="sample", choices=["epsilon", "sample"], help="U-Net target")
     p.add_argument("--image-size", type=int, default=64, help="predictor image side (default 64)")
+    p.add_argument("--feedback", action="store_true",
+                   help="also run generated targets in feedback mode (replan each keyframe from the actual frame)")
+    p.add_argument("--goal-resolution", type=int, default=0,
+                   help="low-pass goal keyframes to this side before the goal encoder (default 0: full detail)")
     p.add_argument("--stride", type=int, default=1, help="chunk window stride for --variant real (default 1)")
     p.add_argument("--variant", default="real", choices=["real", "gen", "mix"],
                    help="goal variant to train on (gen/mix: the materialised mixed_dataset; default real)")
@@ -93,7 +97,8 @@ def main() -> None:
         model_dir = Path(args.out) / "predictor"
     report = {"args": vars(args)}
     if not args.predictor and not args.evaluate_only:
-        settings = PredictorSettings(image_size=args.image_size, extra={"prediction_type": args.prediction_type})
+        settings = PredictorSettings(image_size=args.image_size, goal_resolution=args.goal_resolution,
+                                     extra={"prediction_type": args.prediction_type})
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
@@ -121,7 +126,8 @@ def main() -> None:
     if args.trials:
         t0 = time.perf_counter()
         results = evaluate(args.task, 128, {"real": str(model_dir)}, [EVAL_SEED_BASE + i for i in range(args.trials)],
-                           lambda s: [TrialSpec("real", "generated"), TrialSpec("real", "real")],
+                           lambda s: [TrialSpec("real", "generated"), TrialSpec("real", "real")]
+                           + ([TrialSpec("real", "generated", "feedback")] if args.feedback else []),
                            planner_dirs=(str(artifact_dir("planner_base", None, args.home)),
                                          str(artifact_dir("planner_lora", None, args.home))),
                            workers=args.workers, sampler=(args.sampler, args.sampler_steps))

@@ -63,6 +63,8 @@ class SweetConfig(ConfigurableResource):
     chunk_stride: int = Field(default=8, description="window stride of training chunks inside keyframe intervals")
     predictor_image_size: int = Field(default=84, description="side the predictor sees frames and goals at")
     predictor_down_dims: list[int] = Field(default=[64, 128, 256], description="U-Net widths of the predictor")
+    predictor_goal_resolution: int = Field(default=0, description="low-pass goal keyframes to this side before "
+                                           "the goal encoder (0: full detail)")
     predictor_n_obs_steps: int = Field(default=1, description="observation frames per action chunk")
     predictor_steps: int = Field(default=1200, description="predictor training steps per variant")
     predictor_batch_size: int = Field(default=16, description="predictor training batch size")

@@ -5,6 +5,7 @@ table (lift only) and the report, opened in headless Chromium."""
 import json
 from pathlib import Path
 
+import cv2
 import pytest
 from dagster import DagsterInstance
 from safetensors.numpy import load_file
@@ -73,6 +74,11 @@ def test_predictor_variants_and_closed_loop_table(pipeline):
         manifest = store.manifest("trained_predictor", f"lift|{variant}")
         assert manifest["inputs"]["mixed_dataset[lift]"] == store.data_version("mixed_dataset", "lift")
     GoalPolicy.from_pretrained(store.path("trained_predictor", "lift|mix"))
+    # the goals as the encoders get them: rows of (current frame, real goal, edited goal), 2x enlarged
+    strip = cv2.imread(str(store.path("trained_predictor", "lift|mix") / "goals.png"))
+    size = json.loads((store.path("trained_predictor", "lift|mix") / "sweet_predictor.json").read_text())[
+        "settings"]["image_size"]
+    assert strip is not None and strip.shape[1] == 3 * 2 * size and strip.shape[0] % (2 * size) == 0
     eval_dir = store.path("closed_loop_eval", "lift")
     table = json.loads((eval_dir / "success_rates.json").read_text())
     cells = {(r["variant"], r["target"], r["mode"]) for r in table}

@@ -69,6 +69,41 @@ def test_several_edited_goals_per_interval_are_all_drawn(lift_episodes, annotati
     assert set(seen.round().int().tolist()) == {77, 99}
 
 
+def test_low_passed_goals_are_the_same_in_training_and_at_inference(lift_episodes, annotations, monkeypatch):
+    """goal_resolution: a fine checkerboard goal averages to flat grey, the current frame keeps its
+    detail, and predict_chunk feeds the policy exactly the goal the dataset trained it on."""
+    from dataclasses import replace
+
+    from sweet_pipeline.predictor import modeling_goal_diffusion
+    from sweet_pipeline.predictor.dataset import to_policy_goals, to_policy_images
+
+    settings = replace(TINY, goal_resolution=4)
+    board = ((np.indices((64, 64)).sum(0) % 2) * 255).astype(np.uint8)[..., None].repeat(3, -1)
+    key = (annotations[0].episode_index, 1)
+    ds = GoalChunkDataset(lift_episodes, annotations, settings, stride=4, edited_goals={key: board})
+    goal = ds.sample(np.random.default_rng(0), 4, "gen")[GOAL_IMAGE]
+    assert goal.shape == (4, 1, 3, 32, 32) and (goal - 0.5).abs().max() < 0.01
+    ep = lift_episodes[0]
+    real = ds.real_goal[(0, 1)]
+    assert np.array_equal(real, to_policy_goals(ep.images[annotations[0].transitions[0].end_frame][None], settings)[0])
+    assert not np.array_equal(real, to_policy_images(ep.images[annotations[0].transitions[0].end_frame][None], 32)[0])
+    assert np.array_equal(to_policy_goals(ep.images[:1], TINY), to_policy_images(ep.images[:1], 32))  # 0 = off
+
+    seen = {}
+    real_to_tensor = modeling_goal_diffusion.images_to_tensor
+
+    def spy(images):
+        seen.setdefault("calls", []).append(np.array(images))
+        return real_to_tensor(images)
+
+    monkeypatch.setattr(modeling_goal_diffusion, "images_to_tensor", spy)
+    policy = GoalPolicy(*build_policy(settings, ds.stats()), settings)
+    policy.predict_chunk(ep.images[:1], ep.state[:1], board, generator=torch.Generator().manual_seed(0))
+    current, fed_goal = seen["calls"]
+    assert np.array_equal(current[0], to_policy_images(ep.images[:1], 32)[0])
+    assert np.array_equal(fed_goal[0], ds.edited_goal[(0, 1)][0])
+
+
 def test_resumed_training_matches_uninterrupted(dataset, tmp_path):
     def run(steps_before_kill):
         torch.manual_seed(0)

@@ -21,6 +21,10 @@ class PredictorSettings:
 
     image_size: int = 84  # frames are resized to this (INTER_AREA) before the encoders
     crop_ratio: float = 0.9  # random crop at training, centre crop at inference
+    # Goal keyframes low-passed to this side (area-downsampled, then bilinear back to image_size);
+    # 0 = full detail. A small planner's edits are speckled ghosts of the arm: coarse, they keep where
+    # the arm and object are and look like real keyframes, so one goal encoder can read both.
+    goal_resolution: int = 0
     vision_backbone: str = "resnet18"
     spatial_softmax_num_keypoints: int = 32
     down_dims: tuple[int, ...] = (64, 128, 256)

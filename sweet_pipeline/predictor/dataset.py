@@ -44,6 +44,18 @@ def to_policy_images(frames: np.ndarray, size: int) -> np.ndarray:
     return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
 
 
+def to_policy_goals(goals: np.ndarray, settings: PredictorSettings) -> np.ndarray:
+    """Goal keyframes as the predictor sees them: ``to_policy_images``, then low-passed to
+    ``settings.goal_resolution`` (if set) and brought back to the image side, for training and
+    inference alike."""
+    goals = to_policy_images(goals, settings.image_size)
+    r, size = settings.goal_resolution, settings.image_size
+    if not r or r >= size:
+        return goals
+    return np.stack([cv2.resize(cv2.resize(g, (r, r), interpolation=cv2.INTER_AREA), (size, size),
+                                interpolation=cv2.INTER_LINEAR) for g in goals])
+
+
 def images_to_tensor(images: np.ndarray) -> torch.Tensor:
     """uint8 (..., H, W, 3) -> float (..., 3, H, W) in [0, 1], lerobot's image convention."""
     t = torch.from_numpy(np.ascontiguousarray(images)).float() / 255.0
@@ -87,14 +99,15 @@ class GoalChunkDataset:
         self.actions = [e.actions.astype(np.float32) for e in episodes]
         self.episode_indices = [a.episode_index for a in annotations]
         self.chunks = interval_chunks(annotations, stride)
-        self.real_goal = {(c.episode, c.step): self.frames[c.episode][c.interval_end] for c in self.chunks}
+        self.real_goal = {(c.episode, c.step): to_policy_goals(self.frames[c.episode][c.interval_end][None],
+                                                               settings)[0] for c in self.chunks}
         edited_goals = edited_goals or {}
         self.edited_goal = {}
         for c in self.chunks:
             key = (self.episode_indices[c.episode], c.step)
             if key in edited_goals and (c.episode, c.step) not in self.edited_goal:
                 goals = np.asarray(edited_goals[key])
-                self.edited_goal[(c.episode, c.step)] = to_policy_images(goals.reshape(-1, *goals.shape[-3:]), size)
+                self.edited_goal[(c.episode, c.step)] = to_policy_goals(goals.reshape(-1, *goals.shape[-3:]), settings)
         self.edited_chunks = [i for i, c in enumerate(self.chunks) if (c.episode, c.step) in self.edited_goal]
 
     def __len__(self) -> int:

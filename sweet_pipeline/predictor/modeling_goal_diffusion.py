@@ -22,7 +22,7 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import (
     PredictorSettings,
     make_diffusion_config,
 )
-from sweet_pipeline.predictor.dataset import GoalChunkDataset, images_to_tensor, to_policy_images
+from sweet_pipeline.predictor.dataset import GoalChunkDataset, images_to_tensor, to_policy_goals, to_policy_images
 
 SETTINGS_FILE = "sweet_predictor.json"
 PREPROCESSOR = "policy_preprocessor.json"
@@ -167,7 +167,7 @@ class GoalPolicy:
 
         s = self.settings
         cur = images_to_tensor(to_policy_images(frames, s.image_size))[None]
-        goal_t = images_to_tensor(to_policy_images(goal[None], s.image_size))[None].expand_as(cur)
+        goal_t = images_to_tensor(to_policy_goals(goal[None], s))[None].expand_as(cur)
         batch = self.pre({CURRENT_IMAGE: cur, GOAL_IMAGE: goal_t,
                           STATE: torch.as_tensor(np.asarray(states, np.float32))[None]})
         model_in = {OBS_STATE: batch[STATE],
