@@ -260,7 +260,10 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
              workers: int = 2, video_dir: Path | None = None, expert_noise: float = 0.08,
              sampler: tuple[str, int] | None = None, log=None) -> list[dict]:
     """Run ``trials_for_seed(seed) -> [TrialSpec]`` for every seed in ``workers`` processes (spawned,
-    one GL context and one torch thread each). Deterministic per seed, whatever the worker count."""
+    one GL context and one torch thread each). Every random draw is seeded per seed (reset, expert
+    noise, plan, diffusion noise), whatever the worker count; the runs are still not bit-reproducible
+    (two identical runs ended the same seed's subgoal 1.9 vs 1.5 cm from the truth, docs/BENCHMARKS.md),
+    so seeds near the success threshold can flip between runs."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
