@@ -6,6 +6,11 @@ N-step run), and at each listed step scores the single-step edits (with the cue)
 held-out transitions: MSE / PSNR / SSIM and the task-state probe's errors, beside identity.
 
     python -m benchmarks.planner_lora_steps --out /tmp/lora_steps --lora-steps 250,500,1000,1500
+    python -m benchmarks.planner_lora_steps --out /tmp/rebalanced --base-steps 350 --lora-steps 250,600
+
+``--base-steps N`` first trains a fresh base editor for N steps, as the ``planner_base`` asset does
+(frame pairs of every task's training episodes, lr 1e-3, the asset's seed), instead of loading the
+materialised one: a way to compare splits of the same training budget between base and LoRA.
 
 Resumable (checkpoints under --out); the table is printed and written to <out>/lora_steps.json. At
 each listed step the LoRA is saved to <out>/lora-<step>/ (loadable with ``sweet plan --lora``) and
@@ -24,10 +29,12 @@ import torch
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
 from sweet_pipeline.evaluation.keyframe_eval import metric_rows
 from sweet_pipeline.evaluation.probe import load_probe, probe_labels
+from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.paths import artifact_dir
 from sweet_pipeline.planner.base import ArrowCue
-from sweet_pipeline.planner.data import MixedSampler, TransitionSampler
+from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
+from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import (
     KontextTinyPlanner,
     add_lora,
@@ -75,6 +82,8 @@ def main() -> None:
     p.add_argument("--out", required=True, help="directory for checkpoints and lora_steps.json")
     p.add_argument("--lora-steps", default="250,500,1000,1500",
                    help="comma-separated steps at which to score the LoRA (the largest is the run's length)")
+    p.add_argument("--base-steps", type=int, default=0,
+                   help="train a fresh base editor for this many steps first (default 0: the materialised base)")
     p.add_argument("--lr", type=float, default=1e-3, help="LoRA learning rate (default 1e-3, the cpu profile's)")
     p.add_argument("--batch-size", type=int, default=16, help="batch size (default 16, the cpu profile's)")
     p.add_argument("--arrow-dropout", type=float, default=0.5, help="cue dropout probability (default 0.5)")
@@ -86,12 +95,28 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     marks = sorted(int(x) for x in args.lora_steps.split(","))
 
-    model = load_base(artifact_dir("planner_base", None, args.home))
+    text = MiniLMTextEncoder(max_tokens=KontextTinyConfig().text_tokens)
+    if args.base_steps:
+        model = KontextTiny(KontextTinyConfig(image_size=128, patch_size=16))
+        pairs = []
+        for task in TASK_NAMES:
+            root = artifact_dir("raw_episodes", task, args.home) / "dataset"
+            annotations_file = artifact_dir("keyframe_annotations", task, args.home) / "annotations.json"
+            _, annotations = load_annotations(annotations_file)
+            pairs.append(FramePairSampler(read_episodes(root, task), annotations,
+                                          np.asarray(read_sweet_meta(root)["camera_matrix"]),
+                                          arrow_dropout=args.arrow_dropout))
+        t0 = time.perf_counter()
+        train_editor(model, MixedSampler(pairs).sample, text,
+                     TrainConfig(steps=args.base_steps, batch_size=args.batch_size, lr=1e-3, seed=args.seed,
+                                 checkpoint_every=50), out / "base_checkpoints", log=print)
+        print(f"base editor: {args.base_steps} steps in {time.perf_counter() - t0:.0f} s", flush=True)
+    else:
+        model = load_base(artifact_dir("planner_base", None, args.home))
     add_lora(model)
     sampler = MixedSampler([TransitionSampler(*load_triplets(artifact_dir("arrow_frames", t, args.home)),
                                               arrow_dropout=args.arrow_dropout) for t in TASK_NAMES])
     held = [HeldOut(t, args.home) for t in TASK_NAMES]
-    text = MiniLMTextEncoder(max_tokens=model.config.text_tokens)
     results, t_start = [], time.perf_counter()
     results_file = out / "lora_steps.json"
     done = {r["lora_steps"] for r in json.loads(results_file.read_text())} if results_file.exists() else set()
