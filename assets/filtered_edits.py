@@ -32,7 +32,7 @@ from sweet_pipeline.evaluation.edit_filter import (
     filter_summary,
     score_edits,
 )
-from sweet_pipeline.evaluation.probe import load_probe, probe_labels
+from sweet_pipeline.evaluation.probe import load_probe, transition_truth
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.keyframes.triplets import load_triplets
 
@@ -78,12 +78,9 @@ def thresholds_from(sweet_config: SweetConfig) -> FilterThresholds:
 def _truth(store: ArtifactStore, task: str, infos):
     root = store.path(EPISODES, task) / DATASET_DIR
     meta = read_sweet_meta(root)
-    episodes = {e.meta["episode_index"]: e for e in read_episodes(root, task, with_images=False)}
-    labels = {k: probe_labels(e, np.asarray(meta["camera_matrix"]), meta["image_size"]) for k, e in episodes.items()}
-    end_pts = np.stack([labels[i.episode_index]["points"][i.end_frame] for i in infos])
-    start_pts = np.stack([labels[i.episode_index]["points"][i.start_frame] for i in infos])
-    closed = np.array([labels[i.episode_index]["closed"][i.end_frame] for i in infos])
-    return end_pts, start_pts, closed
+    truth = transition_truth(read_episodes(root, task, with_images=False), infos, np.asarray(meta["camera_matrix"]),
+                             meta["image_size"])
+    return truth["end_points"], truth["start_points"], truth["end_closed"]
 
 
 @asset(

@@ -26,6 +26,7 @@ from sweet_pipeline.evaluation.probe import (
     save_probe,
     task_state_error,
     train_probe,
+    transition_truth,
 )
 from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.keyframes.arrows import keyframe_strip
@@ -242,13 +243,12 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
 
     # held-out metrics: truth from the episodes (camera projection, finger width) at the end frames
     probe = load_probe(store.path(PROBE, task))
-    labels = {e.meta["episode_index"]: probe_labels(e, np.asarray(meta["camera_matrix"]), size) for e in episodes}
     held = [k for k, i in enumerate(infos) if i.split == "heldout"]
     train = [k for k, i in enumerate(infos) if i.split == "train"]
     rows = []
     if held:
-        true_pts = np.stack([labels[infos[k].episode_index]["points"][infos[k].end_frame] for k in held])
-        true_closed = np.array([labels[infos[k].episode_index]["closed"][infos[k].end_frame] for k in held])
+        truth = transition_truth(episodes, [infos[k] for k in held], np.asarray(meta["camera_matrix"]), size)
+        true_pts, true_closed = truth["end_points"], truth["end_closed"]
         nearest = nearest_training_keyframe(arrays["source_frames"][held], [infos[k].step for k in held],
                                             arrays["source_frames"][train], arrays["target_frames"][train],
                                             [infos[k].step for k in train])

@@ -29,7 +29,7 @@ from assets.planner import (
 from resources import ArtifactStore, SweetConfig
 from sweet_pipeline.evaluation.keyframe_eval import metric_rows, nearest_training_keyframe
 from sweet_pipeline.evaluation.metrics import LpipsScorer
-from sweet_pipeline.evaluation.probe import load_probe, probe_labels
+from sweet_pipeline.evaluation.probe import load_probe, transition_truth
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.planner.arrow_providers import from_annotation
@@ -140,10 +140,8 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
                    "kontext-tiny (language only)": editor.edit_batch(sources, prompts, [None] * len(held), seed=seed),
                    "identity": sources, "nearest training keyframe": nearest}
     probe = load_probe(store.path(PROBE, task))
-    labels = {e.meta["episode_index"]: probe_labels(e, np.asarray(meta["camera_matrix"]), size) for e in episodes}
-    true_pts = np.stack([labels[infos[k].episode_index]["points"][infos[k].end_frame] for k in held])
-    true_closed = np.array([labels[infos[k].episode_index]["closed"][infos[k].end_frame] for k in held])
-    rows = metric_rows(predictions, targets, true_pts, true_closed, probe, size,
+    truth = transition_truth(episodes, [infos[k] for k in held], np.asarray(meta["camera_matrix"]), size)
+    rows = metric_rows(predictions, targets, truth["end_points"], truth["end_closed"], probe, size,
                        LpipsScorer(sweet_config.lpips_weights), task=task, split="heldout")
 
     # seconds per full successive plan, both methods, same held-out first frames, same machine, one run

@@ -9,8 +9,9 @@ held-out transitions: MSE / PSNR / SSIM and the task-state probe's errors, besid
     python -m benchmarks.planner_lora_steps --out /tmp/rebalanced --base-steps 350 --lora-steps 250,600
 
 ``--base-steps N`` first trains a fresh base editor for N steps, as the ``planner_base`` asset does
-(frame pairs of every task's training episodes, lr 1e-3, the asset's seed), instead of loading the
-materialised one: a way to compare splits of the same training budget between base and LoRA.
+(the materialised base's configuration, frame pairs of every task's training episodes, lr 1e-3, the
+asset's seed), instead of loading the materialised one: a way to compare splits of the same training
+budget between base and LoRA.
 
 Resumable (checkpoints under --out); the table is printed and written to <out>/lora_steps.json. At
 each listed step the LoRA is saved to <out>/lora-<step>/ (loadable with ``sweet plan --lora``) and
@@ -28,7 +29,7 @@ import torch
 
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
 from sweet_pipeline.evaluation.keyframe_eval import metric_rows
-from sweet_pipeline.evaluation.probe import load_probe, probe_labels
+from sweet_pipeline.evaluation.probe import load_probe, transition_truth
 from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.paths import artifact_dir
@@ -36,6 +37,7 @@ from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
 from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import (
+    CONFIG,
     KontextTinyPlanner,
     add_lora,
     load_base,
@@ -59,11 +61,9 @@ class HeldOut:
         root = artifact_dir("raw_episodes", task, home) / "dataset"
         meta = read_sweet_meta(root)
         self.size = meta["image_size"]
-        episodes = [e for e in read_episodes(root, task) if e.meta["split"] == "heldout"]
-        labels = {e.meta["episode_index"]: probe_labels(e, np.asarray(meta["camera_matrix"]), self.size)
-                  for e in episodes}
-        self.points = np.stack([labels[infos[k].episode_index]["points"][infos[k].end_frame] for k in self.held])
-        self.closed = np.array([labels[infos[k].episode_index]["closed"][infos[k].end_frame] for k in self.held])
+        truth = transition_truth(read_episodes(root, task, with_images=False), [infos[k] for k in self.held],
+                                 np.asarray(meta["camera_matrix"]), self.size)
+        self.points, self.closed = truth["end_points"], truth["end_closed"]
         self.probe = load_probe(artifact_dir("task_state_probe", task, home))
 
     def score(self, planner: KontextTinyPlanner, seed: int) -> tuple[list[dict], np.ndarray]:
@@ -97,7 +97,9 @@ def main() -> None:
 
     text = MiniLMTextEncoder(max_tokens=KontextTinyConfig().text_tokens)
     if args.base_steps:
-        model = KontextTiny(KontextTinyConfig(image_size=128, patch_size=16))
+        # the materialised base's configuration (the profile's), freshly initialised
+        base_config = artifact_dir("planner_base", None, args.home) / CONFIG
+        model = KontextTiny(KontextTinyConfig(**json.loads(base_config.read_text())))
         pairs = []
         for task in TASK_NAMES:
             root = artifact_dir("raw_episodes", task, args.home) / "dataset"
@@ -117,11 +119,10 @@ def main() -> None:
     sampler = MixedSampler([TransitionSampler(*load_triplets(artifact_dir("arrow_frames", t, args.home)),
                                               arrow_dropout=args.arrow_dropout) for t in TASK_NAMES])
     held = [HeldOut(t, args.home) for t in TASK_NAMES]
-    results, t_start = [], time.perf_counter()
+    t_start = time.perf_counter()  # train_seconds count from this process's start (a resume restarts them)
     results_file = out / "lora_steps.json"
-    done = {r["lora_steps"] for r in json.loads(results_file.read_text())} if results_file.exists() else set()
-    if done:
-        results = json.loads(results_file.read_text())
+    results = json.loads(results_file.read_text()) if results_file.exists() else []
+    done = {r["lora_steps"] for r in results}
 
     def score(step: int) -> None:
         if step not in marks or step in done:

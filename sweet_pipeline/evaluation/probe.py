@@ -73,6 +73,22 @@ def probe_labels(episode: Episode, camera_matrix: np.ndarray, image_size: int) -
             "closed": (width < CLOSED_WIDTH).astype(np.float32)}
 
 
+def transition_truth(episodes: list[Episode], transitions: list, camera_matrix: np.ndarray,
+                     image_size: int) -> dict[str, np.ndarray]:
+    """The truth a generated keyframe is scored against, for each transition (anything with
+    ``episode_index``, ``start_frame``, ``end_frame``): ``end_points`` / ``start_points`` (n, 2, 2)
+    gripper and object image points (normalised) at its end / start frame, ``end_closed`` (n,)."""
+    needed = {t.episode_index for t in transitions}
+    labels = {e.meta["episode_index"]: probe_labels(e, camera_matrix, image_size) for e in episodes
+              if e.meta["episode_index"] in needed}
+    missing = sorted(needed - set(labels))
+    if missing:
+        raise ValueError(f"transition_truth: no episode for episode_index {missing[:5]}")
+    return {"end_points": np.stack([labels[t.episode_index]["points"][t.end_frame] for t in transitions]),
+            "start_points": np.stack([labels[t.episode_index]["points"][t.start_frame] for t in transitions]),
+            "end_closed": np.array([labels[t.episode_index]["closed"][t.end_frame] for t in transitions])}
+
+
 def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg: ProbeConfig,
                 progress: bool = True, log=None) -> tuple[TaskStateProbe, list[float]]:
     torch.manual_seed(cfg.seed)
