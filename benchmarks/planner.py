@@ -3,6 +3,7 @@ and planning latency on this machine.
 
     python -m benchmarks.planner [--home .sweet] [--repeats 5] [--threads 2]
     python -m benchmarks.planner --sampling-steps 1,2,4,8,16 --task lift   # held-out SSIM per Euler steps
+    python -m benchmarks.planner --per-subtask   # held-out SSIM of the stored edits per subtask, vs identity
 
 Latency: seconds for one 3-keyframe successive plan (batch of one, the model's default steps),
 median over repeats after one warm-up.
@@ -40,6 +41,24 @@ def sweep_sampling_steps(args) -> None:
         print(f"{n:>3} Euler steps: SSIM {m['ssim']:.4f} PSNR {m['psnr']:.2f}")
 
 
+def per_subtask(args) -> None:
+    """SSIM of the stored held-out single-step edits (with cue) per subtask, beside identity."""
+    from safetensors.numpy import load_file
+
+    from sweet_pipeline.evaluation.metrics import keyframe_metrics
+    from sweet_pipeline.keyframes.triplets import load_triplets
+
+    for task in TASK_NAMES:
+        arrays, infos = load_triplets(artifact_dir("arrow_frames", task, args.home))
+        edits = load_file(str(artifact_dir("edited_targets", task, args.home) / "edits.safetensors"))
+        for step in sorted({i.step for i in infos}):
+            ks = [k for k, i in enumerate(infos) if i.split == "heldout" and i.step == step]
+            planner = keyframe_metrics(edits["single_step_with_arrow"][ks], arrays["target_frames"][ks])["ssim"]
+            identity = keyframe_metrics(arrays["source_frames"][ks], arrays["target_frames"][ks])["ssim"]
+            print(f"{task} subtask {step}: {len(ks)} held-out edits, SSIM planner {planner:.3f} "
+                  f"identity {identity:.3f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--home", default=None, help="SWEET_HOME of the materialised run (default $SWEET_HOME)")
@@ -47,11 +66,16 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--sampling-steps", default=None, help="comma-separated Euler step counts: re-edit the "
                         "held-out transitions of --task with each and print SSIM / PSNR (instead of the tables)")
+    parser.add_argument("--per-subtask", action="store_true", help="print held-out SSIM of the stored edits per "
+                        "subtask, planner vs identity (instead of the tables)")
     parser.add_argument("--task", default="lift", help="task of the --sampling-steps sweep (default lift)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.sampling_steps:
         sweep_sampling_steps(args)
+        return
+    if args.per_subtask:
+        per_subtask(args)
         return
 
     rows = []
