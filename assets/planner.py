@@ -34,6 +34,7 @@ from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.planner.arrow_providers import from_annotation
 from sweet_pipeline.planner.base import ArrowCue, plan_batch
 from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
+from sweet_pipeline.planner.exemplars import ExemplarBank
 from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import (
     KontextTinyPlanner,
@@ -47,6 +48,10 @@ from sweet_pipeline.planner.training import TrainConfig, train_editor
 from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 PROBE, BASE, LORA, EDITS = "task_state_probe", "planner_base", "planner_lora", "edited_targets"
+# edits-2: contiguous arrays (edits-1 stored permuted views, which safetensors wrote scrambled);
+# edits-3: + the from-noise ablation row and the retrieval strength in the records
+EDITS_CODE_VERSION = "edits-3"
+LORA_CODE_VERSION = "lora-2"  # 2: + exemplar bank and retrieval strength (retrieval-initialised edits)
 
 
 def _checkpoints(store: ArtifactStore, name: str):
@@ -162,7 +167,7 @@ def planner_base(context: AssetExecutionContext, sweet_config: SweetConfig, stor
 
 
 def _train_and_store(context, store: ArtifactStore, name: str, code_version: str, model, sampler, cfg: TrainConfig,
-                     checkpoint_dir, inputs: dict, save) -> MaterializeResult:
+                     checkpoint_dir, inputs: dict, save, extra_metadata: dict | None = None) -> MaterializeResult:
     """Train (resuming from ``checkpoint_dir``), store the weights atomically with the loss curve."""
     text = MiniLMTextEncoder(max_tokens=model.config.text_tokens)
     summary = train_editor(model, sampler.sample, text, cfg, checkpoint_dir, log=context.log.info)
@@ -177,14 +182,15 @@ def _train_and_store(context, store: ArtifactStore, name: str, code_version: str
                   "final_loss": MetadataValue.float(float(np.mean(summary["losses"][-50:]))),
                   "parameters": sum(p.numel() for p in model.parameters()),
                   "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
-                  "inputs": MetadataValue.json(inputs), **preview},
+                  "inputs": MetadataValue.json(inputs), **preview, **(extra_metadata or {})},
     )
 
 
 @asset(
-    name=LORA, deps=[BASE, ARROWS], code_version="lora-1", group_name="planner", kinds={"pytorch", "peft"},
+    name=LORA, deps=[BASE, ARROWS], code_version=LORA_CODE_VERSION, group_name="planner", kinds={"pytorch", "peft"},
     description="Planner LoRA (peft, rank 32, DiT attention and MLP projections) fine-tuned on the annotated "
-    "keyframe transitions of all tasks with arrow dropout.",
+    "keyframe transitions of all tasks with arrow dropout, with the exemplar bank of those transitions and the "
+    "retrieval strength its edits start from.",
 )
 def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     _require_cpu_backend(sweet_config)
@@ -198,16 +204,37 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
                       lr=sweet_config.lora_lr, seed=sweet_config.planner_seed + 1, warmup=20,
                       checkpoint_every=max(1, min(100, sweet_config.planner_lora_steps)))
     ckpt = _checkpoints(store, LORA) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr)
-    return _train_and_store(context, store, LORA, "lora-1", model, MixedSampler(samplers), cfg, ckpt, inputs, save_lora)
+    # the exemplar bank = the LoRA's own training transitions, kept for retrieval-initialised edits
+    bank = ExemplarBank.concatenate([ExemplarBank.from_transitions(*load_triplets(store.path(ARROWS, t)))
+                                     for t in TASK_NAMES])
+    strength = sweet_config.planner_retrieval_strength
+
+    def save(model, directory) -> None:
+        save_lora(model, directory)
+        bank.save(directory, strength)
+
+    context.log.info(f"exemplar bank: {len(bank)} training transitions, retrieval strength {strength}")
+    return _train_and_store(context, store, LORA, LORA_CODE_VERSION, model, MixedSampler(samplers), cfg, ckpt,
+                            inputs, save, extra_metadata={"exemplars": len(bank), "retrieval_strength": strength})
 
 
 def load_planner(store: ArtifactStore, sweet_config: SweetConfig) -> KontextTinyPlanner:
+    """The materialised planner; its retrieval strength is the one stored with the LoRA."""
     return KontextTinyPlanner.from_pretrained(store.path(BASE, None), store.path(LORA, None),
                                               num_steps=sweet_config.planner_inference_steps)
 
 
+FROM_NOISE = "kontext-tiny+arrow (from noise)"
+
+
+def from_noise(planner: KontextTinyPlanner) -> KontextTinyPlanner:
+    """The same editor without retrieval init: every edit sampled from pure noise."""
+    return KontextTinyPlanner(planner.model, planner.text_encoder, num_steps=planner.num_steps,
+                              batch_size=planner.batch_size)
+
+
 @asset(
-    name=EDITS, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE], code_version="edits-2",
+    name=EDITS, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE], code_version=EDITS_CODE_VERSION,
     group_name="planner", kinds={"pytorch"},
     description="For every ground-truth transition: the planner's single-step edit from the real source keyframe "
     "(with and without the cue); for every episode: the full successive plan from its first frame. Stored with "
@@ -254,18 +281,22 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
                                             [infos[k].step for k in train])
         predictions = {"kontext-tiny+arrow": with_arrow[held], "kontext-tiny (language only)": language_only[held],
                        "identity": arrays["source_frames"][held], "nearest training keyframe": nearest}
+        if planner.retrieval_strength:  # the ablation: the same editor sampling from pure noise (the paper's)
+            predictions[FROM_NOISE] = from_noise(planner).edit_batch(
+                arrays["source_frames"][held], [prompts[k] for k in held], [cues[k] for k in held], seed=seed)
         rows = metric_rows(predictions, arrays["target_frames"][held], true_pts, true_closed, probe, size,
                            LpipsScorer(sweet_config.lpips_weights), task=task, split="heldout")
-    with store.write(EDITS, task, inputs=inputs, code_version="edits-2") as tmp:
-        # edits-2: contiguous arrays (edits-1 stored permuted views, which safetensors wrote scrambled)
+    with store.write(EDITS, task, inputs=inputs, code_version=EDITS_CODE_VERSION) as tmp:
         save_file({k: np.ascontiguousarray(v) for k, v in {
             "single_step_with_arrow": with_arrow, "single_step_language_only": language_only,
             "plans": np.stack([np.stack(p) for p in plans])}.items()}, str(tmp / "edits.safetensors"))
         records = [{"triplet": k, "episode_index": i.episode_index, "step": i.step, "split": i.split,
                     "prompt": i.prompt, "arrow": [i.start_point, i.end_point, i.gripper_transition, i.cue],
-                    "seed": seed, "lora_data_version": inputs[LORA]} for k, i in enumerate(infos)]
+                    "seed": seed, "lora_data_version": inputs[LORA],
+                    "retrieval_strength": planner.retrieval_strength} for k, i in enumerate(infos)]
         (tmp / "edits.json").write_text(json.dumps({"single_step": records, "plans": [
-            {"episode_index": a.episode_index, "seed": seed, "steps": [[s.prompt, s.arrow and list(
+            {"episode_index": a.episode_index, "seed": seed, "retrieval_strength": planner.retrieval_strength,
+             "steps": [[s.prompt, s.arrow and list(
                 s.arrow.__dict__.values())] for s in st]} for a, st in zip(annotations, plan_steps)]}, indent=1))
         (tmp / "metrics.json").write_text(json.dumps(rows, indent=1))
         k = held[0] if held else 0

@@ -17,12 +17,14 @@ from assets.metadata import preview_metadata
 from assets.partitions import task_partitions
 from assets.planner import (
     BASE,
+    FROM_NOISE,
     LORA,
     PROBE,
     _all_inputs,
     _checkpoints,
     _load_task_data,
     _train_and_store,
+    from_noise,
     load_planner,
     run_key,
 )
@@ -40,7 +42,7 @@ from sweet_pipeline.tasks import TASK_NAMES
 from sweet_pipeline.video_baseline.wan_tiny import WanTiny, WanTinyConfig, WanTinyPlanner, save_wan_tiny
 
 MODEL, ASSET = "video_baseline_model", "video_baseline"
-MODEL_CODE_VERSION, CODE_VERSION = "wan-tiny-1", "video-eval-1"
+MODEL_CODE_VERSION, CODE_VERSION = "wan-tiny-1", "video-eval-2"  # 2: + kontext-tiny from-noise rows
 METRICS_FILE, LATENCY_FILE = "metrics.json", "latency.json"
 
 
@@ -139,6 +141,8 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
                    "kontext-tiny+arrow": editor.edit_batch(sources, prompts, cues, seed=seed),
                    "kontext-tiny (language only)": editor.edit_batch(sources, prompts, [None] * len(held), seed=seed),
                    "identity": sources, "nearest training keyframe": nearest}
+    if editor.retrieval_strength:  # wan-tiny samples from noise: this row is the like-for-like editor
+        predictions[FROM_NOISE] = from_noise(editor).edit_batch(sources, prompts, cues, seed=seed)
     probe = load_probe(store.path(PROBE, task))
     truth = transition_truth(episodes, [infos[k] for k in held], np.asarray(meta["camera_matrix"]), size)
     rows = metric_rows(predictions, targets, truth["end_points"], truth["end_closed"], probe, size,
@@ -154,7 +158,11 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
     editor_plans, editor_s = _time_plans(editor, firsts, steps, seed)
     latency = [{"method": "wan-tiny", "seconds_per_plan": video_s, "frames_generated_per_plan":
                 len(steps[0]) * (sweet_config.video_clip_frames - 1)},
-               {"method": "kontext-tiny", "seconds_per_plan": editor_s, "frames_generated_per_plan": len(steps[0])}]
+               {"method": "kontext-tiny", "seconds_per_plan": editor_s, "frames_generated_per_plan": len(steps[0]),
+                "retrieval_strength": editor.retrieval_strength}]
+    if editor.retrieval_strength:  # retrieval init runs a fraction of the Euler steps: time the full ones too
+        latency.append({"method": "kontext-tiny (from noise)", "frames_generated_per_plan": len(steps[0]),
+                        "seconds_per_plan": _time_plans(from_noise(editor), firsts, steps, seed)[1]})
     for row in latency:
         row.update(task=task, device="cpu", torch_threads=sweet_config.torch_threads, image_size=size,
                    keyframes_per_plan=len(steps[0]), plans_timed=len(firsts))

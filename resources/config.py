@@ -37,6 +37,10 @@ class SweetConfig(ConfigurableResource):
     arrow_dropout: float = Field(default=0.5, description="probability of training an edit without its cue")
     planner_inference_steps: int = Field(default=8, description="flow-matching Euler steps per edit")
     planner_seed: int = Field(default=0, description="seed of training batches and of sampling noise")
+    planner_retrieval_strength: float = Field(default=0.3, description="kontext-tiny: start each edit from the "
+                                              "nearest same-prompt training keyframe noised to this flow time "
+                                              "(SDEdit) instead of pure noise; 0 = from noise (the paper's). "
+                                              "Stored with the LoRA with its exemplar bank (docs/BENCHMARKS.md)")
     probe_steps: int = Field(default=600, description="task-state probe training steps")
     torch_threads: int = Field(default=2, description="torch CPU threads for training")
     lpips_weights: str | None = Field(default=None, description="AlexNet state dict for LPIPS; absent = LPIPS "

@@ -106,7 +106,7 @@ def _plan(args: argparse.Namespace) -> int:
         print(f"error: no planner at {base}; materialise planner_base (make run) or pass --planner", file=sys.stderr)
         return 2
     planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None,
-                                                 num_steps=args.steps)
+                                                 num_steps=args.steps, retrieval_strength=args.retrieval_strength)
     size = planner.model.config.image_size
     h, w = frame.shape[:2]
     if h != w:
@@ -151,7 +151,8 @@ def _rollout(args: argparse.Namespace) -> int:
         if not (base / "config.json").exists():
             print(f"error: no planner at {base}; materialise planner_base or pass --planner", file=sys.stderr)
             return 2
-        planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None)
+        planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None,
+                                                     retrieval_strength=args.retrieval_strength)
     sim = make_env(spec, args.image_size)
     result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
                        video=Path(args.video) if args.video else None, expert_noise=args.expert_noise,
@@ -162,6 +163,11 @@ def _rollout(args: argparse.Namespace) -> int:
           f"{result.seconds:.1f} s (plan {result.plan_seconds:.2f} s)"
           + (f"; video {args.video}" if args.video else ""))
     return 0 if result.success else 1
+
+
+RETRIEVAL_HELP = ("start each edit from the nearest same-prompt training keyframe of the LoRA's exemplar bank, "
+                  "noised to this flow time (SDEdit); 0 = sample from pure noise; default: the strength stored "
+                  "with the LoRA (the profile's planner_retrieval_strength)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -216,7 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "planner_base under $SWEET_HOME)")
     pl.add_argument("--lora", default=None, help="planner LoRA directory (default: latest materialised planner_lora)")
     pl.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    pl.add_argument("--steps", type=int, default=None, help="denoising steps per edit (default: the model's)")
+    pl.add_argument("--steps", type=int, default=None, help="denoising steps per edit from pure noise (default: "
+                    "the model's; retrieval-initialised edits run that fraction of them)")
+    pl.add_argument("--retrieval-strength", type=float, default=None, help=RETRIEVAL_HELP)
     pl.set_defaults(func=_plan)
 
     ro = verbs.add_parser(
@@ -234,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which materialised predictor to use when --predictor is not given (default mix)")
     ro.add_argument("--planner", default=None, help="planner base directory (default: latest planner_base)")
     ro.add_argument("--lora", default=None, help="planner LoRA directory (default: latest planner_lora)")
+    ro.add_argument("--retrieval-strength", type=float, default=None, help=RETRIEVAL_HELP)
     ro.add_argument("--target", default="generated", choices=["generated", "real"],
                     help="track the planner's keyframes (generated, default) or the expert's (real)")
     ro.add_argument("--mode", default="one-shot", choices=["one-shot", "feedback"],

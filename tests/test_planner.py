@@ -11,6 +11,7 @@ import torch
 from safetensors.torch import load_file
 
 from sweet_pipeline.planner.base import ArrowCue, PlanStep, plan
+from sweet_pipeline.planner.exemplars import ExemplarBank
 from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner, add_lora, load_lora, save_lora
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
@@ -153,3 +154,54 @@ def test_latent_mode_edits_autoencoder_latents_and_round_trips(tmp_path, text_en
     again = KontextTinyPlanner(load_base(tmp_path / "base"), text_encoder).edit_batch(imgs[:2], ["a", "b"],
                                                                                      [None, None])
     assert np.array_equal(edited, again)
+
+
+def test_exemplar_bank_retrieves_the_nearest_same_prompt_keyframe(tmp_path):
+    rng = np.random.default_rng(0)
+    sources = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    targets = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    bank = ExemplarBank(sources, targets, ["grasp", "grasp", "lift", "lift"])
+    query = np.stack([sources[1], sources[0], sources[1]]).astype(np.int16)
+    query = np.clip(query + rng.integers(-3, 4, query.shape), 0, 255).astype(np.uint8)
+    # the third frame looks like exemplar 1 (a "grasp" one) but asks for "lift": only lift exemplars qualify
+    out = bank.nearest(query, ["grasp", "grasp", "lift"])
+    assert np.array_equal(out[0], targets[1]) and np.array_equal(out[1], targets[0])
+    assert any(np.array_equal(out[2], targets[k]) for k in (2, 3))
+    with pytest.raises(KeyError, match="no training transition with the prompt 'place'"):
+        bank.nearest(query[:1], ["place"])
+    bank.save(tmp_path, 0.3)
+    loaded, strength = ExemplarBank.load(tmp_path)
+    assert strength == 0.3 and loaded.prompts == bank.prompts and np.array_equal(loaded.targets, targets)
+
+
+def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder):
+    """An untrained model predicts the source (zero residual), so the last Euler step lands on it whatever
+    the start; a model with a non-zero residual lands elsewhere when the start changes, and the planner
+    stored with a bank picks retrieval up from the LoRA directory."""
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)
+    bank = ExemplarBank(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
+                        rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8), ["a", "b"])
+    untrained = KontextTinyPlanner(KontextTiny(KontextTinyConfig(**TINY)), text_encoder, exemplars=bank,
+                                   retrieval_strength=0.5)
+    assert np.array_equal(untrained.edit_batch(img, ["a", "b"], [None, None]), img)
+    torch.manual_seed(0)
+    model = KontextTiny(KontextTinyConfig(**TINY))
+    torch.nn.init.normal_(model.transformer.proj_out.weight, std=0.05)
+    from_noise = KontextTinyPlanner(model, text_encoder).edit_batch(img, ["a", "b"], [None, None])
+    retrieved = KontextTinyPlanner(model, text_encoder, exemplars=bank, retrieval_strength=0.5)
+    assert not np.array_equal(retrieved.edit_batch(img, ["a", "b"], [None, None]), from_noise)
+    with pytest.raises(ValueError, match="needs an exemplar bank"):
+        KontextTinyPlanner(model, text_encoder, retrieval_strength=0.3)
+    with pytest.raises(ValueError, match="strength must be in"):
+        model.sample(*[torch.zeros(1, 3, 32, 32)] * 2, *text_encoder(["a"]), strength=0.0)
+    add_lora(model)
+    save_lora(model, tmp_path)
+    bank.save(tmp_path, 0.5)
+    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import save_base
+    base_dir = tmp_path / "base"
+    base_dir.mkdir()
+    save_base(KontextTiny(KontextTinyConfig(**TINY)), base_dir)
+    loaded = KontextTinyPlanner.from_pretrained(base_dir, tmp_path)
+    assert loaded.retrieval_strength == 0.5 and len(loaded.exemplars) == 2
+    assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path, retrieval_strength=0.0).retrieval_strength == 0.0

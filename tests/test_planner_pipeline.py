@@ -13,6 +13,7 @@ from safetensors.numpy import load_file
 from assets.definitions import build_definitions
 from assets.main import run_pipeline
 from resources import ArtifactStore
+from sweet_pipeline.planner.exemplars import ExemplarBank
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +30,8 @@ def test_planner_artifacts_and_lineage(pipeline):
     assert lora["inputs"]["planner_base"] == store.data_version("planner_base", None)
     assert set(lora["inputs"]) >= {"arrow_frames[lift]", "arrow_frames[can]", "arrow_frames[square]"}
     assert (store.path("planner_lora", None) / "kontext_tiny_lora.safetensors").exists()
+    bank, strength = ExemplarBank.load(store.path("planner_lora", None))
+    assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2  # the training transitions of every task
     assert store.manifest("edited_targets", "can")["inputs"]["planner_lora"] == lora["data_version"]
 
 
@@ -44,7 +47,9 @@ def test_edited_targets_hold_edits_plans_and_heldout_metrics(pipeline, task, hor
     assert all(r["lora_data_version"] == store.data_version("planner_lora", None) for r in records["single_step"])
     rows = json.loads((path / "metrics.json").read_text())
     methods = {r["method"] for r in rows}
-    assert methods == {"kontext-tiny+arrow", "kontext-tiny (language only)", "identity", "nearest training keyframe"}
+    assert methods == {"kontext-tiny+arrow", "kontext-tiny (language only)", "identity", "nearest training keyframe",
+                       "kontext-tiny+arrow (from noise)"}  # the profile's planner starts from retrieved keyframes
+    assert all(r["retrieval_strength"] == 0.3 for r in records["single_step"])
     for r in rows:
         assert r["n"] == horizon and r["split"] == "heldout"  # one held-out episode in the tiny profile
         assert r["lpips"] is None and r["lpips_unavailable"]
@@ -136,7 +141,7 @@ def test_report_json_has_every_table_and_lineage(pipeline):
         (v, t) for v in ("real", "gen", "mix") for t in ("generated", "real")}
     assert all(set(r) >= {"task", "variant", "target", "trials", "successes", "success_rate", "endpoint_mse"}
                for r in sr)
-    assert {r["method"] for r in report["latency"]} == {"wan-tiny", "kontext-tiny"}
+    assert {r["method"] for r in report["latency"]} == {"wan-tiny", "kontext-tiny", "kontext-tiny (from noise)"}
     assert all(r["device"] == "cpu" for r in report["latency"])
     lineage = report["lineage"]
     assert lineage["trained_predictor[lift|mix]"]["data_version"] == store.data_version("trained_predictor", "lift|mix")

@@ -13,6 +13,7 @@ frame, ``source + D(z) - D(z_source)`` (the decoder's own error cancels where no
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -133,14 +134,27 @@ class KontextTiny(nn.Module):
 
     @torch.no_grad()
     def sample(self, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor, pooled: torch.Tensor,
-               num_steps: int | None = None, seed: int = 0) -> torch.Tensor:
-        """Euler sampling with diffusers' flow-matching scheduler; returns images in [-1, 1]."""
+               num_steps: int | None = None, seed: int = 0, init: torch.Tensor | None = None,
+               strength: float = 1.0) -> torch.Tensor:
+        """Euler sampling with diffusers' flow-matching scheduler; returns images in [-1, 1].
+
+        ``init`` (images in [-1, 1]) with ``strength`` < 1 starts the flow from ``init`` noised to
+        t = strength (SDEdit) and runs only that part of the schedule, ``round(num_steps * strength)``
+        steps (at least one); strength 1 is sampling from pure noise."""
+        if not 0.0 < strength <= 1.0:
+            raise ValueError(f"strength must be in (0, 1], got {strength}")
+        num_steps = num_steps or self.config.num_inference_steps
         scheduler = FlowMatchEulerDiscreteScheduler(num_train_timesteps=1000, shift=1.0)
-        scheduler.set_timesteps(num_steps or self.config.num_inference_steps)
         gen = torch.Generator().manual_seed(seed)
         source_image = source
         condition, source = self.to_latent(condition), self.to_latent(source)
         x = torch.randn(condition.shape, generator=gen)
+        if init is not None and strength < 1.0:
+            steps = max(1, round(num_steps * strength))
+            scheduler.set_timesteps(sigmas=np.linspace(strength, strength / steps, steps).tolist())
+            x = (1 - strength) * self.to_latent(init) + strength * x
+        else:
+            scheduler.set_timesteps(num_steps)
         for timestep in scheduler.timesteps:
             sigma = timestep / 1000.0
             t = torch.full((x.shape[0],), float(sigma))

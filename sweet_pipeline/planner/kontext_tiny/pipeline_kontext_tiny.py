@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from sweet_pipeline.planner.base import ArrowCue, cue_frames
+from sweet_pipeline.planner.exemplars import ExemplarBank
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import KontextTiny
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
@@ -65,21 +66,39 @@ def load_lora(model: KontextTiny, directory: Path) -> KontextTiny:
 
 
 class KontextTinyPlanner:
+    """Edits with the kontext-tiny model. With an exemplar bank and ``retrieval_strength`` in (0, 1),
+    each edit starts from the retrieved training keyframe noised to that strength (SDEdit) instead of
+    from pure noise (``planner/exemplars.py`` says why); strength 0 means no retrieval."""
+
     name = "kontext-tiny"
 
     def __init__(self, model: KontextTiny, text_encoder: MiniLMTextEncoder | None = None,
-                 num_steps: int | None = None, batch_size: int = 16) -> None:
+                 num_steps: int | None = None, batch_size: int = 16, exemplars: ExemplarBank | None = None,
+                 retrieval_strength: float = 0.0) -> None:
+        if not 0.0 <= retrieval_strength < 1.0:
+            raise ValueError(f"retrieval_strength must be in [0, 1) (0 = no retrieval), got {retrieval_strength}")
+        if retrieval_strength and exemplars is None:
+            raise ValueError("retrieval_strength > 0 needs an exemplar bank")
         self.model = model.eval()
         self.text_encoder = text_encoder or MiniLMTextEncoder(max_tokens=model.config.text_tokens)
         self.num_steps = num_steps or model.config.num_inference_steps
         self.batch_size = batch_size
+        self.exemplars = exemplars
+        self.retrieval_strength = retrieval_strength
 
     @classmethod
-    def from_pretrained(cls, base_dir: Path, lora_dir: Path | None = None, **kwargs) -> KontextTinyPlanner:
+    def from_pretrained(cls, base_dir: Path, lora_dir: Path | None = None,
+                        retrieval_strength: float | None = None, **kwargs) -> KontextTinyPlanner:
+        """Base weights, optionally the LoRA, and the LoRA directory's exemplar bank when it has one
+        (with the strength stored beside it unless ``retrieval_strength`` overrides it)."""
         model = load_base(base_dir)
+        exemplars, stored_strength = None, 0.0
         if lora_dir is not None:
             load_lora(model, lora_dir)
-        return cls(model, **kwargs)
+            if ExemplarBank.present(lora_dir):
+                exemplars, stored_strength = ExemplarBank.load(lora_dir)
+        strength = stored_strength if retrieval_strength is None else retrieval_strength
+        return cls(model, exemplars=exemplars, retrieval_strength=strength, **kwargs)
 
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                    seed: int = 0) -> np.ndarray:
@@ -88,12 +107,15 @@ class KontextTinyPlanner:
         if images.shape[1:] != (size, size, 3):
             raise ValueError(f"kontext-tiny was trained at {size} px; got frames of shape {images.shape[1:]}")
         conditions = cue_frames(images, arrows)
+        retrieved = self.exemplars.nearest(images, prompts) if self.retrieval_strength else None
         out = []
         for i in range(0, len(images), self.batch_size):
             sl = slice(i, i + self.batch_size)
             tokens, pooled = self.text_encoder(prompts[sl])
+            init = to_model_space(retrieved[sl]) if retrieved is not None else None
             with torch.no_grad():
                 x = self.model.sample(to_model_space(conditions[sl]), to_model_space(images[sl]), tokens, pooled,
-                                      num_steps=self.num_steps, seed=seed + i)
+                                      num_steps=self.num_steps, seed=seed + i, init=init,
+                                      strength=self.retrieval_strength or 1.0)
             out.append(from_model_space(x))
         return np.concatenate(out)
