@@ -49,9 +49,10 @@ from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 PROBE, BASE, LORA, EDITS = "task_state_probe", "planner_base", "planner_lora", "edited_targets"
 # edits-2: contiguous arrays (edits-1 stored permuted views, which safetensors wrote scrambled);
-# edits-3: + the from-noise ablation row and the retrieval strength in the records
+# edits-3: + the from-noise ablation row, the retrieval strength in the records, and training transitions
+# edited without retrieving their own episode's keyframes
 EDITS_CODE_VERSION = "edits-3"
-LORA_CODE_VERSION = "lora-2"  # 2: + exemplar bank and retrieval strength (retrieval-initialised edits)
+LORA_CODE_VERSION = "lora-3"  # 2: + exemplar bank and retrieval strength; 3: + the exemplars' episode indices
 
 
 def _checkpoints(store: ArtifactStore, name: str):
@@ -255,17 +256,22 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
     seed = sweet_config.planner_seed
     cues = [ArrowCue.of_transition(i) for i in infos]
     prompts = [i.prompt for i in infos]
+    # a training transition's edit must not retrieve its own episode's keyframes (that would be the truth)
+    own = {"exclude_episodes": [i.episode_index if i.split == "train" else None for i in infos]} \
+        if planner.retrieval_strength else {}
     t0 = time.perf_counter()
-    with_arrow = planner.edit_batch(arrays["source_frames"], prompts, cues, seed=seed)
-    language_only = planner.edit_batch(arrays["source_frames"], prompts, [None] * len(infos), seed=seed)
+    with_arrow = planner.edit_batch(arrays["source_frames"], prompts, cues, seed=seed, **own)
+    language_only = planner.edit_batch(arrays["source_frames"], prompts, [None] * len(infos), seed=seed, **own)
     edit_seconds = (time.perf_counter() - t0) / (2 * len(infos))
     context.log.info(f"{task}: {2 * len(infos)} single-step edits, {edit_seconds:.3f} s each")
     # full successive plans from each episode's first frame, cues from the annotations
     by_index = {e.meta["episode_index"]: e for e in episodes}
     plan_steps = [from_annotation(a) for a in annotations]
     t0 = time.perf_counter()
+    own = {"exclude_episodes": [a.episode_index if by_index[a.episode_index].meta["split"] == "train" else None
+                                for a in annotations]} if planner.retrieval_strength else {}
     plans = plan_batch(planner, np.stack([by_index[a.episode_index].images[0] for a in annotations]), plan_steps,
-                       seed=seed)
+                       seed=seed, **own)
     plan_seconds = (time.perf_counter() - t0) / len(plans)
 
     # held-out metrics: truth from the episodes (camera projection, finger width) at the end frames

@@ -55,6 +55,14 @@ def planner_training_seconds(store: ArtifactStore) -> float:
     return total
 
 
+def wan_run_key(inputs: dict[str, str], cfg: TrainConfig, clip_frames: int, budget: float) -> str:
+    """The wan-tiny run's checkpoint key. The planner's artifacts enter only through the budget (their
+    training seconds): wan-tiny never reads their weights, so a LoRA re-materialised with the same
+    training time (e.g. a new exemplar bank) resumes the finished run instead of retraining it."""
+    data = {k: v for k, v in inputs.items() if k not in (BASE, LORA)}
+    return run_key(data, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, clip_frames, round(budget))
+
+
 def _require_cpu_backend(sweet_config: SweetConfig) -> None:
     if sweet_config.video_backend != "wan-tiny":
         raise Failure(f"video_backend={sweet_config.video_backend!r}: only wan-tiny is wired into the asset graph; "
@@ -88,8 +96,7 @@ def video_baseline_model(context: AssetExecutionContext, sweet_config: SweetConf
                       checkpoint_every=max(1, min(25, sweet_config.video_max_steps)))
     context.log.info(f"wan-tiny: training for {budget:.0f} s (the planner's base + LoRA training time), "
                      f"clips of {cfg.batch_size} x {sweet_config.video_clip_frames} frames")
-    ckpt = _checkpoints(store, MODEL) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr,
-                                                sweet_config.video_clip_frames, round(budget))
+    ckpt = _checkpoints(store, MODEL) / wan_run_key(inputs, cfg, sweet_config.video_clip_frames, budget)
     result = _train_and_store(context, store, MODEL, MODEL_CODE_VERSION, model, MixedSampler(samplers), cfg, ckpt,
                               inputs, save_wan_tiny)
     result.metadata["budget_seconds"] = MetadataValue.float(round(budget, 1))

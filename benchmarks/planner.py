@@ -4,6 +4,7 @@ and planning latency on this machine.
     python -m benchmarks.planner [--home .sweet] [--repeats 5] [--threads 2]
     python -m benchmarks.planner --sampling-steps 1,2,4,8,16 --task lift   # held-out SSIM per Euler steps
     python -m benchmarks.planner --per-subtask   # held-out SSIM of the stored edits per subtask, vs identity
+    python -m benchmarks.planner --retrieval-strengths 0.1,0.3,0.5,0.7   # held-out metrics per retrieval strength
 
 Latency: seconds for one 3-keyframe successive plan (batch of one, the model's default steps),
 median over repeats after one warm-up.
@@ -41,6 +42,31 @@ def sweep_sampling_steps(args) -> None:
         print(f"{n:>3} Euler steps: SSIM {m['ssim']:.4f} PSNR {m['psnr']:.2f}")
 
 
+def sweep_retrieval(args) -> None:
+    """Held-out single-step edits (with the cue) of every task at each retrieval strength, beside the
+    same editor from pure noise, identity and the retrieved keyframe itself (nearest training keyframe)."""
+    from benchmarks.planner_lora_steps import HeldOut
+    from sweet_pipeline.evaluation.keyframe_eval import metric_rows
+
+    planner = KontextTinyPlanner.from_pretrained(artifact_dir("planner_base", None, args.home),
+                                                 artifact_dir("planner_lora", None, args.home))
+    if planner.exemplars is None:
+        raise SystemExit("the materialised planner_lora has no exemplar bank (re-materialise it: lora-2)")
+    strengths = [float(x) for x in args.retrieval_strengths.split(",")]
+    print("| task | method | SSIM | PSNR | gripper px | object px | task-state px |\n|---|---|---|---|---|---|---|")
+    for task in TASK_NAMES:
+        h = HeldOut(task, args.home)
+        nearest = planner.exemplars.nearest(h.source, h.prompts)
+        predictions = {"identity": h.source, "nearest training keyframe": nearest}
+        for strength in [0.0, *strengths]:
+            planner.retrieval_strength = strength
+            name = "from noise" if strength == 0 else f"retrieval strength {strength}"
+            predictions[name] = planner.edit_batch(h.source, h.prompts, h.cues, seed=0)
+        for r in metric_rows(predictions, h.target, h.points, h.closed, h.probe, h.size, task=task):
+            print(f"| {task} | {r['method']} | {r['ssim']:.4f} | {r['psnr']:.2f} | {r['gripper_px']:.1f} | "
+                  f"{r['object_px']:.1f} | {r['task_state_error']:.1f} |", flush=True)
+
+
 def per_subtask(args) -> None:
     """SSIM of the stored held-out single-step edits (with cue) per subtask, beside identity."""
     from safetensors.numpy import load_file
@@ -68,11 +94,17 @@ def main() -> None:
                         "held-out transitions of --task with each and print SSIM / PSNR (instead of the tables)")
     parser.add_argument("--per-subtask", action="store_true", help="print held-out SSIM of the stored edits per "
                         "subtask, planner vs identity (instead of the tables)")
+    parser.add_argument("--retrieval-strengths", default=None, help="comma-separated retrieval strengths in (0, 1): "
+                        "re-edit every task's held-out transitions with each (and from pure noise) and print the "
+                        "metrics beside identity and the retrieved keyframe (instead of the tables)")
     parser.add_argument("--task", default="lift", help="task of the --sampling-steps sweep (default lift)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.sampling_steps:
         sweep_sampling_steps(args)
+        return
+    if args.retrieval_strengths:
+        sweep_retrieval(args)
         return
     if args.per_subtask:
         per_subtask(args)

@@ -7,6 +7,8 @@ held-out transitions: MSE / PSNR / SSIM and the task-state probe's errors, besid
 
     python -m benchmarks.planner_lora_steps --out /tmp/lora_steps --lora-steps 250,500,1000,1500
     python -m benchmarks.planner_lora_steps --out /tmp/rebalanced --base-steps 350 --lora-steps 250,600
+    python -m benchmarks.planner_lora_steps --out /tmp/aware --lora-steps 250 --retrieval-strength 0.3 \
+        --retrieval-fraction 0.5   # retrieval-aware LoRA, scored with retrieval-initialised edits
 
 ``--base-steps N`` first trains a fresh base editor for N steps, as the ``planner_base`` asset does
 (the materialised base's configuration, frame pairs of every task's training episodes, lr 1e-3, the
@@ -35,6 +37,7 @@ from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.paths import artifact_dir
 from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
+from sweet_pipeline.planner.exemplars import ExemplarBank
 from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import (
     CONFIG,
@@ -89,6 +92,11 @@ def main() -> None:
     p.add_argument("--arrow-dropout", type=float, default=0.5, help="cue dropout probability (default 0.5)")
     p.add_argument("--seed", type=int, default=0, help="planner_seed (the LoRA trains with seed + 1, as the asset)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--retrieval-strength", type=float, default=0.0, help="score edits started from the nearest "
+                   "same-prompt training keyframe noised to this flow time (default 0: from pure noise)")
+    p.add_argument("--retrieval-fraction", type=float, default=0.0, help="retrieval-aware LoRA training: this "
+                   "fraction of samples start their flow from the transition's leave-one-episode-out retrieved "
+                   "keyframe at t < --retrieval-strength (default 0: the asset's training)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -116,8 +124,13 @@ def main() -> None:
     else:
         model = load_base(artifact_dir("planner_base", None, args.home))
     add_lora(model)
-    sampler = MixedSampler([TransitionSampler(*load_triplets(artifact_dir("arrow_frames", t, args.home)),
-                                              arrow_dropout=args.arrow_dropout) for t in TASK_NAMES])
+    triplets = [load_triplets(artifact_dir("arrow_frames", t, args.home)) for t in TASK_NAMES]
+    sampler = MixedSampler([TransitionSampler(*t, arrow_dropout=args.arrow_dropout,
+                                              retrieval_fraction=args.retrieval_fraction,
+                                              retrieval_strength=args.retrieval_strength) for t in triplets])
+    bank = ExemplarBank.concatenate([ExemplarBank.from_transitions(*t) for t in triplets])
+    if args.retrieval_fraction and not args.retrieval_strength:
+        p.error("--retrieval-fraction trains for retrieval-initialised edits: give --retrieval-strength too")
     held = [HeldOut(t, args.home) for t in TASK_NAMES]
     t_start = time.perf_counter()  # train_seconds count from this process's start (a resume restarts them)
     results_file = out / "lora_steps.json"
@@ -127,7 +140,7 @@ def main() -> None:
     def score(step: int) -> None:
         if step not in marks or step in done:
             return
-        planner = KontextTinyPlanner(model, text)
+        planner = KontextTinyPlanner(model, text, exemplars=bank, retrieval_strength=args.retrieval_strength)
         pictures = []
         for h in held:
             rows, picture = h.score(planner, args.seed)

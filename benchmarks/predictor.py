@@ -12,6 +12,12 @@ Also: ``--predictor DIR`` evaluates an existing saved predictor (e.g. a material
 instead of Real goals, e.g. a longer Mix run than the profile's:
 
     python -m benchmarks.predictor --out /tmp/mix2000 --variant mix --steps 2000 --trials 50
+
+``--lora DIR`` / ``--retrieval-strength S`` evaluate with another planner or retrieval setting, e.g. the
+materialised Real predictor with plans sampled from pure noise:
+
+    python -m benchmarks.predictor --predictor $SWEET_HOME/artifacts/trained_predictor/lift/real \
+        --trials 50 --retrieval-strength 0
 """
 
 import argparse
@@ -86,6 +92,10 @@ def main() -> None:
     p.add_argument("--sampler-steps", type=int, default=10, help="DDIM steps (default 10)")
     p.add_argument("--trials", type=int, default=20, help="closed-loop seeds (default 20; 0 skips)")
     p.add_argument("--workers", type=int, default=2, help="trial processes (default 2)")
+    p.add_argument("--lora", default=None, help="planner LoRA directory of the generated targets (default: the "
+                   "materialised planner_lora)")
+    p.add_argument("--retrieval-strength", type=float, default=None, help="planner retrieval strength (default: "
+                   "the one stored with the LoRA; 0 = plans sampled from pure noise)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -129,8 +139,9 @@ def main() -> None:
                            lambda s: [TrialSpec("real", "generated"), TrialSpec("real", "real")]
                            + ([TrialSpec("real", "generated", "feedback")] if args.feedback else []),
                            planner_dirs=(str(artifact_dir("planner_base", None, args.home)),
-                                         str(artifact_dir("planner_lora", None, args.home))),
-                           workers=args.workers, sampler=(args.sampler, args.sampler_steps))
+                                         args.lora or str(artifact_dir("planner_lora", None, args.home))),
+                           workers=args.workers, sampler=(args.sampler, args.sampler_steps),
+                           retrieval_strength=args.retrieval_strength)
         report["closed_loop"] = success_table(results)
         report["closed_loop_seconds"] = time.perf_counter() - t0
     print(json.dumps(report, indent=1))

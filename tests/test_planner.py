@@ -160,18 +160,21 @@ def test_exemplar_bank_retrieves_the_nearest_same_prompt_keyframe(tmp_path):
     rng = np.random.default_rng(0)
     sources = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
     targets = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
-    bank = ExemplarBank(sources, targets, ["grasp", "grasp", "lift", "lift"])
+    bank = ExemplarBank(sources, targets, ["grasp", "grasp", "lift", "lift"], episodes=[0, 1, 0, 1])
     query = np.stack([sources[1], sources[0], sources[1]]).astype(np.int16)
     query = np.clip(query + rng.integers(-3, 4, query.shape), 0, 255).astype(np.uint8)
     # the third frame looks like exemplar 1 (a "grasp" one) but asks for "lift": only lift exemplars qualify
     out = bank.nearest(query, ["grasp", "grasp", "lift"])
     assert np.array_equal(out[0], targets[1]) and np.array_equal(out[1], targets[0])
     assert any(np.array_equal(out[2], targets[k]) for k in (2, 3))
-    with pytest.raises(KeyError, match="no training transition with the prompt 'place'"):
+    # editing episode 1's own transition: its exemplar is left out, episode 0's is the only one left
+    assert np.array_equal(bank.nearest(sources[1:2], ["grasp"], exclude_episodes=[1])[0], targets[0])
+    with pytest.raises(ValueError, match="no training transition with the prompt 'place'"):
         bank.nearest(query[:1], ["place"])
     bank.save(tmp_path, 0.3)
     loaded, strength = ExemplarBank.load(tmp_path)
     assert strength == 0.3 and loaded.prompts == bank.prompts and np.array_equal(loaded.targets, targets)
+    assert loaded.episodes.tolist() == [0, 1, 0, 1]
 
 
 def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder):
@@ -205,3 +208,32 @@ def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder
     loaded = KontextTinyPlanner.from_pretrained(base_dir, tmp_path)
     assert loaded.retrieval_strength == 0.5 and len(loaded.exemplars) == 2
     assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path, retrieval_strength=0.0).retrieval_strength == 0.0
+
+
+def test_retrieval_aware_batches_start_from_another_episodes_keyframe(text_encoder):
+    from sweet_pipeline.keyframes.triplets import TripletInfo
+    from sweet_pipeline.planner.data import MixedSampler, TransitionSampler, leave_one_episode_out_nearest
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    # episodes 0 and 1 have two transitions each; the nearest *other-episode* same-prompt one is the partner
+    prompts, episodes = ["grasp", "lift", "grasp", "lift"], np.array([0, 0, 1, 1])
+    assert list(leave_one_episode_out_nearest(frames, prompts, episodes)) == [2, 3, 0, 1]
+    infos = [TripletInfo(int(e), 0, k % 2 + 1, 0, 1, p, "open->closed", "arrow", (0.1, 0.1), (0.5, 0.5))
+             for k, (p, e) in enumerate(zip(prompts, episodes))]
+    arrays = {"arrow_frames": frames, "source_frames": frames, "target_frames": frames[::-1].copy()}
+    sampler = TransitionSampler(arrays, infos, retrieval_fraction=1.0, retrieval_strength=0.3)
+    plain = TransitionSampler(arrays, infos)
+    batch = MixedSampler([sampler, plain]).sample(np.random.default_rng(0), 4)
+    assert batch.init_mask.tolist() == [True, True, False, False]
+    assert np.all(batch.init_t[:2] < 0.3) and np.all(batch.init_t[2:] == 0)
+    for k in range(2):  # each retrieved start is the target of its source's partner transition
+        j = next(j for j in range(4) if np.array_equal(batch.source[k], frames[j]))
+        assert np.array_equal(batch.init[k], arrays["target_frames"][[2, 3, 0, 1][j]])
+    model = KontextTiny(KontextTinyConfig(**TINY))
+    from sweet_pipeline.planner.training import to_model_space
+    loss = model.loss(*(to_model_space(x) for x in (batch.target, batch.condition, batch.source)),
+                      *text_encoder(batch.prompts), generator=torch.Generator().manual_seed(0),
+                      init=to_model_space(batch.init), init_mask=torch.from_numpy(batch.init_mask),
+                      init_t=torch.from_numpy(batch.init_t).float())
+    assert torch.isfinite(loss)

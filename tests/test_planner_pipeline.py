@@ -164,3 +164,23 @@ def test_report_opens_in_headless_chromium(pipeline, tmp_path):
     for table in ("keyframe-metrics", "success-rates", "latency", "filter-stats", "lineage-table"):
         assert tables.get(table, 0) > 0, (table, tables)
     assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_sweet_plan_uses_the_lora_exemplars_and_refuses_unknown_text(pipeline, tmp_path, capsys):
+    from sweet_pipeline.cli import main as sweet
+    from sweet_pipeline.keyframes.triplets import load_triplets
+
+    store, _ = pipeline
+    arrays, _ = load_triplets(store.path("arrow_frames", "lift"))
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), arrays["source_frames"][0][:, :, ::-1])
+    dirs = ["--planner", str(store.path("planner_base", None)), "--lora", str(store.path("planner_lora", None))]
+    assert sweet(["plan", "--image", str(image), "--task", "lift", "--out", str(tmp_path / "plan.png"), *dirs]) == 0
+    strip = cv2.imread(str(tmp_path / "plan.png"))
+    assert strip is not None and strip.shape[1] > 3 * 64  # input + 2 keyframes
+    new_text = ["plan", "--image", str(image), "--task", "lift", "--text", "wave at the camera",
+                "--out", str(tmp_path / "new.png"), *dirs]
+    assert sweet(new_text) == 2
+    assert "no training transition with the prompt 'Lift the red cube. Step1: wave at the camera'" in \
+        capsys.readouterr().err
+    assert sweet([*new_text, "--retrieval-strength", "0"]) == 0

@@ -212,7 +212,8 @@ class TrialSpec:
 
 
 def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner_dirs: tuple[str, str] | None,
-                 planner_steps: int, expert_noise: float, sampler: tuple[str, int] | None) -> None:
+                 planner_steps: int, expert_noise: float, sampler: tuple[str, int] | None,
+                 retrieval_strength: float | None = None) -> None:
     from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
@@ -228,7 +229,8 @@ def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner
         from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
 
         _WORKER["planner"] = KontextTinyPlanner.from_pretrained(Path(planner_dirs[0]), Path(planner_dirs[1]),
-                                                                num_steps=planner_steps)
+                                                                num_steps=planner_steps,
+                                                                retrieval_strength=retrieval_strength)
     _WORKER["expert_noise"] = expert_noise
 
 
@@ -258,18 +260,20 @@ def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list
 def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list[int],
              trials_for_seed, planner_dirs: tuple[str, str] | None = None, planner_steps: int = 8,
              workers: int = 2, video_dir: Path | None = None, expert_noise: float = 0.08,
-             sampler: tuple[str, int] | None = None, log=None) -> list[dict]:
+             sampler: tuple[str, int] | None = None, log=None,
+             retrieval_strength: float | None = None) -> list[dict]:
     """Run ``trials_for_seed(seed) -> [TrialSpec]`` for every seed in ``workers`` processes (spawned,
     one GL context and one torch thread each). Every random draw is seeded per seed (reset, expert
     noise, plan, diffusion noise), whatever the worker count; the runs are still not bit-reproducible
     (two identical runs ended the same seed's subgoal 1.9 vs 1.5 cm from the truth, docs/BENCHMARKS.md),
-    so seeds near the success threshold can flip between runs."""
+    so seeds near the success threshold can flip between runs. ``retrieval_strength`` overrides the one
+    stored with the planner's LoRA (0 = plans sampled from pure noise)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     from tqdm import tqdm
 
-    init = (task, image_size, predictors, planner_dirs, planner_steps, expert_noise, sampler)
+    init = (task, image_size, predictors, planner_dirs, planner_steps, expert_noise, sampler, retrieval_strength)
     results: list[dict] = []
     if workers <= 1:
         _init_worker(*init)

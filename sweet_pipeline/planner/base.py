@@ -59,13 +59,15 @@ def plan(planner: Planner, o0: np.ndarray, steps: list[PlanStep], seed: int = 0)
     return plan_batch(planner, o0[None], [steps], seed=seed)[0]
 
 
-def plan_batch(planner: Planner, o0s: np.ndarray, steps: list[list[PlanStep]], seed: int = 0) -> list[list[np.ndarray]]:
-    """Plans for several first frames at once: edit m of every plan runs as one batch."""
+def plan_batch(planner: Planner, o0s: np.ndarray, steps: list[list[PlanStep]], seed: int = 0,
+               **edit_options) -> list[list[np.ndarray]]:
+    """Plans for several first frames at once: edit m of every plan runs as one batch.
+    ``edit_options`` go to every ``edit_batch`` call (e.g. kontext-tiny's ``exclude_episodes``)."""
     horizon = len(steps[0])
     if any(len(s) != horizon for s in steps):
         raise ValueError("plans in one batch must have the same editing horizon")
     frames = [np.asarray(o0s)]
     for m in range(horizon):
         frames.append(planner.edit_batch(frames[-1], [s[m].prompt for s in steps], [s[m].arrow for s in steps],
-                                         seed=seed + m))
+                                         seed=seed + m, **edit_options))
     return [[frames[m][i] for m in range(horizon + 1)] for i in range(len(o0s))]

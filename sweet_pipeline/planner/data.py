@@ -3,7 +3,8 @@
 - ``FramePairSampler``: temporally related frame pairs from whole episodes (how editing models are
   pre-trained): a source frame and a later frame of the same subtask, with that subtask's prompt
   and the cue of the gripper's motion between them. Used for the base editor.
-- ``TransitionSampler``: the annotated keyframe transitions (the planner LoRA's data).
+- ``TransitionSampler``: the annotated keyframe transitions (the planner LoRA's data); optionally with
+  each transition's leave-one-episode-out retrieved keyframe, for retrieval-aware training.
 - ``ClipSampler``: dense clips ending at a keyframe (the video baseline's data).
 Both apply arrow dropout: with probability p the condition is the plain frame (text is kept).
 """
@@ -32,11 +33,16 @@ class EditBatch:
     source: np.ndarray  # (B, H, W, 3) uint8: plain source frame
     target: np.ndarray  # (B, H, W, 3) uint8
     prompts: list[str]
+    # retrieval-aware training (optional): a retrieved keyframe per sample and which samples start their
+    # flow from it instead of from the target, as retrieval-initialised edits do at planning time
+    init: np.ndarray | None = None  # (B, H, W, 3) uint8
+    init_mask: np.ndarray | None = None  # (B,) bool
+    init_t: np.ndarray | None = None  # (B,) float: flow time of the masked samples' start
 
 
 class TransitionSampler:
     def __init__(self, arrays: dict[str, np.ndarray], infos: list[TripletInfo], arrow_dropout: float = 0.5,
-                 split: str = "train") -> None:
+                 split: str = "train", retrieval_fraction: float = 0.0, retrieval_strength: float = 0.3) -> None:
         keep = np.array([i.split == split for i in infos])
         if not keep.any():
             raise ValueError(f"no {split} transitions to train on")
@@ -44,6 +50,11 @@ class TransitionSampler:
                                                                         "target_frames"))
         self.prompts = [i.prompt for i, k in zip(infos, keep) if k]
         self.arrow_dropout = arrow_dropout
+        self.retrieval_fraction, self.retrieval_strength = retrieval_fraction, retrieval_strength
+        self.neighbours = None
+        if retrieval_fraction:
+            episodes = np.array([i.episode_index for i, k in zip(infos, keep) if k])
+            self.neighbours = self.target[leave_one_episode_out_nearest(self.plain, self.prompts, episodes)]
 
     def __len__(self) -> int:
         return len(self.prompts)
@@ -52,7 +63,26 @@ class TransitionSampler:
         idx = rng.integers(0, len(self), batch_size)
         drop = rng.random(batch_size) < self.arrow_dropout
         condition = np.where(drop[:, None, None, None], self.plain[idx], self.arrow[idx])
-        return EditBatch(condition, self.plain[idx], self.target[idx], [self.prompts[i] for i in idx])
+        batch = EditBatch(condition, self.plain[idx], self.target[idx], [self.prompts[i] for i in idx])
+        if self.neighbours is not None:
+            # t ~ U(0, strength): the part of the flow a retrieval-initialised edit runs
+            batch.init, batch.init_mask = self.neighbours[idx], rng.random(batch_size) < self.retrieval_fraction
+            batch.init_t = rng.random(batch_size) * self.retrieval_strength
+        return batch
+
+
+def leave_one_episode_out_nearest(sources: np.ndarray, prompts: list[str], episodes: np.ndarray) -> np.ndarray:
+    """For each transition, the index of the same-prompt transition of *another* episode whose source
+    frame is nearest in pixels (what the exemplar bank would retrieve for it, without itself); its own
+    index where no other episode has the prompt."""
+    flat = sources.reshape(len(sources), -1).astype(np.float32)
+    prompts_arr = np.asarray(prompts)
+    out = np.arange(len(sources))
+    for j in range(len(sources)):
+        cand = np.flatnonzero((prompts_arr == prompts_arr[j]) & (episodes != episodes[j]))
+        if len(cand):
+            out[j] = cand[int(np.argmin(((flat[cand] - flat[j]) ** 2).sum(1)))]
+    return out
 
 
 class FramePairSampler:
@@ -139,5 +169,11 @@ class MixedSampler:
         counts = [batch_size // len(self.samplers) + (i < batch_size % len(self.samplers))
                   for i in range(len(self.samplers))]
         parts = [s.sample(rng, n) for s, n in zip(self.samplers, counts) if n]
-        return EditBatch(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("condition", "source", "target")),
-                         [x for p in parts for x in p.prompts])
+        batch = EditBatch(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("condition", "source", "target")),
+                          [x for p in parts for x in p.prompts])
+        if any(p.init is not None for p in parts):  # samplers without retrieval contribute unmasked targets
+            batch.init = np.concatenate([p.target if p.init is None else p.init for p in parts])
+            batch.init_mask = np.concatenate([np.zeros(len(p.prompts), bool) if p.init is None else p.init_mask
+                                              for p in parts])
+            batch.init_t = np.concatenate([np.zeros(len(p.prompts)) if p.init is None else p.init_t for p in parts])
+        return batch

@@ -25,12 +25,14 @@ INDEX_FILE = "exemplars.json"
 class ExemplarBank:
     """Training (source frame, end keyframe) pairs grouped by subtask prompt."""
 
-    def __init__(self, sources: np.ndarray, targets: np.ndarray, prompts: list[str]) -> None:
+    def __init__(self, sources: np.ndarray, targets: np.ndarray, prompts: list[str],
+                 episodes: np.ndarray | None = None) -> None:
         sources, targets = np.asarray(sources), np.asarray(targets)
-        if sources.shape != targets.shape or sources.ndim != 4 or len(prompts) != len(sources):
-            raise ValueError(f"exemplar bank: sources {sources.shape}, targets {targets.shape} and "
-                             f"{len(prompts)} prompts do not match")
-        self.sources, self.targets, self.prompts = sources, targets, list(prompts)
+        episodes = np.full(len(sources), -1) if episodes is None else np.asarray(episodes, dtype=np.int64)
+        if sources.shape != targets.shape or sources.ndim != 4 or len({len(sources), len(prompts), len(episodes)}) > 1:
+            raise ValueError(f"exemplar bank: sources {sources.shape}, targets {targets.shape}, "
+                             f"{len(prompts)} prompts and {len(episodes)} episode indices do not match")
+        self.sources, self.targets, self.prompts, self.episodes = sources, targets, list(prompts), episodes
         self._by_prompt: dict[str, np.ndarray] = {}
         for prompt in dict.fromkeys(self.prompts):
             self._by_prompt[prompt] = np.flatnonzero(np.asarray(self.prompts) == prompt)
@@ -47,25 +49,38 @@ class ExemplarBank:
     def from_transitions(cls, arrays: dict[str, np.ndarray], infos: list, split: str = "train") -> ExemplarBank:
         """The ``split`` transitions of a task's triplets (``keyframes.triplets.load_triplets``)."""
         keep = [k for k, info in enumerate(infos) if info.split == split]
-        return cls(arrays["source_frames"][keep], arrays["target_frames"][keep], [infos[k].prompt for k in keep])
+        return cls(arrays["source_frames"][keep], arrays["target_frames"][keep], [infos[k].prompt for k in keep],
+                   np.array([infos[k].episode_index for k in keep]))
 
     @classmethod
     def concatenate(cls, banks: list[ExemplarBank]) -> ExemplarBank:
         return cls(np.concatenate([b.sources for b in banks]), np.concatenate([b.targets for b in banks]),
-                   [p for b in banks for p in b.prompts])
+                   [p for b in banks for p in b.prompts], np.concatenate([b.episodes for b in banks]))
 
-    def nearest(self, images: np.ndarray, prompts: list[str]) -> np.ndarray:
+    def nearest(self, images: np.ndarray, prompts: list[str],
+                exclude_episodes: list[int | None] | None = None) -> np.ndarray:
         """For each frame, the end keyframe of the same-prompt exemplar whose source is nearest
-        (squared pixel distance). A prompt the bank has never seen is an error, not a silent guess."""
+        (squared pixel distance). A prompt the bank has never seen is an error, not a silent guess.
+
+        ``exclude_episodes[i]`` (an episode index, or None) leaves that episode's own exemplars out for
+        frame i: editing a *training* transition must not retrieve its own end keyframe, or the
+        "edit" is the truth (episode indices are per task; the prompt already names the task)."""
         images = np.asarray(images)
         if images.shape[1:] != self.sources.shape[1:]:
             raise ValueError(f"exemplar bank holds {self.sources.shape[1:]} frames; got {images.shape[1:]}")
+        exclude_episodes = exclude_episodes or [None] * len(images)
         out = []
-        for image, prompt in zip(images, prompts):
+        for image, prompt, excluded in zip(images, prompts, exclude_episodes):
             candidates = self._by_prompt.get(prompt)
             if candidates is None:
-                raise KeyError(f"exemplar bank has no training transition with the prompt {prompt!r} (it knows "
-                               f"{self.known_prompts}); plan without retrieval (retrieval strength 0) for new text")
+                raise ValueError(f"exemplar bank has no training transition with the prompt {prompt!r} (it knows "
+                                 f"{self.known_prompts}); plan new text without retrieval (retrieval strength 0, "
+                                 f"`sweet plan --retrieval-strength 0`)")
+            if excluded is not None:
+                candidates = candidates[self.episodes[candidates] != excluded]
+                if not len(candidates):
+                    raise ValueError(f"exemplar bank: no exemplar with the prompt {prompt!r} outside episode "
+                                     f"{excluded}")
             d = ((self._flat[candidates] - image.reshape(-1).astype(np.float32)) ** 2).sum(1)
             out.append(self.targets[candidates[int(np.argmin(d))]])
         return np.stack(out)
@@ -75,8 +90,8 @@ class ExemplarBank:
         from safetensors.numpy import save_file
 
         directory = Path(directory)
-        save_file({"sources": np.ascontiguousarray(self.sources), "targets": np.ascontiguousarray(self.targets)},
-                  str(directory / BANK_FILE))
+        save_file({"sources": np.ascontiguousarray(self.sources), "targets": np.ascontiguousarray(self.targets),
+                   "episodes": np.ascontiguousarray(self.episodes)}, str(directory / BANK_FILE))
         (directory / INDEX_FILE).write_text(json.dumps({"strength": strength, "prompts": self.prompts}, indent=1))
 
     @classmethod
@@ -87,7 +102,8 @@ class ExemplarBank:
         directory = Path(directory)
         arrays = load_file(str(directory / BANK_FILE))
         index = json.loads((directory / INDEX_FILE).read_text())
-        return cls(arrays["sources"], arrays["targets"], index["prompts"]), float(index["strength"])
+        return (cls(arrays["sources"], arrays["targets"], index["prompts"], arrays.get("episodes")),
+                float(index["strength"]))
 
     @staticmethod
     def present(directory: Path) -> bool:

@@ -77,8 +77,12 @@ def train_editor(
         batch = sample_batch(rng, cfg.batch_size)
         # no text for models that ignore it (the autoencoder)
         tokens, pooled = text_encoder(batch.prompts) if text_encoder is not None else (None, None)
+        # retrieval-aware batches only reach models that take them (kontext-tiny)
+        extra = {} if batch.init is None else {"init": to_model_space(batch.init),
+                                               "init_mask": torch.from_numpy(batch.init_mask),
+                                               "init_t": torch.from_numpy(batch.init_t).float()}
         loss = model.loss(to_model_space(batch.target), to_model_space(batch.condition),
-                          to_model_space(batch.source), tokens, pooled, generator=gen)
+                          to_model_space(batch.source), tokens, pooled, generator=gen, **extra)
         losses.append(optimizer_step(loss, params, opt, cfg.lr * min(1.0, (step + 1) / max(cfg.warmup, 1)),
                                      cfg.grad_clip))
         done = step + 1

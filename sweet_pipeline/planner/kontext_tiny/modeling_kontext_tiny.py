@@ -121,14 +121,24 @@ class KontextTiny(nn.Module):
         return source + delta if self.config.residual_to_source else delta
 
     def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,
-             pooled: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+             pooled: torch.Tensor, generator: torch.Generator | None = None, init: torch.Tensor | None = None,
+             init_mask: torch.Tensor | None = None, init_t: torch.Tensor | None = None) -> torch.Tensor:
+        """Rectified-flow loss on the clean target. With ``init``/``init_mask``/``init_t``, the masked
+        samples are trained on the path retrieval-initialised sampling takes: x_t = (1 - t) init + t noise
+        at t = init_t (below the retrieval strength), the target still the true keyframe: the model learns
+        to correct the retrieved keyframe toward what the actual frame calls for."""
         target, condition, source = (self.to_latent(x) for x in (target, condition, source))
         b = target.shape[0]
         # logit-normal timesteps (SD3/FLUX training practice): most weight on mid noise levels
         t = torch.sigmoid(torch.randn(b, generator=generator))
         noise = torch.randn(target.shape, generator=generator)
+        start = target
+        if init is not None:
+            mask = init_mask.view(b)
+            t = torch.where(mask, init_t, t)
+            start = torch.where(mask.view(b, 1, 1, 1), self.to_latent(init), target)
         tt = t.view(b, 1, 1, 1)
-        x_t = (1 - tt) * target + tt * noise
+        x_t = (1 - tt) * start + tt * noise
         x0 = self.predict_x0(x_t, t, condition, source, text_tokens, pooled)
         return F.mse_loss(x0, target)
 

@@ -101,13 +101,15 @@ class KontextTinyPlanner:
         return cls(model, exemplars=exemplars, retrieval_strength=strength, **kwargs)
 
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
-                   seed: int = 0) -> np.ndarray:
+                   seed: int = 0, exclude_episodes: list[int | None] | None = None) -> np.ndarray:
+        """``exclude_episodes``: per frame, a training episode whose exemplars retrieval must skip
+        (editing that episode's own transitions; see ``ExemplarBank.nearest``)."""
         size = self.model.config.image_size
         images = np.asarray(images)
         if images.shape[1:] != (size, size, 3):
             raise ValueError(f"kontext-tiny was trained at {size} px; got frames of shape {images.shape[1:]}")
         conditions = cue_frames(images, arrows)
-        retrieved = self.exemplars.nearest(images, prompts) if self.retrieval_strength else None
+        retrieved = self.exemplars.nearest(images, prompts, exclude_episodes) if self.retrieval_strength else None
         out = []
         for i in range(0, len(images), self.batch_size):
             sl = slice(i, i + self.batch_size)
