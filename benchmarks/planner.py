@@ -51,7 +51,7 @@ def sweep_retrieval(args) -> None:
     planner = KontextTinyPlanner.from_pretrained(artifact_dir("planner_base", None, args.home),
                                                  artifact_dir("planner_lora", None, args.home))
     if planner.exemplars is None:
-        raise SystemExit("the materialised planner_lora has no exemplar bank (re-materialise it: lora-2)")
+        raise SystemExit("the materialised planner_lora has no exemplar bank (re-materialise it: code version lora-3)")
     strengths = [float(x) for x in args.retrieval_strengths.split(",")]
     print("| task | method | SSIM | PSNR | gripper px | object px | task-state px |\n|---|---|---|---|---|---|---|")
     for task in TASK_NAMES:

@@ -212,13 +212,15 @@ def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder
 
 def test_retrieval_aware_batches_start_from_another_episodes_keyframe(text_encoder):
     from sweet_pipeline.keyframes.triplets import TripletInfo
-    from sweet_pipeline.planner.data import MixedSampler, TransitionSampler, leave_one_episode_out_nearest
+    from sweet_pipeline.planner.data import MixedSampler, TransitionSampler
 
     rng = np.random.default_rng(3)
     frames = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
     # episodes 0 and 1 have two transitions each; the nearest *other-episode* same-prompt one is the partner
     prompts, episodes = ["grasp", "lift", "grasp", "lift"], np.array([0, 0, 1, 1])
-    assert list(leave_one_episode_out_nearest(frames, prompts, episodes)) == [2, 3, 0, 1]
+    bank = ExemplarBank(frames, frames[::-1].copy(), prompts, episodes)
+    retrieved = bank.nearest(frames, prompts, exclude_episodes=list(episodes))
+    assert np.array_equal(retrieved, frames[::-1][[2, 3, 0, 1]])
     infos = [TripletInfo(int(e), 0, k % 2 + 1, 0, 1, p, "open->closed", "arrow", (0.1, 0.1), (0.5, 0.5))
              for k, (p, e) in enumerate(zip(prompts, episodes))]
     arrays = {"arrow_frames": frames, "source_frames": frames, "target_frames": frames[::-1].copy()}

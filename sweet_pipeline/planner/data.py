@@ -25,6 +25,7 @@ from sweet_pipeline.keyframes.annotate import (
 )
 from sweet_pipeline.keyframes.arrows import draw_cue
 from sweet_pipeline.keyframes.triplets import TripletInfo
+from sweet_pipeline.planner.exemplars import ExemplarBank
 
 
 @dataclass
@@ -53,8 +54,10 @@ class TransitionSampler:
         self.retrieval_fraction, self.retrieval_strength = retrieval_fraction, retrieval_strength
         self.neighbours = None
         if retrieval_fraction:
-            episodes = np.array([i.episode_index for i, k in zip(infos, keep) if k])
-            self.neighbours = self.target[leave_one_episode_out_nearest(self.plain, self.prompts, episodes)]
+            # what the planner's bank retrieves for each transition, its own episode left out
+            episodes = [i.episode_index for i, k in zip(infos, keep) if k]
+            bank = ExemplarBank(self.plain, self.target, self.prompts, np.array(episodes))
+            self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=episodes)
 
     def __len__(self) -> int:
         return len(self.prompts)
@@ -69,20 +72,6 @@ class TransitionSampler:
             batch.init, batch.init_mask = self.neighbours[idx], rng.random(batch_size) < self.retrieval_fraction
             batch.init_t = rng.random(batch_size) * self.retrieval_strength
         return batch
-
-
-def leave_one_episode_out_nearest(sources: np.ndarray, prompts: list[str], episodes: np.ndarray) -> np.ndarray:
-    """For each transition, the index of the same-prompt transition of *another* episode whose source
-    frame is nearest in pixels (what the exemplar bank would retrieve for it, without itself); its own
-    index where no other episode has the prompt."""
-    flat = sources.reshape(len(sources), -1).astype(np.float32)
-    prompts_arr = np.asarray(prompts)
-    out = np.arange(len(sources))
-    for j in range(len(sources)):
-        cand = np.flatnonzero((prompts_arr == prompts_arr[j]) & (episodes != episodes[j]))
-        if len(cand):
-            out[j] = cand[int(np.argmin(((flat[cand] - flat[j]) ** 2).sum(1)))]
-    return out
 
 
 class FramePairSampler:

@@ -102,8 +102,11 @@ class ExemplarBank:
         directory = Path(directory)
         arrays = load_file(str(directory / BANK_FILE))
         index = json.loads((directory / INDEX_FILE).read_text())
-        return (cls(arrays["sources"], arrays["targets"], index["prompts"], arrays.get("episodes")),
-                float(index["strength"]))
+        try:
+            return (cls(arrays["sources"], arrays["targets"], index["prompts"], arrays.get("episodes")),
+                    float(index["strength"]))
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"{directory}: exemplar bank ({BANK_FILE}, {INDEX_FILE}) is malformed: {err}") from err
 
     @staticmethod
     def present(directory: Path) -> bool:
