@@ -32,7 +32,7 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
 )
 
 ASSET = "trained_predictor"
-CODE_VERSION = "predictor-2"  # 2: keeps snapshots for the success curve
+CODE_VERSION = "predictor-3"  # 2: keeps snapshots for the success curve; 3: EMA weights
 SNAPSHOTS_DIR = "snapshots"  # <artifact>/snapshots/step-NNNNNN: lerobot-format intermediate policies
 variant_partitions = StaticPartitionsDefinition(list(VARIANTS))
 predictor_partitions = MultiPartitionsDefinition({"task": task_partitions, "variant": variant_partitions})
@@ -51,6 +51,11 @@ def predictor_settings(sweet_config: SweetConfig) -> PredictorSettings:
                              inference_sampler=sweet_config.predictor_sampler,
                              num_inference_steps=sweet_config.predictor_inference_steps,
                              extra={"prediction_type": sweet_config.predictor_prediction_type})
+
+
+def _ema_key(cfg: PredictorTrainConfig) -> tuple:
+    # runs without EMA keep their pre-EMA run key, so their finished checkpoints stay valid
+    return (f"ema{cfg.ema_power}",) if cfg.ema_power > 0 else ()
 
 
 def _goal_strip(dataset: GoalChunkDataset, rows: int = 4) -> np.ndarray:
@@ -93,9 +98,10 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
     cfg = PredictorTrainConfig(steps=sweet_config.predictor_steps, batch_size=sweet_config.predictor_batch_size,
                                lr=sweet_config.predictor_lr, seed=sweet_config.predictor_seed,
                                warmup=min(200, max(1, sweet_config.predictor_steps // 10)),
-                               checkpoint_every=max(1, min(100, sweet_config.predictor_steps)))
-    ckpt = _checkpoints(store, ASSET) / f"{task}-{variant}-" \
-        f"{run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, json.dumps(settings.to_json()))}"
+                               checkpoint_every=max(1, min(100, sweet_config.predictor_steps)),
+                               ema_power=sweet_config.predictor_ema_power)
+    key = run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, json.dumps(settings.to_json()), *_ema_key(cfg))
+    ckpt = _checkpoints(store, ASSET) / f"{task}-{variant}-{key}"
     snapshot_steps = set(sweet_config.predictor_snapshot_steps) if variant in sweet_config.predictor_snapshot_variants \
         else set()
     snapshots = ckpt / SNAPSHOTS_DIR
@@ -103,14 +109,15 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
     def snapshot(step: int) -> None:
         # intermediate policies for the success-vs-training-step curve (closed_loop_eval); a kill
         # after one is written keeps it, as it lives beside the resumable checkpoint
-        if step in snapshot_steps and not (snapshots / f"step-{step:06d}").exists():
+        if not (snapshots / f"step-{step:06d}").exists():
             tmp_dir = snapshots / f".step-{step:06d}.tmp"
             shutil.rmtree(tmp_dir, ignore_errors=True)
             save_predictor(tmp_dir, policy, pre, post, settings, extra={"task": task, "variant": variant,
                                                                         "step": step})
             tmp_dir.rename(snapshots / f"step-{step:06d}")
 
-    summary = train_predictor(policy, pre, dataset, variant, cfg, ckpt, log=context.log.info, on_step=snapshot)
+    summary = train_predictor(policy, pre, dataset, variant, cfg, ckpt, log=context.log.info,
+                              snapshot_steps=snapshot_steps, on_snapshot=snapshot)
     with store.write(ASSET, predictor_key(task, variant), inputs=inputs, code_version=CODE_VERSION) as tmp:
         save_predictor(tmp, policy, pre, post, settings, extra={"task": task, "variant": variant, "inputs": inputs})
         for step in sorted(snapshot_steps):
@@ -123,6 +130,7 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
     return MaterializeResult(
         data_version=DataVersion(store.data_version(ASSET, predictor_key(task, variant))),
         metadata={"task": task, "variant": variant, "steps": cfg.steps, "batch_size": cfg.batch_size,
+                  "ema_power": cfg.ema_power, "checkpoint_dir": str(ckpt),
                   "training_chunks": pool, "resumed_from": summary["resumed_from"],
                   "train_seconds": MetadataValue.float(round(summary["seconds"], 1)),
                   "final_loss": MetadataValue.float(float(np.mean(summary["losses"][-50:]))),

@@ -73,6 +73,11 @@ class SweetConfig(ConfigurableResource):
     predictor_steps: int = Field(default=1200, description="predictor training steps per variant")
     predictor_batch_size: int = Field(default=16, description="predictor training batch size")
     predictor_lr: float = Field(default=1e-4, description="predictor AdamW learning rate")
+    predictor_ema_power: float = Field(default=0.0, description="EMA of the predictor's weights (Diffusion "
+                                       "Policy's warm-up schedule, decay 1 - (1 + step)^-power, at most 0.9999; "
+                                       "0.75 is Diffusion Policy's); the saved policy carries the averaged "
+                                       "weights; 0 = no EMA (measured no gain under the cosine schedule, "
+                                       "docs/BENCHMARKS.md)")
     predictor_prediction_type: str = Field(default="epsilon", description="what the U-Net predicts: epsilon "
                                            "(the paper) or sample (the clean action chunk)")
     predictor_seed: int = Field(default=0, description="seed of predictor init, batches and diffusion noise")

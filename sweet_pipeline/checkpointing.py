@@ -16,9 +16,13 @@ CHECKPOINT_META = "checkpoint.json"
 
 
 def save_checkpoint(path: Path, params: dict[str, torch.nn.Parameter], opt: torch.optim.Optimizer, step: int,
-                    losses: list[float], meta: dict | None = None) -> None:
-    """``meta``: small JSON facts stored beside the step (e.g. training seconds so far)."""
+                    losses: list[float], meta: dict | None = None,
+                    extra_tensors: dict[str, torch.Tensor] | None = None) -> None:
+    """``meta``: small JSON facts stored beside the step (e.g. training seconds so far);
+    ``extra_tensors``: more state to resume (e.g. an EMA of the weights), read back with
+    :func:`checkpoint_tensors`."""
     tensors = {f"param.{k}": v.detach().contiguous() for k, v in params.items()}
+    tensors |= {f"extra.{k}": v.detach().contiguous() for k, v in (extra_tensors or {}).items()}
     for i, p in enumerate(params.values()):
         state = opt.state.get(p, {})
         for key in ("exp_avg", "exp_avg_sq"):
@@ -48,6 +52,12 @@ def load_checkpoint(path: Path, params: dict[str, torch.nn.Parameter],
                             "exp_avg": tensors[f"opt.{i}.exp_avg"].clone(),
                             "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"].clone()}
     return step, tensors["losses"].tolist()
+
+
+def checkpoint_tensors(path: Path, prefix: str = "extra.") -> dict[str, torch.Tensor]:
+    """The tensors of checkpoint file ``path`` whose names start with ``prefix``, prefix removed
+    (``"extra."``: what ``save_checkpoint(extra_tensors=)`` stored; ``"param."``: the raw weights)."""
+    return {k[len(prefix):]: v for k, v in load_file(str(path)).items() if k.startswith(prefix)}
 
 
 def checkpoint_meta(checkpoint_dir: Path) -> dict:

@@ -13,6 +13,7 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
     GoalPolicy,
     PredictorTrainConfig,
     build_policy,
+    load_raw_weights,
     save_predictor,
     train_predictor,
 )
@@ -125,6 +126,52 @@ def test_resumed_training_matches_uninterrupted(dataset, tmp_path):
     assert s2["resumed_from"] == 2 and np.allclose(s1["losses"], s2["losses"])
     for (n, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items()):
         assert torch.equal(a, b), n
+
+
+def test_ema_resumes_snapshots_and_ablates(dataset, tmp_path):
+    """EMA weights: resumed = uninterrupted, a snapshot sees the average then (not the raw weights),
+    the returned policy carries the average, and load_raw_weights brings the raw weights back."""
+    cfg = dict(batch_size=4, warmup=2, checkpoint_every=1, lr=1e-2, ema_power=0.75)
+
+    def run(steps_before_kill):
+        torch.manual_seed(0)
+        policy, pre, _ = build_policy(TINY, dataset.stats())
+        ckpt = tmp_path / f"ema-{steps_before_kill}"
+        if steps_before_kill:
+            train_predictor(policy, pre, dataset, "mix", PredictorTrainConfig(steps=steps_before_kill, **cfg), ckpt,
+                            progress=False)
+            torch.manual_seed(123)
+            policy, pre, _ = build_policy(TINY, dataset.stats())
+        seen = {}
+        summary = train_predictor(policy, pre, dataset, "mix", PredictorTrainConfig(steps=4, **cfg), ckpt,
+                                  progress=False, snapshot_steps={3},
+                                  on_snapshot=lambda step: seen.update({step: {n: p.detach().clone() for n, p in
+                                                                               policy.named_parameters()}}))
+        return policy, summary, seen, ckpt
+
+    straight, s1, seen1, ckpt = run(0)
+    resumed, s2, _, _ = run(2)
+    assert s2["resumed_from"] == 2 and np.allclose(s1["losses"], s2["losses"])
+    for (n, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), n
+    assert list(seen1) == [3] and 0 < s1["ema_decay_at_end"] < 1
+    averaged = {n: p.detach().clone() for n, p in straight.named_parameters()}
+    # a U-Net weight: at TINY's 28 px crop ResNet-18's feature map is 1 x 1, so the spatial softmax
+    # is constant and the backbones get no gradient (their raw and averaged weights are both the init)
+    name = next(n for n in averaged if n.startswith("diffusion.unet") and averaged[n].dim() > 1)
+    load_raw_weights(straight, ckpt)
+    raw = dict(straight.named_parameters())[name]
+    assert not torch.allclose(raw, averaged[name])  # the average lags the raw weights
+    assert not torch.allclose(seen1[3][name], averaged[name])  # the step-3 average, not the final one
+    torch.manual_seed(123)
+    no_ema, pre, _ = build_policy(TINY, dataset.stats())
+    train_predictor(no_ema, pre, dataset, "mix", PredictorTrainConfig(steps=1, **{**cfg, "ema_power": 0.0}),
+                    tmp_path / "plain", progress=False)
+    with pytest.raises(ValueError, match="no EMA weights"):  # a non-EMA checkpoint is not resumed as one
+        train_predictor(no_ema, pre, dataset, "mix", PredictorTrainConfig(steps=2, **cfg), tmp_path / "plain",
+                        progress=False)
+    with pytest.raises(FileNotFoundError, match="no training checkpoint"):
+        load_raw_weights(no_ema, tmp_path / "nowhere")
 
 
 def test_lerobot_save_load_and_samplers(dataset, tmp_path, lift_episodes):

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sweet_pipeline.checkpointing import optimizer_step, resume, save_checkpoint
+from sweet_pipeline.checkpointing import CHECKPOINT, checkpoint_tensors, optimizer_step, resume, save_checkpoint
 from sweet_pipeline.predictor.configuration_goal_diffusion import (
     CURRENT_IMAGE,
     GOAL_IMAGE,
@@ -53,6 +53,25 @@ class PredictorTrainConfig:
     seed: int = 0
     checkpoint_every: int = 200
     grad_clip: float = 10.0
+    # EMA of the weights (Diffusion Policy's, via diffusers' EMAModel): decay 1 - (1 + step)^-power,
+    # capped at 0.9999; 0 = no EMA. The saved policy carries the averaged weights, the checkpoint both.
+    ema_power: float = 0.0
+
+
+def _make_ema(params: dict[str, torch.nn.Parameter], cfg: PredictorTrainConfig, checkpoint: Path, start: int):
+    from diffusers.training_utils import EMAModel
+
+    ema = EMAModel(list(params.values()), decay=0.9999, min_decay=0.0, use_ema_warmup=True, inv_gamma=1.0,
+                   power=cfg.ema_power)
+    if start:
+        saved = checkpoint_tensors(checkpoint, "extra.ema.")
+        missing = [n for n in params if n not in saved]
+        if missing:
+            raise ValueError(f"{checkpoint}: step-{start} checkpoint has no EMA weights for {missing[:3]} "
+                             "(trained with ema_power 0?); delete it or train without EMA")
+        ema.shadow_params = [saved[n].clone() for n in params]
+        ema.optimization_step = start
+    return ema
 
 
 def _lr_at(cfg: PredictorTrainConfig, step: int) -> float:
@@ -65,15 +84,19 @@ def _lr_at(cfg: PredictorTrainConfig, step: int) -> float:
 
 def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: str, cfg: PredictorTrainConfig,
                     checkpoint_dir: Path, log: Callable[[str], None] | None = None, progress: bool = True,
-                    on_step: Callable[[int], None] | None = None) -> dict:
+                    snapshot_steps: Collection[int] = (), on_snapshot: Callable[[int], None] | None = None) -> dict:
     """DDPM training of ``policy`` on one goal variant; resumes from ``checkpoint_dir``.
 
     Batch ``step`` comes from an RNG seeded by (seed, step), and torch's global RNG (random crops,
     diffusion noise and timesteps) is reseeded per step, so resuming reproduces an uninterrupted run.
+    ``on_snapshot(step)`` is called after each step in ``snapshot_steps`` with the weights the saved
+    policy would have then (the EMA when ``cfg.ema_power`` > 0), e.g. to save an intermediate policy.
+    On return ``policy`` holds those weights too.
     """
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad}
     opt = torch.optim.AdamW(params.values(), lr=cfg.lr, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
     ckpt, start, losses = resume(checkpoint_dir, params, opt, log)
+    ema = _make_ema(params, cfg, ckpt, start) if cfg.ema_power > 0 else None
     # denormal floats make CPU convolutions many times slower as weights and gradients shrink
     torch.set_flush_denormal(True)
     policy.train()
@@ -86,17 +109,45 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
         batch = preprocessor(dataset.sample(rng, cfg.batch_size, variant))
         loss, _ = policy.forward(batch)
         losses.append(optimizer_step(loss, params, opt, _lr_at(cfg, step), cfg.grad_clip))
+        if ema is not None:
+            ema.step(params.values())
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            save_checkpoint(ckpt, params, opt, step + 1, losses)
+            extra = {f"ema.{n}": t for n, t in zip(params, ema.shadow_params)} if ema is not None else None
+            save_checkpoint(ckpt, params, opt, step + 1, losses, extra_tensors=extra)
             if log:
                 log(f"{variant}: step {step + 1}/{cfg.steps}, loss {np.mean(losses[-cfg.checkpoint_every:]):.4f}, "
                     f"{time.perf_counter() - t0:.0f} s")
         if progress and step % 20 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
-        if on_step:
-            on_step(step + 1)  # e.g. a snapshot for the success-vs-training-step curve
+        if on_snapshot and step + 1 in snapshot_steps:
+            if ema is None:
+                on_snapshot(step + 1)
+            else:
+                ema.store(params.values())
+                ema.copy_to(params.values())
+                on_snapshot(step + 1)
+                ema.restore(params.values())
+    if ema is not None:
+        ema.copy_to(params.values())
     policy.eval()
-    return {"losses": losses, "seconds": time.perf_counter() - t0, "resumed_from": start, "config": asdict(cfg)}
+    return {"losses": losses, "seconds": time.perf_counter() - t0, "resumed_from": start, "config": asdict(cfg),
+            "ema_decay_at_end": ema.get_decay(ema.optimization_step) if ema is not None else None}
+
+
+def load_raw_weights(policy, checkpoint_dir: Path) -> None:
+    """Replace ``policy``'s weights by the raw (not averaged) ones of the training checkpoint in
+    ``checkpoint_dir``: the EMA ablation of a saved predictor, without retraining."""
+    path = Path(checkpoint_dir) / CHECKPOINT
+    if not path.exists():
+        raise FileNotFoundError(f"{checkpoint_dir}: no training checkpoint (checkpoint.safetensors)")
+    raw = checkpoint_tensors(path, "param.")
+    params = dict(policy.named_parameters())
+    missing = [n for n in params if params[n].requires_grad and n not in raw]
+    if missing:
+        raise ValueError(f"{path}: not this predictor's checkpoint (no weights for {missing[:3]})")
+    with torch.no_grad():
+        for n, t in raw.items():
+            params[n].copy_(t)
 
 
 def save_predictor(directory: Path, policy, preprocessor, postprocessor, settings: PredictorSettings,
