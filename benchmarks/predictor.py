@@ -13,6 +13,9 @@ instead of Real goals, e.g. a longer Mix run than the profile's:
 
     python -m benchmarks.predictor --out /tmp/mix2000 --variant mix --steps 2000 --trials 50
 
+``--predictor DIR --raw-weights CHECKPOINT_DIR --out OUT`` evaluates a saved predictor with the raw weights
+of its training checkpoint instead of their EMA (the EMA ablation without retraining).
+
 ``--lora DIR`` / ``--retrieval-strength S`` evaluate with another planner or retrieval setting, e.g. the
 materialised Real predictor with plans sampled from pure noise:
 
@@ -23,6 +26,7 @@ materialised Real predictor with plans sampled from pure noise:
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +43,7 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
     GoalPolicy,
     PredictorTrainConfig,
     build_policy,
+    load_raw_weights,
     save_predictor,
     train_predictor,
 )
@@ -60,7 +65,9 @@ def offline_mae(policy: GoalPolicy, episodes, annotations, every: int = 10) -> d
     for ep, ann in zip(episodes, annotations):
         for tr in ann.transitions:
             for t in range(tr.start_frame, tr.end_frame, every):
-                chunk = policy.predict_chunk(ep.images[t:t + 1], ep.state[t:t + 1].astype(np.float32),
+                # the last n_obs frames, the first repeated at the episode start (the dataset's rule)
+                obs_t = np.clip(np.arange(t - policy.settings.n_obs_steps + 1, t + 1), 0, None)
+                chunk = policy.predict_chunk(ep.images[obs_t], ep.state[obs_t].astype(np.float32),
                                              ep.images[tr.end_frame], torch.Generator().manual_seed(t))
                 n = min(len(chunk), tr.end_frame - t)
                 errs.append(np.abs(chunk[:n] - ep.actions[t:t + n]).mean(0))
@@ -87,6 +94,17 @@ def main() -> None:
     p.add_argument("--stride", type=int, default=1, help="chunk window stride for --variant real (default 1)")
     p.add_argument("--variant", default="real", choices=["real", "gen", "mix"],
                    help="goal variant to train on (gen/mix: the materialised mixed_dataset; default real)")
+    p.add_argument("--ema-power", type=float, default=0.0,
+                   help="EMA of the weights, decay 1 - (1 + step)^-power (Diffusion Policy: 0.75); default 0 = none, "
+                        "the profiles' default")
+    p.add_argument("--raw-weights", default=None, metavar="CHECKPOINT_DIR",
+                   help="with --predictor: evaluate it with the raw (not EMA-averaged) weights of this training "
+                        "checkpoint directory instead (saved to <out>/predictor): the EMA ablation without "
+                        "retraining; a materialised predictor names it in its checkpoint_dir metadata")
+    p.add_argument("--n-obs-steps", type=int, default=1, help="observation frames per chunk (default 1)")
+    p.add_argument("--n-action-steps", type=int, default=None,
+                   help="with --predictor: execute this many actions of each predicted chunk before asking again "
+                        "(default: the saved predictor's, 8), on a copy saved to <out>/predictor")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training (default 2)")
     p.add_argument("--sampler", default="ddim", choices=["ddim", "ddpm"], help="inference sampler (default ddim)")
     p.add_argument("--sampler-steps", type=int, default=10, help="DDIM steps (default 10)")
@@ -99,7 +117,23 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
-    if args.predictor:
+    if args.raw_weights or args.n_action_steps:
+        if not (args.predictor and args.out):
+            p.error("--raw-weights / --n-action-steps need --predictor (the saved policy) and --out (where the "
+                    "changed copy goes)")
+        saved = GoalPolicy.from_pretrained(Path(args.predictor))
+        settings = saved.settings
+        if args.raw_weights:
+            load_raw_weights(saved.policy, Path(args.raw_weights))
+        if args.n_action_steps:
+            if not 1 <= args.n_action_steps <= settings.horizon - settings.n_obs_steps + 1:
+                p.error(f"--n-action-steps must be 1..{settings.horizon - settings.n_obs_steps + 1}")
+            settings = replace(settings, n_action_steps=args.n_action_steps)
+            saved.policy.config.n_action_steps = args.n_action_steps
+        model_dir = Path(args.out) / "predictor"
+        save_predictor(model_dir, saved.policy, saved.pre, saved.post, settings,
+                       extra={"derived_from": args.predictor, "raw_weights_checkpoint": args.raw_weights})
+    elif args.predictor:
         model_dir = Path(args.predictor)
     else:
         if not args.out:
@@ -108,6 +142,7 @@ def main() -> None:
     report = {"args": vars(args)}
     if not args.predictor and not args.evaluate_only:
         settings = PredictorSettings(image_size=args.image_size, goal_resolution=args.goal_resolution,
+                                     n_obs_steps=args.n_obs_steps,
                                      extra={"prediction_type": args.prediction_type})
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")
@@ -123,7 +158,7 @@ def main() -> None:
         policy, pre, post = build_policy(settings, dataset.stats())
         cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                    warmup=min(200, max(1, args.steps // 10)),  # the asset's rule
-                                   checkpoint_every=100)
+                                   checkpoint_every=100, ema_power=args.ema_power)
         summary = train_predictor(policy, pre, dataset, args.variant, cfg, Path(args.out) / "checkpoints", log=print)
         save_predictor(model_dir, policy, pre, post, settings)
         report.update(train_seconds=summary["seconds"], final_loss=float(np.mean(summary["losses"][-50:])),
