@@ -108,6 +108,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads for training (default 2)")
     p.add_argument("--sampler", default="ddim", choices=["ddim", "ddpm"], help="inference sampler (default ddim)")
     p.add_argument("--sampler-steps", type=int, default=10, help="DDIM steps (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy's initialisation, batches and "
+                   "diffusion noise (the profile's predictor_seed; default 0): rerun with others to see how "
+                   "much of a difference between two configurations is training noise")
     p.add_argument("--trials", type=int, default=20, help="closed-loop seeds (default 20; 0 skips)")
     p.add_argument("--workers", type=int, default=2, help="trial processes (default 2)")
     p.add_argument("--lora", default=None, help="planner LoRA directory of the generated targets (default: the "
@@ -154,9 +157,9 @@ def main() -> None:
             store = ArtifactStore(root=args.home) if args.home else ArtifactStore()
             episodes, annotations, edited, stride = load_training_set(store, args.task)
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
-        torch.manual_seed(0)
+        torch.manual_seed(args.seed)
         policy, pre, post = build_policy(settings, dataset.stats())
-        cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                                    warmup=min(200, max(1, args.steps // 10)),  # the asset's rule
                                    checkpoint_every=100, ema_power=args.ema_power)
         summary = train_predictor(policy, pre, dataset, args.variant, cfg, Path(args.out) / "checkpoints", log=print)
