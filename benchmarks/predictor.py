@@ -38,7 +38,7 @@ from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.paths import artifact_dir
 from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
-from sweet_pipeline.predictor.dataset import GoalChunkDataset
+from sweet_pipeline.predictor.dataset import GoalChunkDataset, observation_frames
 from sweet_pipeline.predictor.modeling_goal_diffusion import (
     GoalPolicy,
     PredictorTrainConfig,
@@ -65,8 +65,7 @@ def offline_mae(policy: GoalPolicy, episodes, annotations, every: int = 10) -> d
     for ep, ann in zip(episodes, annotations):
         for tr in ann.transitions:
             for t in range(tr.start_frame, tr.end_frame, every):
-                # the last n_obs frames, the first repeated at the episode start (the dataset's rule)
-                obs_t = np.clip(np.arange(t - policy.settings.n_obs_steps + 1, t + 1), 0, None)
+                obs_t = observation_frames(t, policy.settings.n_obs_steps)  # as in training
                 chunk = policy.predict_chunk(ep.images[obs_t], ep.state[obs_t].astype(np.float32),
                                              ep.images[tr.end_frame], torch.Generator().manual_seed(t))
                 n = min(len(chunk), tr.end_frame - t)

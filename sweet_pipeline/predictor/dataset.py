@@ -71,6 +71,12 @@ class Chunk:
     interval_end: int  # frame index of k_m
 
 
+def observation_frames(t: int, n_obs_steps: int) -> np.ndarray:
+    """Frame indices of the observation history at frame ``t``: the last ``n_obs_steps`` frames, the
+    episode's first repeated where the history would start before it."""
+    return np.clip(np.arange(t - n_obs_steps + 1, t + 1), 0, None)
+
+
 def interval_chunks(annotations: list[EpisodeAnnotation], stride: int) -> list[Chunk]:
     chunks = []
     for e, ann in enumerate(annotations):
@@ -121,7 +127,7 @@ class GoalChunkDataset:
     def item(self, chunk_id: int, edited: bool, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
         c = self.chunks[chunk_id]
         s = self.settings
-        obs_t = np.clip(np.arange(c.start - s.n_obs_steps + 1, c.start + 1), 0, None)
+        obs_t = observation_frames(c.start, s.n_obs_steps)
         act_t = np.arange(c.start, c.start + s.horizon)
         pad = act_t >= c.interval_end
         act_t = np.minimum(act_t, c.interval_end - 1)

@@ -141,13 +141,14 @@ def load_raw_weights(policy, checkpoint_dir: Path) -> None:
     if not path.exists():
         raise FileNotFoundError(f"{checkpoint_dir}: no training checkpoint (checkpoint.safetensors)")
     raw = checkpoint_tensors(path, "param.")
-    params = dict(policy.named_parameters())
-    missing = [n for n in params if params[n].requires_grad and n not in raw]
+    # the checkpoint holds the trainable parameters only (what train_predictor optimises)
+    params = {n: p for n, p in policy.named_parameters() if p.requires_grad}
+    missing = [n for n in params if n not in raw]
     if missing:
         raise ValueError(f"{path}: not this predictor's checkpoint (no weights for {missing[:3]})")
     with torch.no_grad():
-        for n, t in raw.items():
-            params[n].copy_(t)
+        for n, p in params.items():
+            p.copy_(raw[n])
 
 
 def save_predictor(directory: Path, policy, preprocessor, postprocessor, settings: PredictorSettings,
