@@ -26,7 +26,7 @@ from sweet_pipeline.sim.rollout import render_episode, run_expert
 from sweet_pipeline.tasks import get_task_spec
 
 ASSET = "raw_episodes"
-CODE_VERSION = "episodes-4"
+CODE_VERSION = "episodes-5"  # 5: Lift expert at full speed (grasp done by step ~32 of 48)
 DATASET_DIR = "dataset"
 
 

@@ -145,6 +145,10 @@ class PickLiftExpert(PhaseExpert):
     hover: float = 0.08
     lift_height: float = 0.16
     grasp_steps: int = 8
+    # full speed (5 cm per step): at 0.6 the expert finished its grasp at step 40 (median, 47 at
+    # worst) of the 48-step subgoal budget the evaluation gives, so a policy imitating it had no
+    # slack and its failures were late, still-open grasps; at 1.0 the grasp ends at 32 (35 worst)
+    max_speed: float = 1.0
     hold_steps: int = 4
 
     def plan(self, obs: dict) -> tuple[np.ndarray, float, bool]:
