@@ -32,7 +32,7 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
 )
 
 ASSET = "trained_predictor"
-CODE_VERSION = "predictor-3"  # 2: keeps snapshots for the success curve; 3: EMA weights
+CODE_VERSION = "predictor-4"  # 2: keeps snapshots for the success curve; 3: EMA weights; 4: crop ratio
 SNAPSHOTS_DIR = "snapshots"  # <artifact>/snapshots/step-NNNNNN: lerobot-format intermediate policies
 variant_partitions = StaticPartitionsDefinition(list(VARIANTS))
 predictor_partitions = MultiPartitionsDefinition({"task": task_partitions, "variant": variant_partitions})
@@ -45,6 +45,7 @@ def predictor_key(task: str, variant: str) -> str:
 
 def predictor_settings(sweet_config: SweetConfig) -> PredictorSettings:
     return PredictorSettings(image_size=sweet_config.predictor_image_size,
+                             crop_ratio=sweet_config.predictor_crop_ratio,
                              down_dims=tuple(sweet_config.predictor_down_dims),
                              goal_resolution=sweet_config.predictor_goal_resolution,
                              n_obs_steps=sweet_config.predictor_n_obs_steps,

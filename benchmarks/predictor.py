@@ -86,6 +86,9 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
     p.add_argument("--prediction-type", default="sample", choices=["epsilon", "sample"], help="U-Net target")
     p.add_argument("--image-size", type=int, default=64, help="predictor image side (default 64)")
+    p.add_argument("--crop-ratio", type=float, default=0.9,
+                   help="random-crop side at training (centre crop at inference) as a fraction of the image "
+                        "(default 0.9, the profiles'; 1 = no crop)")
     p.add_argument("--feedback", action="store_true",
                    help="also run generated targets in feedback mode (replan each keyframe from the actual frame)")
     p.add_argument("--goal-resolution", type=int, default=0,
@@ -143,7 +146,8 @@ def main() -> None:
         model_dir = Path(args.out) / "predictor"
     report = {"args": vars(args)}
     if not args.predictor and not args.evaluate_only:
-        settings = PredictorSettings(image_size=args.image_size, goal_resolution=args.goal_resolution,
+        settings = PredictorSettings(image_size=args.image_size, crop_ratio=args.crop_ratio,
+                                     goal_resolution=args.goal_resolution,
                                      n_obs_steps=args.n_obs_steps,
                                      extra={"prediction_type": args.prediction_type})
         if args.variant == "real":

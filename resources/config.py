@@ -66,6 +66,8 @@ class SweetConfig(ConfigurableResource):
                                                "reading of the edit must agree with the truth (wrong task state)")
     chunk_stride: int = Field(default=8, description="window stride of training chunks inside keyframe intervals")
     predictor_image_size: int = Field(default=84, description="side the predictor sees frames and goals at")
+    predictor_crop_ratio: float = Field(default=0.9, description="random crop (training) / centre crop "
+                                        "(inference) side as a fraction of the predictor image; 1 = no crop")
     predictor_down_dims: list[int] = Field(default=[64, 128, 256], description="U-Net widths of the predictor")
     predictor_goal_resolution: int = Field(default=0, description="low-pass goal keyframes to this side before "
                                            "the goal encoder (0: full detail)")
