@@ -215,6 +215,13 @@ def test_wilson_interval_and_table():
     lo, hi = wilson_interval(46, 50)
     assert lo == pytest.approx(0.8114, abs=1e-3) and hi == pytest.approx(0.9683, abs=1e-3)
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    # exactly 1 at 100 %: in floats 50/50 gave 0.99999..., a negative error bar that crashed the report
+    assert wilson_interval(50, 50)[1] == 1.0 and wilson_interval(0, 50)[0] == 0.0
+    from sweet_pipeline.evaluation.report import bar_plot
+
+    full = {"variant": "mix", "target": "generated", "success_rate": 1.0}
+    full["ci_low"], full["ci_high"] = wilson_interval(50, 50)
+    assert bar_plot([full], "lift").startswith(b"\x89PNG")
     rows = success_table([{"task": "lift", "variant": "mix", "target": "real", "mode": "one-shot", "success": s,
                            "endpoint_mse": 1e-4, "seconds": 1.0, "seed": i} for i, s in enumerate([1, 0, 1, 1])])
     assert rows[0]["trials"] == 4 and rows[0]["successes"] == 3 and rows[0]["success_rate"] == 0.75
@@ -245,3 +252,19 @@ def test_edit_filter_keeps_truth_and_rejects_copies(lift_sim, lift_episodes, ann
     assert score["robot_region_ratio"] == pytest.approx(0.25, abs=0.03)
     assert not apply_thresholds([score], th)[0]["robot_inconsistency"]
     assert score_edits(src, *args)[0]["robot_region_ratio"] == pytest.approx(1.0)
+
+
+def test_profiles_set_the_crop_and_the_paper_matrix():
+    """The crop reaches lerobot's config (cpu: none, measured; paper: lerobot's random crop), and the
+    paper profile asks for the full Table 2 matrix."""
+    from assets.predictor import predictor_settings
+    from resources import load_profile
+    from sweet_pipeline.predictor.configuration_goal_diffusion import make_diffusion_config
+
+    cpu = make_diffusion_config(predictor_settings(load_profile("cpu")))
+    assert cpu.crop_shape is None
+    paper_profile = load_profile("paper")
+    paper = make_diffusion_config(predictor_settings(paper_profile))
+    side = paper_profile.predictor_image_size
+    assert paper.crop_shape == (int(side * 0.9), int(side * 0.9)) and paper.crop_is_random
+    assert paper_profile.predictor_tasks == ["lift", "can", "square"] and paper_profile.eval_trials == 200

@@ -150,6 +150,7 @@ def bar_plot(rows: list[dict], title: str) -> bytes:
     rates = np.array([100 * r["success_rate"] for r in rows])
     err = np.array([[100 * (r["success_rate"] - r["ci_low"]) for r in rows],
                     [100 * (r["ci_high"] - r["success_rate"]) for r in rows]])
+    err = np.clip(err, 0.0, None)  # tables written before wilson_interval pinned 100 % to exactly 1
     ax.bar(labels, rates, yerr=err, capsize=3, color="#4a7bb7")
     ax.set_ylim(0, 100)
     ax.set_ylabel("success %")

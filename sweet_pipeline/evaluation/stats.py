@@ -15,7 +15,10 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     denom = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    low, high = max(0.0, centre - half), min(1.0, centre + half)
+    # at 0 % / 100 % the bound is exactly 0 / 1; in floats centre + half can land a hair below 1,
+    # which put the rate outside its own interval (a negative error bar in the report's plot)
+    return (0.0 if successes == 0 else low), (1.0 if successes == trials else high)
 
 
 def success_table(results: list[dict]) -> list[dict]:
