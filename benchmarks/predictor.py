@@ -88,7 +88,8 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=64, help="predictor image side (default 64)")
     p.add_argument("--crop-ratio", type=float, default=0.9,
                    help="random-crop side at training (centre crop at inference) as a fraction of the image "
-                        "(default 0.9, the profiles'; 1 = no crop)")
+                        "(default 0.9: lerobot's ratio, the config default and the paper profile's; the cpu "
+                        "profile uses 1 = no crop)")
     p.add_argument("--feedback", action="store_true",
                    help="also run generated targets in feedback mode (replan each keyframe from the actual frame)")
     p.add_argument("--goal-resolution", type=int, default=0,
