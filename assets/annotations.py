@@ -15,18 +15,17 @@ from dagster import (
     asset,
 )
 
-from assets.episodes import ASSET as EPISODES
-from assets.episodes import DATASET_DIR
-from assets.partitions import task_partitions
 from resources import ArtifactStore, SweetConfig
+from resources.artifacts import ANNOTATIONS, ANNOTATIONS_FILE, DATASET_DIR, EPISODES
+from resources.metadata import version_of
+from resources.partitions import task_partitions
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
 from sweet_pipeline.keyframes.annotation_io import AnnotationError, load_annotations, save_annotations
 from sweet_pipeline.tasks import get_task_spec
 
-ASSET = "keyframe_annotations"
+ASSET = ANNOTATIONS
 CODE_VERSION = "annotations-2"
-ANNOTATIONS_FILE = "annotations.json"
 
 
 @asset(
@@ -44,6 +43,7 @@ ANNOTATIONS_FILE = "annotations.json"
 )
 def keyframe_annotations(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
+    sweet_config = sweet_config.reads(ANNOTATIONS)
     spec = get_task_spec(task)
     inputs = store.input_versions([EPISODES], task)
     dataset = store.path(EPISODES, task) / DATASET_DIR
@@ -59,7 +59,7 @@ def keyframe_annotations(context: AssetExecutionContext, sweet_config: SweetConf
                        for e in episodes]
         source = "phases"
     context.log.info(f"{task}: annotated {len(annotations)} episodes from {source}")
-    with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
+    with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_annotations(tmp / ANNOTATIONS_FILE, task, annotations)
         # integrity: re-load through the validating reader, against the episodes' real lengths
         problems = []

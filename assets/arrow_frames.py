@@ -5,19 +5,16 @@ from collections import Counter
 
 from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
 
-from assets.annotations import ANNOTATIONS_FILE
-from assets.annotations import ASSET as ANNOTATIONS
-from assets.episodes import ASSET as EPISODES
-from assets.episodes import DATASET_DIR
-from assets.metadata import preview_metadata
-from assets.partitions import task_partitions
 from resources import ArtifactStore
+from resources.artifacts import ANNOTATIONS, ANNOTATIONS_FILE, ARROWS, DATASET_DIR, EPISODES
+from resources.metadata import preview_metadata, version_of
+from resources.partitions import task_partitions
 from sweet_pipeline.data.lerobot_io import read_episodes
 from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.keyframes.triplets import build_triplets, save_triplets
 
-ASSET = "arrow_frames"
+ASSET = ARROWS
 CODE_VERSION = "arrows-1"
 
 
@@ -38,7 +35,7 @@ def arrow_frames(context: AssetExecutionContext, store: ArtifactStore):
     _, annotations = load_annotations(store.path(ANNOTATIONS, task) / ANNOTATIONS_FILE)
     arrays, infos = build_triplets(episodes, annotations)
     context.log.info(f"{task}: {len(infos)} triplets from {len(episodes)} episodes")
-    with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
+    with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_triplets(tmp, arrays, infos)
         first = [i for i, info in enumerate(infos) if info.episode_index == infos[0].episode_index]
         tiles, labels = [], []

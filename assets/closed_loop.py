@@ -6,23 +6,27 @@ import time
 
 from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
 
-from assets.partitions import task_partitions
-from assets.planner import BASE, LORA
-from assets.predictor import ASSET as PREDICTOR
-from assets.predictor import predictor_key
 from resources import ArtifactStore, SweetConfig
-from resources.config import HELD_OUT_SEED_BASE
+from resources.artifacts import (
+    BASE,
+    CLOSED_LOOP,
+    LORA,
+    PREDICTOR,
+    SNAPSHOTS_DIR,
+    SUCCESS_CURVE_FILE,
+    SUCCESS_TABLE_FILE,
+    TRIALS_FILE,
+    planner_dirs,
+    predictor_key,
+)
+from resources.metadata import version_of
+from resources.partitions import task_partitions
 from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
 from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 
-ASSET = "closed_loop_eval"
-CODE_VERSION = "closed-loop-2"  # 2: success-vs-step curve from the Mix snapshots
-RESULTS_FILE = "trials.json"
-TABLE_FILE = "success_rates.json"
-CURVE_FILE = "success_curve.json"  # success vs training step of the Mix predictor (its snapshots)
-# trial seeds: held out from every training split and from the planner's held-out episodes
-EVAL_SEED_BASE = HELD_OUT_SEED_BASE + 10_000
+ASSET = CLOSED_LOOP
+CODE_VERSION = "closed-loop-3"
 
 
 def trial_plan(sweet_config: SweetConfig, seed_index: int) -> list[TrialSpec]:
@@ -41,8 +45,6 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
                   final_results: list[dict]) -> list[dict]:
     """Success of the Mix predictor's training snapshots (generated targets, one-shot) on the first
     ``eval_curve_trials`` seeds; the last point is the final policy's trials on the same seeds."""
-    from assets.predictor import SNAPSHOTS_DIR
-
     n = min(sweet_config.eval_curve_trials, len(seeds))
     root = store.path(PREDICTOR, predictor_key(task, "mix")) / SNAPSHOTS_DIR
     if not n or not root.exists():
@@ -51,8 +53,8 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
     context.log.info(f"{task}: success curve: {len(snapshots)} Mix snapshots x {n} seeds")
     results = evaluate(task, sweet_config.image_size, snapshots, seeds[:n],
                        lambda s: [TrialSpec(name, "generated", "one-shot") for name in snapshots],
-                       planner_dirs=(str(store.path(BASE, None)), str(store.path(LORA, None))),
-                       planner_steps=sweet_config.planner_inference_steps, workers=sweet_config.eval_workers,
+                       planner_dirs=tuple(str(d) for d in planner_dirs(store)), device=sweet_config.device,
+                       planner_steps=None, workers=sweet_config.eval_workers,
                        expert_noise=sweet_config.expert_noise)
     final = [r for r in final_results if r["seed"] in seeds[:n] and r.get("variant") == "mix"
              and r["target"] == "generated" and r["mode"] == "one-shot"]
@@ -78,30 +80,31 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
 )
 def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
+    sweet_config = sweet_config.reads(ASSET)
     keys = {v: predictor_key(task, v) for v in VARIANTS}
     inputs = {f"{PREDICTOR}[{k}]": store.data_version(PREDICTOR, k) for k in keys.values()}
     inputs.update({BASE: store.data_version(BASE, None), LORA: store.data_version(LORA, None)})
-    seeds = [EVAL_SEED_BASE + i for i in range(sweet_config.eval_trials)]
+    seeds = [sweet_config.eval_seed_base + i for i in range(sweet_config.eval_trials)]
     index_of = {s: i for i, s in enumerate(seeds)}
     trials = trial_plan(sweet_config, 0)
     context.log.info(f"{task}: {len(seeds)} seeds x {len(trials)} trials, {sweet_config.eval_workers} workers")
     t0 = time.perf_counter()
-    with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
+    with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
         results = evaluate(
             task, sweet_config.image_size, {v: str(store.path(PREDICTOR, k)) for v, k in keys.items()}, seeds,
             lambda s: trial_plan(sweet_config, index_of[s]),
-            planner_dirs=(str(store.path(BASE, None)), str(store.path(LORA, None))),
-            planner_steps=sweet_config.planner_inference_steps, workers=sweet_config.eval_workers,
+            planner_dirs=tuple(str(d) for d in planner_dirs(store)), device=sweet_config.device,
+            planner_steps=None, workers=sweet_config.eval_workers,
             video_dir=tmp / "videos", expert_noise=sweet_config.expert_noise, log=context.log.info)
         for r in results:  # videos move with the artifact: store them relative to it
             if r.get("video"):
                 r["video"] = str(r["video"]).replace(str(tmp) + "/", "")
         table = success_table(results)
-        (tmp / RESULTS_FILE).write_text(json.dumps(results, indent=1))
-        (tmp / TABLE_FILE).write_text(json.dumps(table, indent=1))
+        (tmp / TRIALS_FILE).write_text(json.dumps(results, indent=1))
+        (tmp / SUCCESS_TABLE_FILE).write_text(json.dumps(table, indent=1))
         curve = success_curve(context, sweet_config, store, task, seeds, results)
         if curve:
-            (tmp / CURVE_FILE).write_text(json.dumps(curve, indent=1))
+            (tmp / SUCCESS_CURVE_FILE).write_text(json.dumps(curve, indent=1))
     seconds = time.perf_counter() - t0
     md = "| variant | target | mode | trials | successes | success % (95% CI) | endpoint MSE (cm²) |\n" \
          "|---|---|---|---|---|---|---|\n" + "".join(

@@ -11,12 +11,12 @@ from assets.closed_loop import closed_loop_eval
 from assets.episodes import raw_episodes
 from assets.filtered_edits import filter_keeps_true_keyframes, filtered_edits
 from assets.mixed_dataset import mixed_dataset
-from assets.partitions import task_partitions
 from assets.planner import edited_targets, planner_base, planner_lora, task_state_probe
 from assets.predictor import predictor_partitions, trained_predictor
 from assets.report import evaluation_report
 from assets.video_baseline import video_baseline, video_baseline_model
-from resources import resources_for_deployment
+from resources import SweetConfig, resources_for_deployment
+from resources.partitions import task_partitions
 
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
 ALL_ASSETS = [*DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets, video_baseline,
@@ -62,13 +62,23 @@ def weekly_retraining(context: ScheduleEvaluationContext):
         yield RunRequest(run_key=f"{task}-{context.scheduled_execution_time:%Y%m%d}", partition_key=task)
 
 
-def build_definitions(profile: str | None = None, home: str | None = None, assets: list | None = None) -> Definitions:
+def with_configuration_versions(assets: list, config: SweetConfig) -> list:
+    """Each asset's code version + a hash of exactly the settings it reads (resources.config.ASSET_SETTINGS):
+    changing one profile value marks that asset stale (and its downstream once it is rebuilt), nothing else."""
+    return [a.map_asset_specs(lambda spec: spec.replace_attributes(
+        code_version=f"{spec.code_version}+cfg-{config.settings_hash(spec.key.to_user_string())}")) for a in assets]
+
+
+def build_definitions(profile: str | None = None, home: str | None = None, assets: list | None = None,
+                      overrides: dict | None = None) -> Definitions:
+    """``profile`` (default $SWEET_PROFILE or cpu) with ``overrides`` of single settings, store at ``home``."""
+    resources = resources_for_deployment(profile, home, overrides)
     return Definitions(
-        assets=assets or ALL_ASSETS,
+        assets=with_configuration_versions(assets or ALL_ASSETS, resources["sweet_config"]),
         asset_checks=ASSET_CHECKS if assets is None else None,
         jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job, report_job],
         schedules=[weekly_retraining],
-        resources=resources_for_deployment(profile, home),
+        resources=resources,
     )
 
 

@@ -16,18 +16,18 @@ from dagster import (
     asset,
 )
 
-from assets.metadata import preview_metadata
-from assets.partitions import task_partitions
 from resources import HELD_OUT_SEED_BASE, ArtifactStore, SweetConfig
+from resources.artifacts import DATASET_DIR, EPISODES
+from resources.metadata import preview_metadata, version_of
+from resources.partitions import task_partitions
 from sweet_pipeline.data.lerobot_io import read_episodes, update_sweet_meta, write_episodes
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.sim.rollout import render_episode, run_expert
 from sweet_pipeline.tasks import get_task_spec
 
-ASSET = "raw_episodes"
+ASSET = EPISODES
 CODE_VERSION = "episodes-5"  # 5: Lift expert at full speed (grasp done by step ~32 of 48)
-DATASET_DIR = "dataset"
 
 
 def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:
@@ -51,6 +51,7 @@ def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:
 )
 def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
+    sweet_config = sweet_config.reads(EPISODES)
     spec = get_task_spec(task)
     sim = make_env(spec, sweet_config.image_size)
     stats = {"attempts": 0, "kept": 0, "sim_s": 0.0, "render_s": 0.0, "lengths": [], "seeds": [], "split": []}
@@ -85,7 +86,7 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
                 yield episode
 
     started = time.perf_counter()
-    with store.write(ASSET, task, code_version=CODE_VERSION) as tmp:
+    with store.write(ASSET, task, code_version=version_of(context)) as tmp:
         write_episodes(successful_episodes(), tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
                        extra_meta={"task": task, "camera_matrix": sim.camera_matrix(),
                                    "image_size": sweet_config.image_size, "camera": "agentview"})

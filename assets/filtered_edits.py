@@ -15,76 +15,47 @@ from dagster import (
     asset,
     asset_check,
 )
-from safetensors.numpy import load_file
 
-from assets.arrow_frames import ASSET as ARROWS
-from assets.episodes import ASSET as EPISODES
-from assets.episodes import DATASET_DIR
-from assets.metadata import preview_metadata
-from assets.partitions import task_partitions
-from assets.planner import EDITS, PROBE
 from resources import ArtifactStore, SweetConfig
-from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
+from resources.artifacts import (
+    ARROWS,
+    EDITS,
+    EPISODES,
+    FILTER_FILE,
+    FILTERED,
+    PROBE,
+    load_dataset_meta,
+    load_edits,
+    load_episodes,
+    load_task_triplets,
+    plan_episode_order,
+)
+from resources.metadata import preview_metadata, version_of
+from resources.partitions import task_partitions
 from sweet_pipeline.evaluation.edit_filter import (
+    EDITED_GOAL_SOURCES,
     TESTS,
-    FilterThresholds,
     apply_thresholds,
+    candidate_edits,
     filter_summary,
     score_edits,
 )
 from sweet_pipeline.evaluation.probe import load_probe, transition_truth
 from sweet_pipeline.keyframes.arrows import keyframe_strip
-from sweet_pipeline.keyframes.triplets import load_triplets
 
-ASSET = "filtered_edits"
-CODE_VERSION = "filter-2"  # 2: relative robot test, plan keyframes as candidates
-FILTER_FILE = "filter.json"
-SOURCES = ("single_step", "plan")
-
-
-def plan_episode_order(store: ArtifactStore, task: str) -> list[int]:
-    """Episode index of each row of edited_targets' stacked plans."""
-    return [p["episode_index"] for p in json.loads((store.path(EDITS, task) / "edits.json").read_text())["plans"]]
-
-
-def candidate_edits(edits: dict[str, np.ndarray], plan_episodes: list[int], infos, triplets: list[int],
-                    source: str) -> np.ndarray:
-    """The candidate goal of each triplet from one source: its single-step edit (with cue) or the
-    keyframe at the triplet's step in its episode's successive plan."""
-    if source == "single_step":
-        return edits["single_step_with_arrow"][triplets]
-    if source == "plan":
-        row = {e: r for r, e in enumerate(plan_episodes)}
-        missing = sorted({infos[k].episode_index for k in triplets} - set(row))
-        if missing:
-            raise ValueError(f"edited_targets edits.json field 'plans' has no plan for episode(s) {missing[:5]}: "
-                             "re-materialise edited_targets for this task")
-        return np.stack([edits["plans"][row[infos[k].episode_index], infos[k].step] for k in triplets])
-    raise ValueError(f"unknown edited-goal source {source!r}; known: {', '.join(SOURCES)}")
-
-
-def thresholds_from(sweet_config: SweetConfig) -> FilterThresholds:
-    return FilterThresholds(
-        background_psnr_min=sweet_config.filter_background_psnr_min,
-        object_match_min=sweet_config.filter_object_match_min,
-        robot_region_mse_max=sweet_config.filter_robot_region_mse_max,
-        robot_region_ratio_max=sweet_config.filter_robot_region_ratio_max,
-        gripper_px_max=sweet_config.filter_gripper_max,
-        object_px_max=sweet_config.filter_object_max,
-        require_gripper_state=sweet_config.filter_require_gripper_state,
-    )
+CODE_VERSION = "filter-2"
+SOURCES = EDITED_GOAL_SOURCES
 
 
 def _truth(store: ArtifactStore, task: str, infos):
-    root = store.path(EPISODES, task) / DATASET_DIR
-    meta = read_sweet_meta(root)
-    truth = transition_truth(read_episodes(root, task, with_images=False), infos, np.asarray(meta["camera_matrix"]),
+    meta = load_dataset_meta(store, task)
+    truth = transition_truth(load_episodes(store, task, with_images=False), infos, np.asarray(meta["camera_matrix"]),
                              meta["image_size"])
     return truth["end_points"], truth["start_points"], truth["end_closed"]
 
 
 @asset(
-    name=ASSET, partitions_def=task_partitions, deps=[EDITS, ARROWS, EPISODES, PROBE], code_version=CODE_VERSION,
+    name=FILTERED, partitions_def=task_partitions, deps=[EDITS, ARROWS, EPISODES, PROBE], code_version=CODE_VERSION,
     group_name="predictor", kinds={"opencv", "pytorch"},
     description="The planner's edits of the training transitions (single-step edits with cue, and the keyframes "
     "of each episode's successive plan), scored on background distortion, object disappearance, robot "
@@ -93,14 +64,15 @@ def _truth(store: ArtifactStore, task: str, infos):
 )
 def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
+    sweet_config = sweet_config.reads(FILTERED)
     inputs = store.input_versions([EDITS, ARROWS, EPISODES, PROBE], task)
-    arrays, infos = load_triplets(store.path(ARROWS, task))
-    edits = load_file(str(store.path(EDITS, task) / "edits.safetensors"))
-    plan_episodes = plan_episode_order(store, task)
+    arrays, infos = load_task_triplets(store, task)
+    edits, edits_index = load_edits(store, task)
+    plan_episodes = plan_episode_order(edits_index)
     train = [k for k, i in enumerate(infos) if i.split == "train"]  # held-out edits never become training data
     end_pts, start_pts, closed = _truth(store, task, infos)
     probe = load_probe(store.path(PROBE, task))
-    th = thresholds_from(sweet_config)
+    th = sweet_config.filter_thresholds()
     candidates = {src: candidate_edits(edits, plan_episodes, infos, train, src) for src in SOURCES}
     scores, failures, per_source = {}, {}, {}
     for src, images in candidates.items():
@@ -123,7 +95,7 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
     records = [{"triplet": k, "source": src, "episode_index": infos[k].episode_index, "step": infos[k].step,
                 "passed": not any(f.values()), "failed_tests": [t for t in TESTS if f[t]], "scores": s}
                for src in SOURCES for k, s, f in zip(train, scores[src], failures[src])]
-    with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
+    with store.write(FILTERED, task, inputs=inputs, code_version=version_of(context)) as tmp:
         (tmp / FILTER_FILE).write_text(json.dumps({"thresholds": th.__dict__, "summary": summary,
                                                    "per_source": per_source, "passed_per_step": per_step,
                                                    "true_keyframes": real_summary, "edits": records}, indent=1))
@@ -137,7 +109,7 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
                        f"true k{r['step']}"]
         preview = preview_metadata(keyframe_strip(tiles, labels), tmp / "preview.png") if tiles else {}
     return MaterializeResult(
-        data_version=DataVersion(store.data_version(ASSET, task)),
+        data_version=DataVersion(store.data_version(FILTERED, task)),
         metadata={"edits": summary["edits"], "passed": summary["passed"],
                   "pass_rate": MetadataValue.float(round(summary["pass_rate"], 4)),
                   **{f"failed_{t}": n for t, n in summary["failed"].items()},
@@ -148,12 +120,12 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
     )
 
 
-@asset_check(asset=ASSET, description="The filter keeps most true keyframes (else its thresholds reject the "
+@asset_check(asset=FILTERED, description="The filter keeps most true keyframes (else its thresholds reject the "
              "truth, and Gen/Mix would train on whatever slips through by chance).")
 def filter_keeps_true_keyframes(context, store: ArtifactStore) -> AssetCheckResult:
     rates = {}
     for task in task_partitions.get_partition_keys():
-        path = store.path(ASSET, task) / FILTER_FILE
+        path = store.path(FILTERED, task) / FILTER_FILE
         if path.exists():
             rates[task] = json.loads(path.read_text())["true_keyframes"]["pass_rate"]
     worst = min(rates.values()) if rates else 0.0

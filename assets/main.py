@@ -42,12 +42,14 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     unknown = set(chosen) - set(STAGES)
     if unknown:
         raise ValueError(f"unknown stages {sorted(unknown)}; choose from {list(STAGES)}")
-    from assets.predictor import predictor_key
     from resources import SweetConfig
+    from resources.artifacts import predictor_key
     from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 
     # the predictor stage is costly on a CPU: the profile names the tasks it runs on
     config = (defs.resources or {}).get("sweet_config")
+    if isinstance(config, SweetConfig) and {"planner", "edits"} & set(chosen):
+        preflight(config)
     predictor_tasks = [t for t in tasks if t in config.predictor_tasks] if isinstance(config, SweetConfig) else tasks
     partitions_of = {"planner": [None], "report": [None],
                      "predictor": [predictor_key(t, v) for t in predictor_tasks for v in VARIANTS],
@@ -74,6 +76,16 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                 return False
             print(f"== {label}: run {result.run_id} succeeded", flush=True)
     return True
+
+
+def preflight(config) -> None:
+    """Check the configured backends before any stage runs: an unknown name, a device this machine lacks or
+    a missing / incomplete local weight directory fails here, naming the path and the file expected, not
+    after the data stages have run."""
+    from sweet_pipeline.backends import make_backend
+
+    make_backend("planner", config.planner_backend, config.planner_backend_settings()).check_weights()
+    make_backend("video", config.video_backend, config.video_backend_settings()).check_weights()
 
 
 if __name__ == "__main__":

@@ -16,13 +16,20 @@ from dagster import (
     asset,
 )
 
-from assets.metadata import preview_metadata
-from assets.mixed_dataset import ASSET as MIXED
-from assets.mixed_dataset import load_training_set
-from assets.partitions import task_partitions
-from assets.planner import _checkpoints, _loss_plot, run_key
 from resources import ArtifactStore, SweetConfig
-from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS, PredictorSettings
+from resources.artifacts import (
+    MIXED,
+    PREDICTOR,
+    SNAPSHOTS_DIR,
+    checkpoints_dir,
+    load_training_set,
+    predictor_key,
+    run_key,
+    save_training_summary,
+)
+from resources.metadata import loss_plot, preview_metadata, version_of
+from resources.partitions import task_partitions
+from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 from sweet_pipeline.predictor.dataset import GoalChunkDataset
 from sweet_pipeline.predictor.modeling_goal_diffusion import (
     PredictorTrainConfig,
@@ -31,27 +38,9 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
     train_predictor,
 )
 
-ASSET = "trained_predictor"
-CODE_VERSION = "predictor-4"  # 2: keeps snapshots for the success curve; 3: EMA weights; 4: crop ratio
-SNAPSHOTS_DIR = "snapshots"  # <artifact>/snapshots/step-NNNNNN: lerobot-format intermediate policies
+CODE_VERSION = "predictor-5"
 variant_partitions = StaticPartitionsDefinition(list(VARIANTS))
 predictor_partitions = MultiPartitionsDefinition({"task": task_partitions, "variant": variant_partitions})
-
-
-def predictor_key(task: str, variant: str) -> str:
-    """The multi-partition key string Dagster uses ("lift|mix": dimensions in name order)."""
-    return f"{task}|{variant}"
-
-
-def predictor_settings(sweet_config: SweetConfig) -> PredictorSettings:
-    return PredictorSettings(image_size=sweet_config.predictor_image_size,
-                             crop_ratio=sweet_config.predictor_crop_ratio,
-                             down_dims=tuple(sweet_config.predictor_down_dims),
-                             goal_resolution=sweet_config.predictor_goal_resolution,
-                             n_obs_steps=sweet_config.predictor_n_obs_steps,
-                             inference_sampler=sweet_config.predictor_sampler,
-                             num_inference_steps=sweet_config.predictor_inference_steps,
-                             extra={"prediction_type": sweet_config.predictor_prediction_type})
 
 
 def _ema_key(cfg: PredictorTrainConfig) -> tuple:
@@ -77,7 +66,8 @@ def _goal_strip(dataset: GoalChunkDataset, rows: int = 4) -> np.ndarray:
 
 
 @asset(
-    name=ASSET, partitions_def=predictor_partitions, deps=[MIXED], code_version=CODE_VERSION, group_name="predictor",
+    name=PREDICTOR, partitions_def=predictor_partitions, deps=[MIXED], code_version=CODE_VERSION,
+    group_name="predictor",
     kinds={"lerobot", "pytorch"},
     description="lerobot DiffusionPolicy conditioned on the current frame, proprioception and the interval's "
     "goal keyframe (separate ResNet-18 per image, from scratch), DDPM-trained on one goal variant of the mixed "
@@ -86,23 +76,24 @@ def _goal_strip(dataset: GoalChunkDataset, rows: int = 4) -> np.ndarray:
 def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     keys = context.partition_key.keys_by_dimension
     task, variant = keys["task"], keys["variant"]
+    sweet_config = sweet_config.reads(PREDICTOR)
     torch.set_num_threads(sweet_config.torch_threads)
     inputs = {f"{MIXED}[{task}]": store.data_version(MIXED, task)}
     episodes, annotations, edited, stride = load_training_set(store, task)
-    settings = predictor_settings(sweet_config)
+    settings = sweet_config.predictor_settings()
     dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
     pool = len(dataset.chunk_ids(variant)) if variant != "mix" else len(dataset)
     context.log.info(f"{task}/{variant}: {len(dataset)} chunks, {len(dataset.edited_chunks)} with an edited goal; "
                      f"training on {pool}")
     torch.manual_seed(sweet_config.predictor_seed)
-    policy, pre, post = build_policy(settings, dataset.stats())
+    policy, pre, post = build_policy(settings, dataset.stats(), device=sweet_config.device)
     cfg = PredictorTrainConfig(steps=sweet_config.predictor_steps, batch_size=sweet_config.predictor_batch_size,
                                lr=sweet_config.predictor_lr, seed=sweet_config.predictor_seed,
                                warmup=min(200, max(1, sweet_config.predictor_steps // 10)),
                                checkpoint_every=max(1, min(100, sweet_config.predictor_steps)),
                                ema_power=sweet_config.predictor_ema_power)
     key = run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, json.dumps(settings.to_json()), *_ema_key(cfg))
-    ckpt = _checkpoints(store, ASSET) / f"{task}-{variant}-{key}"
+    ckpt = checkpoints_dir(store, PREDICTOR) / f"{task}-{variant}-{key}"
     snapshot_steps = set(sweet_config.predictor_snapshot_steps) if variant in sweet_config.predictor_snapshot_variants \
         else set()
     snapshots = ckpt / SNAPSHOTS_DIR
@@ -119,17 +110,17 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
 
     summary = train_predictor(policy, pre, dataset, variant, cfg, ckpt, log=context.log.info,
                               snapshot_steps=snapshot_steps, on_snapshot=snapshot)
-    with store.write(ASSET, predictor_key(task, variant), inputs=inputs, code_version=CODE_VERSION) as tmp:
+    with store.write(PREDICTOR, predictor_key(task, variant), inputs=inputs, code_version=version_of(context)) as tmp:
         save_predictor(tmp, policy, pre, post, settings, extra={"task": task, "variant": variant, "inputs": inputs})
         for step in sorted(snapshot_steps):
             if step < cfg.steps and (snapshots / f"step-{step:06d}").exists():
                 shutil.copytree(snapshots / f"step-{step:06d}", tmp / SNAPSHOTS_DIR / f"step-{step:06d}")
-        (tmp / "training.json").write_text(json.dumps(summary))
-        preview = preview_metadata(_loss_plot(summary["losses"]), tmp / "loss.png")
+        save_training_summary(tmp, summary)
+        preview = preview_metadata(loss_plot(summary["losses"]), tmp / "loss.png")
         if dataset.edited_chunks:
             preview |= preview_metadata(_goal_strip(dataset), tmp / "goals.png", key="goals_seen_by_predictor")
     return MaterializeResult(
-        data_version=DataVersion(store.data_version(ASSET, predictor_key(task, variant))),
+        data_version=DataVersion(store.data_version(PREDICTOR, predictor_key(task, variant))),
         metadata={"task": task, "variant": variant, "steps": cfg.steps, "batch_size": cfg.batch_size,
                   "ema_power": cfg.ema_power, "checkpoint_dir": str(ckpt),
                   "training_chunks": pool, "resumed_from": summary["resumed_from"],

@@ -18,24 +18,38 @@ from dagster import (
     asset,
 )
 
-from assets.annotations import ANNOTATIONS_FILE
-from assets.annotations import ASSET as ANNOTATIONS
-from assets.arrow_frames import ASSET as ARROWS
-from assets.closed_loop import ASSET as CLOSED_LOOP
-from assets.closed_loop import CURVE_FILE, TABLE_FILE
-from assets.closed_loop import RESULTS_FILE as TRIALS_FILE
-from assets.episodes import ASSET as EPISODES
-from assets.episodes import DATASET_DIR
-from assets.filtered_edits import ASSET as FILTER
-from assets.mixed_dataset import ASSET as MIXED
-from assets.planner import BASE, EDITS, LORA, PROBE
-from assets.predictor import ASSET as PREDICTOR
-from assets.predictor import predictor_key
-from assets.video_baseline import ASSET as VIDEO
-from assets.video_baseline import LATENCY_FILE, METRICS_FILE
-from assets.video_baseline import MODEL as VIDEO_MODEL
 from resources import ArtifactStore, SweetConfig
-from sweet_pipeline.data.lerobot_io import read_episodes
+from resources.artifact_store import MANIFEST
+from resources.artifacts import (
+    ANNOTATIONS,
+    ARROWS,
+    BASE,
+    CLOSED_LOOP,
+    EDITS,
+    EPISODES,
+    FILTER_FILE,
+    LATENCY_FILE,
+    LORA,
+    METRICS_FILE,
+    MIXED,
+    PREDICTOR,
+    PROBE,
+    REPORT,
+    SUCCESS_CURVE_FILE,
+    SUCCESS_TABLE_FILE,
+    TRAINING_FILE,
+    TRIALS_FILE,
+    VIDEO,
+    VIDEO_FILE,
+    VIDEO_INDEX_FILE,
+    VIDEO_MODEL,
+    load_episodes,
+    load_task_annotations,
+    predictor_key,
+)
+from resources.artifacts import FILTERED as FILTER
+from resources.metadata import version_of
+from sweet_pipeline.backends import BACKEND_FILE
 from sweet_pipeline.evaluation.report import (
     Figure,
     ReportContent,
@@ -46,15 +60,20 @@ from sweet_pipeline.evaluation.report import (
     video_to_webp,
     write_report,
 )
-from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.keyframes.arrows import draw_transition, keyframe_strip
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 from sweet_pipeline.tasks import TASK_NAMES
 
-ASSET = "evaluation_report"
-CODE_VERSION = "report-1"
+ASSET = REPORT
+CODE_VERSION = "report-2"
 PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, VIDEO, FILTER, MIXED, CLOSED_LOOP]
 SHARED = [BASE, LORA, VIDEO_MODEL]
+
+
+def _backend_name(store: ArtifactStore, name: str) -> str:
+    """The backend that wrote a model artifact (its backend.json)."""
+    path = store.path(name, None) / BACKEND_FILE
+    return json.loads(path.read_text())["backend"] if path.exists() else name
 
 
 def _key(name: str, partition: str | None) -> str:
@@ -62,7 +81,7 @@ def _key(name: str, partition: str | None) -> str:
 
 
 def _materialised(store: ArtifactStore, name: str, partition: str | None) -> bool:
-    return (store.path(name, partition) / "_sweet_manifest.json").exists()
+    return (store.path(name, partition) / MANIFEST).exists()
 
 
 def _lineage(context: AssetExecutionContext, store: ArtifactStore) -> dict[str, dict]:
@@ -114,10 +133,11 @@ def _plan_strips(store: ArtifactStore, task: str, max_episodes: int = 2) -> list
 
     if not _materialised(store, VIDEO, task):
         return []
-    index = json.loads((store.path(VIDEO, task) / "index.json").read_text())
-    arrays = load_file(str(store.path(VIDEO, task) / "video.safetensors"))
-    episodes = {e.meta["episode_index"]: e for e in read_episodes(store.path(EPISODES, task) / DATASET_DIR, task)}
-    _, annotations = load_annotations(store.path(ANNOTATIONS, task) / ANNOTATIONS_FILE)
+    index = json.loads((store.path(VIDEO, task) / VIDEO_INDEX_FILE).read_text())
+    arrays = load_file(str(store.path(VIDEO, task) / VIDEO_FILE))
+    episodes = {e.meta["episode_index"]: e for e in load_episodes(store, task)}
+    annotations = load_task_annotations(store, task)
+    editor, video = _backend_name(store, BASE), _backend_name(store, VIDEO_MODEL)
     by_index = {a.episode_index: a for a in annotations}
     figures = []
     for j, episode_index in enumerate(index["plan_episodes"][:max_episodes]):
@@ -127,8 +147,8 @@ def _plan_strips(store: ArtifactStore, task: str, max_episodes: int = 2) -> list
         n = len(truth)
         rows = [keyframe_strip(cues, ["o0"] + [f"cue {m + 1}" for m in range(n - 1)]),
                 keyframe_strip(truth, [f"truth k{m}" for m in range(n)]),
-                keyframe_strip(list(arrays["editor_plans"][j]), [f"kontext-tiny k{m}" for m in range(n)]),
-                keyframe_strip(list(arrays["plans"][j]), [f"wan-tiny k{m}" for m in range(n)])]
+                keyframe_strip(list(arrays["editor_plans"][j]), [f"{editor} k{m}" for m in range(n)]),
+                keyframe_strip(list(arrays["plans"][j]), [f"{video} k{m}" for m in range(n)])]
         figures.append(Figure(f"{task}: held-out episode {episode_index}", png_bytes(np.concatenate(rows, 0)),
                               caption="rows: the cue drawn on each true source keyframe; true keyframes; the "
                               "planner's successive plan; the video baseline's plan (last frame of each clip)"))
@@ -156,9 +176,11 @@ def _rollout_figures(store: ArtifactStore, task: str) -> list[Figure]:
 def _loss_curves(store: ArtifactStore) -> list[Figure]:
     figures = []
     editors = {}
-    for name, label in ((BASE, "kontext-tiny base"), (LORA, "kontext-tiny LoRA"), (VIDEO_MODEL, "wan-tiny")):
-        path = store.path(name, None) / "training.json"
-        if path.exists():
+    editor = _backend_name(store, BASE)
+    video = _backend_name(store, VIDEO_MODEL)
+    for name, label in ((BASE, f"{editor} base"), (LORA, f"{editor} LoRA"), (VIDEO_MODEL, video)):
+        path = store.path(name, None) / TRAINING_FILE
+        if path.exists() and json.loads(path.read_text())["losses"]:
             editors[label] = json.loads(path.read_text())["losses"]
     if editors:
         figures.append(Figure("editor and video-baseline training loss", line_plot(editors, "training loss (x0 MSE)",
@@ -166,7 +188,7 @@ def _loss_curves(store: ArtifactStore) -> list[Figure]:
     for task in TASK_NAMES:
         curves = {}
         for v in VARIANTS:
-            path = store.path(PREDICTOR, predictor_key(task, v)) / "training.json"
+            path = store.path(PREDICTOR, predictor_key(task, v)) / TRAINING_FILE
             if path.exists():
                 curves[v] = json.loads(path.read_text())["losses"]
         if curves:
@@ -182,7 +204,7 @@ def _success_figures(store: ArtifactStore, success_rows: list[dict]) -> list[Fig
         if rows:
             figures.append(Figure(f"{task}: success rate (95% Wilson CI)", bar_plot(rows, f"{task} closed loop"),
                                   section="plots"))
-        curve_path = store.path(CLOSED_LOOP, task) / CURVE_FILE
+        curve_path = store.path(CLOSED_LOOP, task) / SUCCESS_CURVE_FILE
         if curve_path.exists():
             curve = json.loads(curve_path.read_text())
             steps = [c["step"] for c in curve]
@@ -195,9 +217,10 @@ def _success_figures(store: ArtifactStore, success_rows: list[dict]) -> list[Fig
 
 def _cost_rows(store: ArtifactStore) -> list[dict]:
     rows = []
-    for name, what in ((BASE, "kontext-tiny base training"), (LORA, "kontext-tiny LoRA training"),
-                       (VIDEO_MODEL, "wan-tiny training")):
-        path = store.path(name, None) / "training.json"
+    editor = _backend_name(store, BASE)
+    for name, what in ((BASE, f"{editor} base training"), (LORA, f"{editor} LoRA training"),
+                       (VIDEO_MODEL, f"{_backend_name(store, VIDEO_MODEL)} training")):
+        path = store.path(name, None) / TRAINING_FILE
         if path.exists():
             summary = json.loads(path.read_text())
             rows.append({"what": f"{what} ({summary.get('steps_done', len(summary['losses']))} steps)",
@@ -206,7 +229,7 @@ def _cost_rows(store: ArtifactStore) -> list[dict]:
     for task in TASK_NAMES:
         for v in VARIANTS:
             key = predictor_key(task, v)
-            path = store.path(PREDICTOR, key) / "training.json"
+            path = store.path(PREDICTOR, key) / TRAINING_FILE
             if path.exists():
                 summary = json.loads(path.read_text())
                 rows.append({"what": f"{task} {v} predictor training ({len(summary['losses'])} steps)",
@@ -221,7 +244,8 @@ def _cost_rows(store: ArtifactStore) -> list[dict]:
 
 
 @asset(
-    name=ASSET, deps=[EDITS, VIDEO, FILTER, PREDICTOR, CLOSED_LOOP, VIDEO_MODEL], code_version=CODE_VERSION,
+    name=ASSET, deps=[EPISODES, ANNOTATIONS, BASE, LORA, EDITS, VIDEO, FILTER, PREDICTOR, CLOSED_LOOP, VIDEO_MODEL],
+    code_version=CODE_VERSION,
     group_name="evaluation", kinds={"html"},
     description="The evaluation report: Table 1 (keyframe metrics: video baseline, planner with/without cue, "
     "identity, nearest keyframe), Table 2 (success with Wilson CIs), cost, filter statistics, plan strips, rollout "
@@ -229,16 +253,17 @@ def _cost_rows(store: ArtifactStore) -> list[dict]:
     "Written to $SWEET_HOME/reports/<run id>/report.{html,json} and reports/latest.",
 )
 def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
+    sweet_config = sweet_config.reads(ASSET)
     keyframe_rows = _keyframe_rows(store)
     success_rows, latency_rows, filter_rows = [], [], []
     for task in TASK_NAMES:
-        path = store.path(CLOSED_LOOP, task) / TABLE_FILE
+        path = store.path(CLOSED_LOOP, task) / SUCCESS_TABLE_FILE
         if path.exists():
             success_rows += [{**r, "source": _key(CLOSED_LOOP, task)} for r in json.loads(path.read_text())]
         path = store.path(VIDEO, task) / LATENCY_FILE
         if path.exists():
             latency_rows += [{**r, "source": _key(VIDEO, task)} for r in json.loads(path.read_text())]
-        path = store.path(FILTER, task) / "filter.json"
+        path = store.path(FILTER, task) / FILTER_FILE
         if path.exists():
             f = json.loads(path.read_text())
             # one row per candidate source (single-step edits, plan keyframes) when the filter has them
@@ -261,7 +286,7 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
         cost=_cost_rows(store), notes=notes)
     report_dir = write_report(Path(store.root), content, figures)
     inputs = {k: v["data_version"] for k, v in content.lineage.items()}
-    with store.write(ASSET, None, inputs=inputs, code_version=CODE_VERSION) as tmp:
+    with store.write(ASSET, None, inputs=inputs, code_version=version_of(context)) as tmp:
         (tmp / "report.json").write_text((report_dir / "report.json").read_text())
         (tmp / "report.html").write_text((report_dir / "report.html").read_text())
     context.log.info(f"report: {report_dir / 'report.html'} ({len(figures)} pictures)")
@@ -270,8 +295,9 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
         if r.get("mode") == "one-shot":
             headline[f"success_{r['task']}_{r['variant']}_{r['target']}"] = MetadataValue.float(
                 round(r["success_rate"], 4))
+    models = {_backend_name(store, BASE), _backend_name(store, VIDEO_MODEL)}
     for r in keyframe_rows:
-        if r["method"] in ("wan-tiny+arrow", "kontext-tiny+arrow"):
+        if r["method"] in {f"{m}+arrow" for m in models}:
             headline[f"ssim_{r['dataset']}_{r['method'].split('+')[0]}"] = MetadataValue.float(round(r["ssim"], 4))
     for r in latency_rows:
         headline[f"seconds_per_plan_{r['task']}_{r['method']}"] = MetadataValue.float(round(r["seconds_per_plan"], 3))

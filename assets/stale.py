@@ -40,6 +40,14 @@ def needs_materialisation(defs: Definitions, instance: DagsterInstance, keys, pa
     return out
 
 
+def _related(parent: str | None, child: str | None) -> bool:
+    """Whether a parent partition feeds a child partition: either is unpartitioned, or they share a
+    dimension key (task "lift" feeds predictor "lift|mix", which feeds evaluation "lift")."""
+    if parent is None or child is None:
+        return True
+    return bool(set(parent.split("|")) & set(child.split("|")))
+
+
 def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple[AssetKey, str | None, list[str]]]:
     """(asset key, partition, causes) for every stale asset partition, in topological order.
 
@@ -58,7 +66,7 @@ def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple
             # same partition, or any partition of a partitioned parent for an unpartitioned child,
             # or the single partition of an unpartitioned parent
             upstream = [f"upstream {pk.to_user_string()}[{pp}] is stale" for (pk, pp) in stale
-                        if pk in node.parent_keys and (pp == partition or pp is None or partition is None)]
+                        if pk in node.parent_keys and _related(pp, partition)]
             status = resolver.get_status(key, partition)
             if status == StaleStatus.STALE:
                 root_causes = resolver.get_stale_root_causes(key, partition)

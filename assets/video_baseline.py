@@ -1,4 +1,4 @@
-"""Stage 5: the dense video-rollout baseline (the paper's Wan2.2 TI2V comparison): wan-tiny trained
+"""Stage 5: the dense video-rollout baseline (the paper's Wan2.2 TI2V comparison): the video backend trained
 on dense clips of the planner's training episodes, in the planner's wall-clock budget; then, per
 task, its keyframes on the held-out transitions, scored with the planner's metrics, and seconds per
 plan of both methods measured in one run."""
@@ -10,97 +10,98 @@ import numpy as np
 import torch
 from dagster import AssetExecutionContext, DataVersion, Failure, MaterializeResult, MetadataValue, asset
 
-from assets.annotations import ASSET as ANNOTATIONS
-from assets.arrow_frames import ASSET as ARROWS
-from assets.episodes import ASSET as EPISODES
-from assets.metadata import preview_metadata
-from assets.partitions import task_partitions
-from assets.planner import (
+from resources import ArtifactStore, SweetConfig
+from resources.artifacts import (
+    ANNOTATIONS,
+    ARROWS,
     BASE,
-    FROM_NOISE,
+    EPISODES,
+    LATENCY_FILE,
     LORA,
+    METRICS_FILE,
     PROBE,
-    _all_inputs,
-    _checkpoints,
-    _load_task_data,
-    _train_and_store,
-    from_noise,
-    load_planner,
+    VIDEO,
+    VIDEO_FILE,
+    VIDEO_INDEX_FILE,
+    VIDEO_MODEL,
+    all_task_inputs,
+    checkpoints_dir,
+    load_task_data,
+    load_task_triplets,
+    load_training_summary,
+    planner_dirs,
     run_key,
 )
-from resources import ArtifactStore, SweetConfig
-from sweet_pipeline.evaluation.keyframe_eval import metric_rows, nearest_training_keyframe
+from resources.metadata import preview_metadata, training_result, version_of
+from resources.partitions import task_partitions
+from sweet_pipeline.backends import load_planner, load_video_planner, make_backend
+from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
 from sweet_pipeline.evaluation.metrics import LpipsScorer
-from sweet_pipeline.evaluation.probe import load_probe, transition_truth
+from sweet_pipeline.evaluation.probe import load_probe
 from sweet_pipeline.keyframes.arrows import keyframe_strip
-from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.planner.arrow_providers import from_annotation
-from sweet_pipeline.planner.base import ArrowCue, plan
+from sweet_pipeline.planner.base import plan
 from sweet_pipeline.planner.data import ClipSampler, MixedSampler
 from sweet_pipeline.planner.training import TrainConfig
 from sweet_pipeline.tasks import TASK_NAMES
-from sweet_pipeline.video_baseline.wan_tiny import WanTiny, WanTinyConfig, WanTinyPlanner, save_wan_tiny
 
-MODEL, ASSET = "video_baseline_model", "video_baseline"
-MODEL_CODE_VERSION, CODE_VERSION = "wan-tiny-1", "video-eval-2"  # 2: + kontext-tiny from-noise rows
-METRICS_FILE, LATENCY_FILE = "metrics.json", "latency.json"
+MODEL_CODE_VERSION, CODE_VERSION = "video-model-2", "video-eval-3"
 
 
 def planner_training_seconds(store: ArtifactStore) -> float:
     """The editor's measured training time (base + LoRA), the video baseline's budget."""
     total = 0.0
     for name in (BASE, LORA):
-        summary = json.loads((store.path(name, None) / "training.json").read_text())
+        summary = load_training_summary(store, name)
         total += float(summary.get("total_seconds", summary["seconds"]))
     return total
 
 
-def wan_run_key(inputs: dict[str, str], cfg: TrainConfig, clip_frames: int, budget: float) -> str:
-    """The wan-tiny run's checkpoint key. The planner's artifacts enter only through the budget (their
-    training seconds): wan-tiny never reads their weights, so a LoRA re-materialised with the same
+def wan_run_key(inputs: dict[str, str], cfg: TrainConfig, clip_frames: int, budget: float, *backend) -> str:
+    """The video model's checkpoint key. The planner's artifacts enter only through the budget (their
+    training seconds): the video model never reads their weights, so a LoRA re-materialised with the same
     training time (e.g. a new exemplar bank) resumes the finished run instead of retraining it."""
     data = {k: v for k, v in inputs.items() if k not in (BASE, LORA)}
-    return run_key(data, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, clip_frames, round(budget))
-
-
-def _require_cpu_backend(sweet_config: SweetConfig) -> None:
-    if sweet_config.video_backend != "wan-tiny":
-        raise Failure(f"video_backend={sweet_config.video_backend!r}: only wan-tiny is wired into the asset graph; "
-                      "use sweet_pipeline.video_baseline.wan_ti2v directly on a GPU machine")
+    return run_key(data, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, clip_frames, round(budget), *backend)
 
 
 @asset(
-    name=MODEL, deps=[EPISODES, ANNOTATIONS, BASE, LORA], code_version=MODEL_CODE_VERSION, group_name="video_baseline",
-    kinds={"pytorch"},
-    description="wan-tiny (diffusers WanTransformer3DModel, Wan2.2-TI2V conditioning: clean first frame at timestep 0) "
-    "trained from scratch on dense clips between keyframes of the planner's training episodes, all tasks, with the "
-    "planner's text encoder and resolution, for the planner's measured training seconds.",
+    name=VIDEO_MODEL, deps=[EPISODES, ANNOTATIONS, BASE, LORA], code_version=MODEL_CODE_VERSION,
+    group_name="video_baseline", kinds={"pytorch"},
+    description="The dense video baseline, trained on dense clips between keyframes of the planner's training "
+    "episodes, all tasks, for the planner's measured training seconds. wan-tiny: diffusers WanTransformer3DModel "
+    "with Wan2.2-TI2V conditioning (clean first frame at timestep 0) from scratch, with the planner's text encoder "
+    "and resolution. wan2.2-ti2v: a LoRA on Wan2.2 TI2V 5B from the configured local directory.",
 )
 def video_baseline_model(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
-    _require_cpu_backend(sweet_config)
+    sweet_config = sweet_config.reads(VIDEO_MODEL)
     torch.set_num_threads(sweet_config.torch_threads)
-    inputs = {**_all_inputs(store, [EPISODES, ANNOTATIONS]), BASE: store.data_version(BASE, None),
+    backend = make_backend("video", sweet_config.video_backend, sweet_config.video_backend_settings())
+    backend.check_weights()
+    inputs = {**all_task_inputs(store, [EPISODES, ANNOTATIONS]), BASE: store.data_version(BASE, None),
               LORA: store.data_version(LORA, None)}
     budget = sweet_config.video_budget_seconds or planner_training_seconds(store)
     samplers = []
     for task in TASK_NAMES:
-        episodes, annotations, meta = _load_task_data(store, task)
+        episodes, annotations, meta = load_task_data(store, task)
         samplers.append(ClipSampler(episodes, annotations, np.asarray(meta["camera_matrix"]),
                                     sweet_config.video_clip_frames, arrow_dropout=sweet_config.arrow_dropout))
-    size = sweet_config.planner_image_size
-    model = WanTiny(WanTinyConfig(image_size=size, patch_size=16 if size >= 128 else 8,
-                                  clip_frames=sweet_config.video_clip_frames,
-                                  num_inference_steps=sweet_config.planner_inference_steps))
     cfg = TrainConfig(steps=sweet_config.video_max_steps, batch_size=sweet_config.video_batch_size,
                       lr=sweet_config.planner_lr, seed=sweet_config.planner_seed, max_seconds=budget,
                       checkpoint_every=max(1, min(25, sweet_config.video_max_steps)))
-    context.log.info(f"wan-tiny: training for {budget:.0f} s (the planner's base + LoRA training time), "
+    context.log.info(f"{backend.name}: training for {budget:.0f} s (the planner's base + LoRA training time), "
                      f"clips of {cfg.batch_size} x {sweet_config.video_clip_frames} frames")
-    ckpt = _checkpoints(store, MODEL) / wan_run_key(inputs, cfg, sweet_config.video_clip_frames, budget)
-    result = _train_and_store(context, store, MODEL, MODEL_CODE_VERSION, model, MixedSampler(samplers), cfg, ckpt,
-                              inputs, save_wan_tiny)
-    result.metadata["budget_seconds"] = MetadataValue.float(round(budget, 1))
-    return result
+    # runs of the default backend keep their run keys; any other backend or option set is a new run
+    extra = () if sweet_config.video_backend == "wan-tiny" and not sweet_config.video_options else (
+        sweet_config.video_backend, json.dumps(sweet_config.video_options, sort_keys=True),
+        sweet_config.planner_image_size, sweet_config.device)
+    ckpt = checkpoints_dir(store, VIDEO_MODEL) / wan_run_key(inputs, cfg, sweet_config.video_clip_frames, budget,
+                                                              *extra)
+    summary = backend.train(MixedSampler(samplers).sample, cfg, ckpt, log=context.log.info)
+    return training_result(context, store, VIDEO_MODEL, None, inputs, summary, backend.save,
+                           backend.parameter_counts(),
+                           extra_metadata={"backend": backend.name, "budget_seconds": MetadataValue.float(
+                               round(budget, 1))})
 
 
 def _time_plans(planner, firsts: list[np.ndarray], steps: list, seed: int) -> tuple[list[list[np.ndarray]], float]:
@@ -112,48 +113,39 @@ def _time_plans(planner, firsts: list[np.ndarray], steps: list, seed: int) -> tu
 
 
 @asset(
-    name=ASSET, partitions_def=task_partitions, deps=[MODEL, LORA, BASE, ARROWS, EPISODES, PROBE],
+    name=VIDEO, partitions_def=task_partitions, deps=[VIDEO_MODEL, LORA, BASE, ARROWS, EPISODES, PROBE],
     code_version=CODE_VERSION, group_name="video_baseline", kinds={"pytorch"},
-    description="Held-out transitions of one task: wan-tiny keyframes (last frame of the generated clip) with and "
-    "without the cue, scored with the planner's metrics beside kontext-tiny and identity; seconds per full plan "
-    "for both methods, measured in the same run on the same machine.",
+    description="Held-out transitions of one task: the video baseline's keyframes (last frame of the generated "
+    "clip) with and without the cue, scored with the planner's metrics beside the planner, identity and the nearest "
+    "training keyframe; seconds per full plan for both methods, measured in the same run on the same machine.",
 )
 def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     from safetensors.numpy import save_file
 
     task = context.partition_key
+    sweet_config = sweet_config.reads(VIDEO)
     torch.set_num_threads(sweet_config.torch_threads)
-    inputs = {MODEL: store.data_version(MODEL, None), LORA: store.data_version(LORA, None),
+    inputs = {VIDEO_MODEL: store.data_version(VIDEO_MODEL, None), LORA: store.data_version(LORA, None),
               **store.input_versions([ARROWS, EPISODES, PROBE], task)}
-    video = WanTinyPlanner.from_pretrained(store.path(MODEL, None), num_steps=sweet_config.planner_inference_steps)
-    editor = load_planner(store, sweet_config)
-    arrays, infos = load_triplets(store.path(ARROWS, task))
-    held = [k for k, i in enumerate(infos) if i.split == "heldout"]
-    if not held:
-        raise Failure(f"{task}: {store.path(ARROWS, task)} has no held-out transitions (heldout_per_task = 0)")
-    episodes, annotations, meta = _load_task_data(store, task)
+    video = load_video_planner(store.path(VIDEO_MODEL, None), device=sweet_config.device)
+    editor = load_planner(*planner_dirs(store), device=sweet_config.device)
+    arrays, infos = load_task_triplets(store, task)
+    episodes, annotations, meta = load_task_data(store, task)
     size, seed = meta["image_size"], sweet_config.planner_seed
-    sources, targets = arrays["source_frames"][held], arrays["target_frames"][held]
-    prompts = [infos[k].prompt for k in held]
-    cues = [ArrowCue.of_transition(infos[k]) for k in held]
+    held_out = HeldOutSet(arrays, infos, episodes, np.asarray(meta["camera_matrix"]), size)
+    if not len(held_out):
+        raise Failure(f"{task}: {store.path(ARROWS, task)} has no held-out transitions (heldout_per_task = 0)")
+    held, sources, targets = held_out.indices, held_out.sources, held_out.targets
+    prompts, cues = held_out.prompts, held_out.cues
     t0 = time.perf_counter()
     clips = video.rollout_batch(sources, prompts, cues, seed=seed)
     video_language_only = video.edit_batch(sources, prompts, [None] * len(held), seed=seed)
-    context.log.info(f"{task}: {2 * len(held)} wan-tiny rollouts in {time.perf_counter() - t0:.1f} s")
-    train = [k for k, i in enumerate(infos) if i.split == "train"]
-    nearest = nearest_training_keyframe(sources, [infos[k].step for k in held], arrays["source_frames"][train],
-                                        arrays["target_frames"][train], [infos[k].step for k in train])
+    context.log.info(f"{task}: {2 * len(held)} {video.name} rollouts in {time.perf_counter() - t0:.1f} s")
     # the editor's rows are recomputed here so Table 1 comes from one run on one machine
-    predictions = {"wan-tiny+arrow": clips[:, -1], "wan-tiny (language only)": video_language_only,
-                   "kontext-tiny+arrow": editor.edit_batch(sources, prompts, cues, seed=seed),
-                   "kontext-tiny (language only)": editor.edit_batch(sources, prompts, [None] * len(held), seed=seed),
-                   "identity": sources, "nearest training keyframe": nearest}
-    if editor.retrieval_strength:  # wan-tiny samples from noise: this row is the like-for-like editor
-        predictions[FROM_NOISE] = from_noise(editor).edit_batch(sources, prompts, cues, seed=seed)
+    predictions = {f"{video.name}+arrow": clips[:, -1], f"{video.name} (language only)": video_language_only,
+                   **held_out.planner_predictions(editor, seed), **held_out.baselines()}
     probe = load_probe(store.path(PROBE, task))
-    truth = transition_truth(episodes, [infos[k] for k in held], np.asarray(meta["camera_matrix"]), size)
-    rows = metric_rows(predictions, targets, truth["end_points"], truth["end_closed"], probe, size,
-                       LpipsScorer(sweet_config.lpips_weights), task=task, split="heldout")
+    rows = held_out.score(predictions, probe, LpipsScorer(sweet_config.lpips_weights), task=task)
 
     # seconds per full successive plan, both methods, same held-out first frames, same machine, one run
     by_index = {e.meta["episode_index"]: e for e in episodes}
@@ -163,44 +155,47 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
     steps = [from_annotation(a) for a in held_anns]
     video_plans, video_s = _time_plans(video, firsts, steps, seed)
     editor_plans, editor_s = _time_plans(editor, firsts, steps, seed)
-    latency = [{"method": "wan-tiny", "seconds_per_plan": video_s, "frames_generated_per_plan":
-                len(steps[0]) * (sweet_config.video_clip_frames - 1)},
-               {"method": "kontext-tiny", "seconds_per_plan": editor_s, "frames_generated_per_plan": len(steps[0]),
-                "retrieval_strength": editor.retrieval_strength}]
+    clip_frames = clips.shape[1]
+    latency = [{"method": video.name, "role": "video", "seconds_per_plan": video_s, "frames_generated_per_plan":
+                len(steps[0]) * clip_frames},
+               {"method": editor.name, "role": "editor", "seconds_per_plan": editor_s,
+                "frames_generated_per_plan": len(steps[0]), "retrieval_strength": editor.retrieval_strength}]
     if editor.retrieval_strength:  # retrieval init runs a fraction of the Euler steps: time the full ones too
-        latency.append({"method": "kontext-tiny (from noise)", "frames_generated_per_plan": len(steps[0]),
-                        "seconds_per_plan": _time_plans(from_noise(editor), firsts, steps, seed)[1]})
+        latency.append({"method": f"{editor.name} (from noise)", "role": "editor (from noise)",
+                        "frames_generated_per_plan": len(steps[0]),
+                        "seconds_per_plan": _time_plans(editor.without_retrieval(), firsts, steps, seed)[1]})
     for row in latency:
-        row.update(task=task, device="cpu", torch_threads=sweet_config.torch_threads, image_size=size,
+        row.update(task=task, device=sweet_config.device, torch_threads=sweet_config.torch_threads, image_size=size,
                    keyframes_per_plan=len(steps[0]), plans_timed=len(firsts))
-    context.log.info(f"{task}: seconds per {len(steps[0])}-keyframe plan: wan-tiny {video_s:.2f}, "
-                     f"kontext-tiny {editor_s:.2f} ({video_s / editor_s:.1f}x)")
+    context.log.info(f"{task}: seconds per {len(steps[0])}-keyframe plan: {video.name} {video_s:.2f}, "
+                     f"{editor.name} {editor_s:.2f} ({video_s / editor_s:.1f}x)")
 
-    with store.write(ASSET, task, inputs=inputs, code_version=CODE_VERSION) as tmp:
+    with store.write(VIDEO, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_file({"clips_with_arrow": np.ascontiguousarray(clips),
                    "keyframes_language_only": np.ascontiguousarray(video_language_only),
                    "plans": np.ascontiguousarray(np.stack([np.stack(p) for p in video_plans])),
                    "editor_plans": np.ascontiguousarray(np.stack([np.stack(p) for p in editor_plans]))},
-                  str(tmp / "video.safetensors"))
+                  str(tmp / VIDEO_FILE))
         (tmp / METRICS_FILE).write_text(json.dumps(rows, indent=1))
         (tmp / LATENCY_FILE).write_text(json.dumps(latency, indent=1))
-        (tmp / "index.json").write_text(json.dumps({"heldout_triplets": held, "seed": seed, "prompts": prompts,
+        (tmp / VIDEO_INDEX_FILE).write_text(json.dumps({"heldout_triplets": held, "seed": seed, "prompts": prompts,
                                                     "plan_episodes": [a.episode_index for a in held_anns]}, indent=1))
         strip = np.concatenate([
-            keyframe_strip([arrays["arrow_frames"][held[0]], *clips[0]], ["arrow frame"] +
-                           [f"wan f{j + 1}" for j in range(clips.shape[1])]),
+            keyframe_strip([held_out.arrow_frames[0], *clips[0]], ["arrow frame"] +
+                           [f"video f{j + 1}" for j in range(clips.shape[1])]),
             keyframe_strip([sources[0], *[np.zeros_like(sources[0])] * (clips.shape[1] - 2),
-                            predictions["kontext-tiny+arrow"][0], targets[0]],
-                           ["source"] + [""] * (clips.shape[1] - 2) + ["kontext-tiny", "ground truth"])], 0)
+                            predictions[f"{editor.name}+arrow"][0], targets[0]],
+                           ["source"] + [""] * (clips.shape[1] - 2) + [editor.name, "ground truth"])], 0)
         preview = preview_metadata(strip, tmp / "preview.png")
     table = "| method | MSE | PSNR | SSIM | task-state px |\n|---|---|---|---|---|\n" + "".join(
         f"| {r['method']} | {r['mse']:.4f} | {r['psnr']:.2f} | {r['ssim']:.3f} | {r['task_state_error']:.2f} |\n"
         for r in rows)
     return MaterializeResult(
-        data_version=DataVersion(store.data_version(ASSET, task)),
+        data_version=DataVersion(store.data_version(VIDEO, task)),
         metadata={"heldout_transitions": len(held), "heldout_metrics": MetadataValue.md(table),
-                  "wan_tiny_seconds_per_plan": MetadataValue.float(round(video_s, 3)),
-                  "kontext_tiny_seconds_per_plan": MetadataValue.float(round(editor_s, 3)),
+                  "video_backend": video.name, "planner_backend": editor.name,
+                  "video_seconds_per_plan": MetadataValue.float(round(video_s, 3)),
+                  "editor_seconds_per_plan": MetadataValue.float(round(editor_s, 3)),
                   "latency_ratio": MetadataValue.float(round(video_s / editor_s, 2)),
                   "inputs": MetadataValue.json(inputs), **preview},
     )

@@ -17,9 +17,9 @@ import time
 import numpy as np
 import torch
 
+from sweet_pipeline.backends import load_planner
 from sweet_pipeline.paths import artifact_dir
 from sweet_pipeline.planner.base import PlanStep, plan
-from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
 from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 
@@ -28,8 +28,7 @@ def sweep_sampling_steps(args) -> None:
     from sweet_pipeline.keyframes.triplets import load_triplets
     from sweet_pipeline.planner.base import ArrowCue
 
-    planner = KontextTinyPlanner.from_pretrained(artifact_dir("planner_base", None, args.home),
-                                                 artifact_dir("planner_lora", None, args.home))
+    planner = load_planner(artifact_dir("planner_base", None, args.home), artifact_dir("planner_lora", None, args.home))
     arrays, infos = load_triplets(artifact_dir("arrow_frames", args.task, args.home))
     ks = [k for k, i in enumerate(infos) if i.split == "heldout"]
     cues = [ArrowCue.of_transition(infos[k]) for k in ks]
@@ -48,8 +47,7 @@ def sweep_retrieval(args) -> None:
     from benchmarks.planner_lora_steps import HeldOut
     from sweet_pipeline.evaluation.keyframe_eval import metric_rows
 
-    planner = KontextTinyPlanner.from_pretrained(artifact_dir("planner_base", None, args.home),
-                                                 artifact_dir("planner_lora", None, args.home))
+    planner = load_planner(artifact_dir("planner_base", None, args.home), artifact_dir("planner_lora", None, args.home))
     if planner.exemplars is None:
         raise SystemExit("the materialised planner_lora has no exemplar bank (re-materialise it: code version lora-3)")
     strengths = [float(x) for x in args.retrieval_strengths.split(",")]
@@ -123,8 +121,7 @@ def main() -> None:
               f"{r['gripper_px']:.2f} | {r['object_px']:.2f} | {r['task_state_error']:.2f} | "
               f"{r['gripper_state_agreement']:.2f} |")
 
-    planner = KontextTinyPlanner.from_pretrained(artifact_dir("planner_base", None, args.home),
-                                                 artifact_dir("planner_lora", None, args.home))
+    planner = load_planner(artifact_dir("planner_base", None, args.home), artifact_dir("planner_lora", None, args.home))
     size = planner.model.config.image_size
     spec = get_task_spec("can")
     steps = [PlanStep(spec.subtask_prompt(m)) for m in range(1, 4)]

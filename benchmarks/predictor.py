@@ -155,8 +155,8 @@ def main() -> None:
             episodes, annotations = _episodes(args.task, args.home, "train")
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
         else:
-            from assets.mixed_dataset import load_training_set
             from resources import ArtifactStore
+            from resources.artifacts import load_training_set
 
             store = ArtifactStore(root=args.home) if args.home else ArtifactStore()
             episodes, annotations, edited, stride = load_training_set(store, args.task)

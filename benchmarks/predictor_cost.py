@@ -12,7 +12,6 @@ import time
 import numpy as np
 import torch
 
-from assets.predictor import predictor_settings
 from resources import load_profile
 from sweet_pipeline.data.schema import ACTION_DIM, STATE_NAMES
 from sweet_pipeline.predictor.configuration_goal_diffusion import ACTION, CURRENT_IMAGE, GOAL_IMAGE, STATE
@@ -35,7 +34,7 @@ def main() -> None:
         p.error("--steps must be at least 2 (the first is warm-up)")
     torch.set_num_threads(args.threads)
     cfg = load_profile(args.profile)
-    s = predictor_settings(cfg)
+    s = cfg.predictor_settings()
     image = (3, 1, 1)
     stats = {STATE: _unit_stats((len(STATE_NAMES),)), ACTION: _unit_stats((ACTION_DIM,)),
              CURRENT_IMAGE: _unit_stats(image), GOAL_IMAGE: _unit_stats(image)}

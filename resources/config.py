@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import tomllib
+import types
 from importlib import resources as importlib_resources
+from typing import Any
 
 from dagster import ConfigurableResource
 from pydantic import Field
@@ -27,7 +31,12 @@ class SweetConfig(ConfigurableResource):
     seed_base: int = Field(default=1000, description="first reset seed of the training episodes")
     max_attempts_factor: float = Field(default=1.5, description="give up after this many x episodes attempts")
     expert_noise: float = Field(default=0.08, description="std of Gaussian noise on the expert's position action")
-    planner_backend: str = Field(default="kontext-tiny", description="planner backend (kontext-tiny, flux-kontext)")
+    device: str = Field(default="cpu", description="where every model trains and runs: cpu or cuda")
+    planner_backend: str = Field(default="kontext-tiny", description="planner backend, by registered name "
+                                 "(sweet_pipeline.backends.PLANNER_BACKENDS: kontext-tiny, flux-kontext)")
+    planner_options: dict[str, Any] = Field(default={}, description="the planner backend's own configuration "
+                                            "fields (its configuration dataclass, e.g. FluxKontextConfig: "
+                                            "model_path, dtype, lora_rank, steps ...), passed through unchanged")
     planner_image_size: int = Field(default=128, description="side the planner edits at (frames are resized)")
     planner_base_steps: int = Field(default=700, description="base editor training steps (frame pairs)")
     planner_lora_steps: int = Field(default=250, description="planner LoRA steps (keyframe transitions)")
@@ -92,12 +101,18 @@ class SweetConfig(ConfigurableResource):
     predictor_snapshot_variants: list[str] = Field(default=["mix"], description="variants that keep snapshots")
     eval_curve_trials: int = Field(default=10, description="seeds per snapshot for the success-vs-step curve "
                                    "(Mix-trained, generated targets); 0 = no curve")
+    eval_seed_base: int = Field(default=HELD_OUT_SEED_BASE + 10_000, description="first reset seed of the "
+                                "closed-loop trials (held out from every training split and from the planner's "
+                                "held-out episodes); move it to a fresh block to report on seeds nothing was "
+                                "tuned on")
     eval_trials: int = Field(default=50, description="closed-loop trials per (variant, target) cell")
     eval_workers: int = Field(default=2, description="parallel trial processes (one per core)")
     eval_videos: int = Field(default=2, description="trials per cell that write an MP4")
     eval_feedback: bool = Field(default=True, description="also run the Mix predictor with feedback replanning")
-    video_backend: str = Field(default="wan-tiny", description="video baseline backend (wan-tiny; wan2.2-ti2v "
-                               "runs from sweet_pipeline.video_baseline.wan_ti2v on a GPU)")
+    video_backend: str = Field(default="wan-tiny", description="video baseline backend, by registered name "
+                               "(sweet_pipeline.backends.VIDEO_BACKENDS: wan-tiny, wan2.2-ti2v)")
+    video_options: dict[str, Any] = Field(default={}, description="the video backend's own configuration fields "
+                                          "(e.g. WanTI2VConfig: model_path, dtype, lora_rank ...)")
     video_clip_frames: int = Field(default=5, description="frames per generated clip, condition frame included; "
                                    "the last is the keyframe")
     video_budget_seconds: float | None = Field(default=None, description="wan-tiny training wall-clock budget; "
@@ -115,8 +130,121 @@ class SweetConfig(ConfigurableResource):
         """Training demonstrations kept for ``task``."""
         return self.task_episodes.get(task, self.episodes_per_task)
 
+    # --- the library's configuration objects, built from these fields in one place -------------------
+    def predictor_settings(self):
+        from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
 
-def load_profile(name: str | None = None) -> SweetConfig:
+        return PredictorSettings(image_size=self.predictor_image_size, crop_ratio=self.predictor_crop_ratio,
+                                 down_dims=tuple(self.predictor_down_dims),
+                                 goal_resolution=self.predictor_goal_resolution, n_obs_steps=self.predictor_n_obs_steps,
+                                 inference_sampler=self.predictor_sampler,
+                                 num_inference_steps=self.predictor_inference_steps,
+                                 extra={"prediction_type": self.predictor_prediction_type})
+
+    def filter_thresholds(self):
+        from sweet_pipeline.evaluation.edit_filter import FilterThresholds
+
+        return FilterThresholds(background_psnr_min=self.filter_background_psnr_min,
+                                object_match_min=self.filter_object_match_min,
+                                robot_region_mse_max=self.filter_robot_region_mse_max,
+                                robot_region_ratio_max=self.filter_robot_region_ratio_max,
+                                gripper_px_max=self.filter_gripper_max, object_px_max=self.filter_object_max,
+                                require_gripper_state=self.filter_require_gripper_state)
+
+    def planner_backend_settings(self):
+        from sweet_pipeline.backends import BackendSettings
+
+        return BackendSettings(image_size=self.planner_image_size, inference_steps=self.planner_inference_steps,
+                               device=self.device, options=dict(self.planner_options))
+
+    def video_backend_settings(self):
+        from sweet_pipeline.backends import BackendSettings
+
+        return BackendSettings(image_size=self.planner_image_size, inference_steps=self.planner_inference_steps,
+                               device=self.device, clip_frames=self.video_clip_frames,
+                               options=dict(self.video_options))
+
+    # --- which asset reads what: the configuration part of each asset's version ----------------------
+    def reads(self, asset: str) -> SettingsView:
+        """This configuration as ``asset`` may see it: only the fields ``ASSET_SETTINGS`` declares for it,
+        so an undeclared read (one its version would not follow) fails loudly instead of going unnoticed."""
+        return SettingsView(self, asset)
+
+    def settings_hash(self, asset: str) -> str:
+        """Hash of exactly the settings ``asset`` reads; folded into its code version, so changing one
+        profile value marks that asset (and, through data versions, its downstream) stale, nothing else."""
+        values = {name: getattr(self, name) for name in settings_of(asset)}
+        return hashlib.sha1(json.dumps(values, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+# Settings each asset reads. Operational settings that do not change an artifact (torch_threads,
+# eval_workers: trials are seeded per seed whatever the worker count) are readable by every asset and
+# stay out of the versions.
+OPERATIONAL = ("profile", "torch_threads", "eval_workers")
+PLANNER_MODEL = ("device", "planner_backend", "planner_options", "planner_image_size", "planner_inference_steps")
+ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
+    "raw_episodes": ("episodes_per_task", "task_episodes", "heldout_per_task", "image_size", "seed_base",
+                     "max_attempts_factor", "expert_noise"),
+    "keyframe_annotations": ("annotations_dir",),
+    "arrow_frames": (),
+    "task_state_probe": ("probe_steps",),
+    "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
+                     "planner_seed"),
+    "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",
+                     "planner_seed", "planner_retrieval_strength"),
+    "video_baseline_model": ("device", "video_backend", "video_options", "planner_image_size",
+                             "planner_inference_steps", "video_clip_frames", "arrow_dropout", "video_max_steps",
+                             "video_batch_size", "planner_lr", "planner_seed", "video_budget_seconds"),
+    "edited_targets": ("device", "planner_seed", "lpips_weights"),
+    "video_baseline": ("device", "planner_seed", "lpips_weights", "video_latency_plans"),
+    "filtered_edits": ("filter_background_psnr_min", "filter_object_match_min", "filter_robot_region_mse_max",
+                       "filter_robot_region_ratio_max", "filter_gripper_max", "filter_object_max",
+                       "filter_require_gripper_state"),
+    "mixed_dataset": ("chunk_stride", "edited_goal_sources"),
+    "trained_predictor": ("device", "predictor_image_size", "predictor_crop_ratio", "predictor_down_dims",
+                          "predictor_goal_resolution", "predictor_n_obs_steps", "predictor_sampler",
+                          "predictor_inference_steps", "predictor_prediction_type", "predictor_steps",
+                          "predictor_batch_size", "predictor_lr", "predictor_seed", "predictor_ema_power",
+                          "predictor_snapshot_steps", "predictor_snapshot_variants"),
+    "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_videos",
+                         "eval_feedback", "eval_curve_trials", "predictor_steps"),
+    "evaluation_report": ("predictor_tasks",),
+}
+
+
+def settings_of(asset: str) -> tuple[str, ...]:
+    if asset not in ASSET_SETTINGS:
+        raise KeyError(f"asset {asset!r} declares no settings in resources.config.ASSET_SETTINGS")
+    return ASSET_SETTINGS[asset]
+
+
+class SettingsView:
+    """Read-only view of a ``SweetConfig`` limited to one asset's declared settings (and its methods,
+    which read through the view, so they are checked too)."""
+
+    def __init__(self, config: SweetConfig, asset: str) -> None:
+        object.__setattr__(self, "_config", config)
+        object.__setattr__(self, "_asset", asset)
+        object.__setattr__(self, "_allowed", frozenset(settings_of(asset)) | frozenset(OPERATIONAL))
+
+    def __getattr__(self, name: str):
+        config = object.__getattribute__(self, "_config")
+        method = getattr(type(config), name, None)
+        if callable(method) and not name.startswith("_"):
+            return types.MethodType(method, self)
+        if name in type(config).model_fields:
+            if name not in object.__getattribute__(self, "_allowed"):
+                raise AttributeError(f"asset {self._asset!r} reads setting {name!r} without declaring it in "
+                                     "resources.config.ASSET_SETTINGS (its version would not follow the setting)")
+            return getattr(config, name)
+        return getattr(config, name)
+
+    def __setattr__(self, name: str, value) -> None:
+        raise AttributeError("configuration is read-only")
+
+
+def load_profile(name: str | None = None, overrides: dict[str, Any] | None = None) -> SweetConfig:
+    """A profile of ``profiles.toml`` (default $SWEET_PROFILE or cpu), with ``overrides`` on top."""
     name = name or os.environ.get("SWEET_PROFILE", DEFAULT_PROFILE)
     profiles = tomllib.loads(importlib_resources.files(__package__).joinpath("profiles.toml").read_text())
     if name not in profiles:
@@ -125,4 +253,15 @@ def load_profile(name: str | None = None) -> SweetConfig:
     if os.environ.get("SWEET_TORCH_THREADS"):
         # per-process override, e.g. two 1-thread trainings side by side on 2 cores
         values["torch_threads"] = int(os.environ["SWEET_TORCH_THREADS"])
+    if os.environ.get("SWEET_CONFIG"):
+        # a user's file of settings over the profile (weight paths, a fresh evaluation seed block, ...)
+        path = os.environ["SWEET_CONFIG"]
+        try:
+            values.update(tomllib.loads(open(path).read()))
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ValueError(f"SWEET_CONFIG={path}: cannot read it as TOML ({err})") from err
+    values.update(overrides or {})
+    unknown = sorted(set(values) - set(SweetConfig.model_fields))
+    if unknown:
+        raise ValueError(f"profile {name!r}: unknown setting(s) {unknown} (see resources/config.py SweetConfig)")
     return SweetConfig(profile=name, **values)

@@ -87,11 +87,11 @@ def _plan(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
+    from sweet_pipeline.backends import load_planner
     from sweet_pipeline.keyframes.arrows import draw_cue, keyframe_strip
     from sweet_pipeline.paths import artifact_dir
     from sweet_pipeline.planner.arrow_providers import from_user_points
     from sweet_pipeline.planner.base import plan
-    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
     from sweet_pipeline.tasks import get_task_spec
 
     spec = get_task_spec(args.task)
@@ -102,12 +102,12 @@ def _plan(args: argparse.Namespace) -> int:
     frame = np.ascontiguousarray(frame[:, :, ::-1])
     base = Path(args.planner) if args.planner else artifact_dir("planner_base")
     lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
-    if not (base / "config.json").exists():
+    if not (base / "backend.json").exists():
         print(f"error: no planner at {base}; materialise planner_base (make run) or pass --planner", file=sys.stderr)
         return 2
-    planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None,
-                                                 num_steps=args.steps, retrieval_strength=args.retrieval_strength)
-    size = planner.model.config.image_size
+    planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
+                           num_steps=args.steps, retrieval_strength=args.retrieval_strength)
+    size = planner.image_size
     h, w = frame.shape[:2]
     if h != w:
         print(f"error: {args.image}: the planner edits square frames, got {w}x{h}", file=sys.stderr)
@@ -130,9 +130,9 @@ def _plan(args: argparse.Namespace) -> int:
 def _rollout(args: argparse.Namespace) -> int:
     import torch
 
+    from sweet_pipeline.backends import load_planner
     from sweet_pipeline.evaluation.closed_loop import run_trial
     from sweet_pipeline.paths import artifact_dir
-    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
     from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
@@ -141,18 +141,18 @@ def _rollout(args: argparse.Namespace) -> int:
     spec = get_task_spec(args.task)
     predictor_dir = Path(args.predictor) if args.predictor else artifact_dir("trained_predictor",
                                                                              f"{args.task}|{args.variant}")
-    policy = GoalPolicy.from_pretrained(predictor_dir)
+    policy = GoalPolicy.from_pretrained(predictor_dir, device=args.device)
     if args.sampler:
         policy.set_sampler(args.sampler, args.sampler_steps)
     planner = None
     if args.target == "generated" or args.mode == "feedback":
         base = Path(args.planner) if args.planner else artifact_dir("planner_base")
         lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
-        if not (base / "config.json").exists():
+        if not (base / "backend.json").exists():
             print(f"error: no planner at {base}; materialise planner_base or pass --planner", file=sys.stderr)
             return 2
-        planner = KontextTinyPlanner.from_pretrained(base, lora if (lora / "config.json").exists() else None,
-                                                     retrieval_strength=args.retrieval_strength)
+        planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
+                               retrieval_strength=args.retrieval_strength)
     sim = make_env(spec, args.image_size)
     result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
                        video=Path(args.video) if args.video else None, expert_noise=args.expert_noise,
@@ -220,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True, help="output PNG of the keyframe strip")
     pl.add_argument("--planner", default=None, help="planner base directory (default: the latest materialised "
                     "planner_base under $SWEET_HOME)")
+    pl.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                    help="where the planner runs (default cpu; flux-kontext wants cuda)")
     pl.add_argument("--lora", default=None, help="planner LoRA directory (default: latest materialised planner_lora)")
     pl.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     pl.add_argument("--steps", type=int, default=None, help="denoising steps per edit from pure noise (default: "
@@ -260,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--expert-noise", type=float, default=0.08, help="noise of the expert run that gives the "
                     "seed's real keyframes and cues (default 0.08, as the demonstrations)")
     ro.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ro.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                    help="where the predictor and planner run (default cpu)")
     ro.set_defaults(func=_rollout)
     return parser
 

@@ -31,7 +31,7 @@ def test_missing_artifact_says_what_to_do(tmp_path):
 
 def test_training_run_key_changes_with_inputs_and_settings():
     """A checkpoint is resumed only by a run of the same inputs and settings: new data = new run."""
-    from assets.planner import run_key
+    from resources.artifacts import run_key
 
     a = run_key({"raw_episodes[lift]": "v1", "raw_episodes[can]": "v2"}, 0, 700)
     assert a == run_key({"raw_episodes[can]": "v2", "raw_episodes[lift]": "v1"}, 0, 700)  # order-free

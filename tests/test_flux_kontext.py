@@ -3,11 +3,11 @@ save, `load_lora_weights` reload, edits identical before and after reload."""
 
 import numpy as np
 import torch
+from tiny_components import tiny_flux_kontext_pipeline
 
 from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.data import EditBatch
 from sweet_pipeline.planner.flux_kontext import FluxKontextConfig, FluxKontextPlanner
-from sweet_pipeline.planner.flux_kontext.tiny_components import tiny_flux_kontext_pipeline
 
 
 def test_lora_train_save_reload_edit(tmp_path):

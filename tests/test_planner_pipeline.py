@@ -184,3 +184,73 @@ def test_sweet_plan_uses_the_lora_exemplars_and_refuses_unknown_text(pipeline, t
     assert "no training transition with the prompt 'Lift the red cube. Step1: wave at the camera'" in \
         capsys.readouterr().err
     assert sweet([*new_text, "--retrieval-strength", "0"]) == 0
+
+
+# --- configuration changes: exactly the assets that read a setting go stale -----------------------------
+
+def _stale_after(pipeline, overrides: dict) -> set[str]:
+    from assets.stale import stale_partitions
+
+    store, instance = pipeline
+    defs = build_definitions("tiny", store.root, overrides=overrides)
+    return {key.to_user_string() for key, _, _ in stale_partitions(defs, instance)}
+
+
+def test_changing_nothing_marks_nothing_stale(pipeline):
+    assert _stale_after(pipeline, {}) == set()
+
+
+def test_a_filter_threshold_marks_the_filter_and_its_downstream_stale(pipeline):
+    assert _stale_after(pipeline, {"filter_background_psnr_min": 1.0}) == {
+        "filtered_edits", "mixed_dataset", "trained_predictor", "closed_loop_eval", "evaluation_report"}
+
+
+def test_an_evaluation_setting_marks_only_the_evaluation_and_report_stale(pipeline):
+    assert _stale_after(pipeline, {"eval_seed_base": 920_000}) == {"closed_loop_eval", "evaluation_report"}
+
+
+# --- the whole graph again on the GPU backends, built from tiny random local components, on the CPU --------
+
+@pytest.fixture(scope="module")
+def gpu_backends_pipeline(pipeline, tmp_path_factory):
+    """The same store and instance, the planner switched to flux-kontext and the video baseline to
+    wan2.2-ti2v: the data stages stay fresh (the backends are no setting of theirs), every stage from the
+    planner to the report is rebuilt on the new backends."""
+    from tiny_components import save_tiny_flux_kontext, save_tiny_wan_ti2v
+
+    store, instance = pipeline
+    weights = tmp_path_factory.mktemp("weights")
+    overrides = {
+        "planner_backend": "flux-kontext", "planner_retrieval_strength": 0.0,
+        "planner_options": {"model_path": str(save_tiny_flux_kontext(weights / "flux")), "dtype": "float32",
+                            "max_sequence_length": 32},
+        "video_backend": "wan2.2-ti2v", "video_clip_frames": 5,
+        "video_options": {"model_path": str(save_tiny_wan_ti2v(weights / "wan")), "dtype": "float32",
+                          "max_sequence_length": 16, "guidance_scale": 1.0},
+    }
+    defs = build_definitions("tiny", store.root, overrides=overrides)
+    assert _stale_after(pipeline, overrides) >= {"planner_base", "planner_lora", "video_baseline_model"}
+    data_versions = {t: store.data_version("raw_episodes", t) for t in ("lift", "can", "square")}
+    assert run_pipeline(defs, instance, ["lift", "can", "square"])
+    assert {t: store.data_version("raw_episodes", t) for t in ("lift", "can", "square")} == data_versions
+    return store
+
+
+def test_gpu_backends_run_through_the_whole_graph(gpu_backends_pipeline):
+    store = gpu_backends_pipeline
+    assert json.loads((store.path("planner_base", None) / "backend.json").read_text())["backend"] == "flux-kontext"
+    assert (store.path("planner_lora", None) / "sweet_planner_lora.safetensors").exists()
+    assert json.loads((store.path("video_baseline_model", None) / "backend.json").read_text())["backend"] == \
+        "wan2.2-ti2v"
+    records = json.loads((store.path("edited_targets", "lift") / "edits.json").read_text())["single_step"]
+    assert {r["backend"] for r in records} == {"flux-kontext"}
+    manifest = store.manifest("closed_loop_eval", "lift")
+    assert manifest["inputs"]["planner_lora"] == store.data_version("planner_lora", None)
+    report = json.loads((Path(store.root) / "reports" / "latest" / "report.json").read_text())
+    methods = {r["method"] for r in report["keyframe_metrics"]}
+    assert {"flux-kontext+arrow", "flux-kontext (language only)", "wan2.2-ti2v+arrow", "identity",
+            "nearest training keyframe"} <= methods
+    assert not any("kontext-tiny" in m or "wan-tiny" in m for m in methods)
+    assert {r["method"] for r in report["latency"]} == {"flux-kontext", "wan2.2-ti2v"}
+    cost = " ".join(r["what"] for r in report["cost"])
+    assert "flux-kontext LoRA training" in cost and "wan2.2-ti2v training" in cost

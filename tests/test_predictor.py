@@ -257,14 +257,13 @@ def test_edit_filter_keeps_truth_and_rejects_copies(lift_sim, lift_episodes, ann
 def test_profiles_set_the_crop_and_the_paper_matrix():
     """The crop reaches lerobot's config (cpu: none, measured; paper: lerobot's random crop), and the
     paper profile asks for the full Table 2 matrix."""
-    from assets.predictor import predictor_settings
     from resources import load_profile
     from sweet_pipeline.predictor.configuration_goal_diffusion import make_diffusion_config
 
-    cpu = make_diffusion_config(predictor_settings(load_profile("cpu")))
+    cpu = make_diffusion_config(load_profile("cpu").predictor_settings())
     assert cpu.crop_shape is None
     paper_profile = load_profile("paper")
-    paper = make_diffusion_config(predictor_settings(paper_profile))
+    paper = make_diffusion_config(paper_profile.predictor_settings())
     side = paper_profile.predictor_image_size
     assert paper.crop_shape == (int(side * 0.9), int(side * 0.9)) and paper.crop_is_random
     assert paper_profile.predictor_tasks == ["lift", "can", "square"] and paper_profile.eval_trials == 200

@@ -3,11 +3,11 @@ save, `load_lora_weights` reload, rollouts identical before and after reload."""
 
 import numpy as np
 import torch
+from tiny_components import tiny_wan_ti2v_pipeline
 
 from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.data import EditBatch
 from sweet_pipeline.video_baseline.wan_ti2v import WanTI2VConfig, WanTI2VPlanner
-from sweet_pipeline.video_baseline.wan_ti2v.tiny_components import tiny_wan_ti2v_pipeline
 
 PROMPT = "lift the red cube step1: move down"
 

@@ -212,25 +212,24 @@ class TrialSpec:
 
 
 def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner_dirs: tuple[str, str] | None,
-                 planner_steps: int, expert_noise: float, sampler: tuple[str, int] | None,
-                 retrieval_strength: float | None = None) -> None:
+                 planner_steps: int | None, expert_noise: float, sampler: tuple[str, int] | None,
+                 retrieval_strength: float | None = None, device: str = "cpu") -> None:
     from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
 
     torch.set_num_threads(1)
     _WORKER["sim"] = make_env(get_task_spec(task), image_size)
-    _WORKER["policies"] = {v: GoalPolicy.from_pretrained(Path(d)) for v, d in predictors.items()}
+    _WORKER["policies"] = {v: GoalPolicy.from_pretrained(Path(d), device=device) for v, d in predictors.items()}
     if sampler:
         for p in _WORKER["policies"].values():
             p.set_sampler(*sampler)
     _WORKER["planner"] = None
     if planner_dirs:
-        from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner
+        from sweet_pipeline.backends import load_planner
 
-        _WORKER["planner"] = KontextTinyPlanner.from_pretrained(Path(planner_dirs[0]), Path(planner_dirs[1]),
-                                                                num_steps=planner_steps,
-                                                                retrieval_strength=retrieval_strength)
+        _WORKER["planner"] = load_planner(Path(planner_dirs[0]), Path(planner_dirs[1]), device=device,
+                                          num_steps=planner_steps, retrieval_strength=retrieval_strength)
     _WORKER["expert_noise"] = expert_noise
 
 
@@ -258,10 +257,10 @@ def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list
 
 
 def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list[int],
-             trials_for_seed, planner_dirs: tuple[str, str] | None = None, planner_steps: int = 8,
+             trials_for_seed, planner_dirs: tuple[str, str] | None = None, planner_steps: int | None = None,
              workers: int = 2, video_dir: Path | None = None, expert_noise: float = 0.08,
              sampler: tuple[str, int] | None = None, log=None,
-             retrieval_strength: float | None = None) -> list[dict]:
+             retrieval_strength: float | None = None, device: str = "cpu") -> list[dict]:
     """Run ``trials_for_seed(seed) -> [TrialSpec]`` for every seed in ``workers`` processes (spawned,
     one GL context and one torch thread each). Every random draw is seeded per seed (reset, expert
     noise, plan, diffusion noise), whatever the worker count; the runs are still not bit-reproducible
@@ -273,7 +272,8 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
 
     from tqdm import tqdm
 
-    init = (task, image_size, predictors, planner_dirs, planner_steps, expert_noise, sampler, retrieval_strength)
+    init = (task, image_size, predictors, planner_dirs, planner_steps, expert_noise, sampler, retrieval_strength,
+            device)
     results: list[dict] = []
     if workers <= 1:
         _init_worker(*init)

@@ -21,7 +21,7 @@ be re-chosen without re-running the planner.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -130,5 +130,21 @@ def filter_summary(failures: list[dict[str, bool]]) -> dict:
             "failed": {t: int(sum(f[t] for f in failures)) for t in TESTS}}
 
 
-def thresholds_json(th: FilterThresholds) -> dict:
-    return asdict(th)
+EDITED_GOAL_SOURCES = ("single_step", "plan")  # where an edited goal can come from
+
+
+def candidate_edits(edits: dict[str, np.ndarray], plan_episodes: list[int], infos, triplets: list[int],
+                    source: str) -> np.ndarray:
+    """The candidate goal of each triplet from one source: its single-step edit (with cue) or the
+    keyframe at the triplet's step in its episode's successive plan (``plan_episodes``: the episode of
+    each row of ``edits["plans"]``)."""
+    if source == "single_step":
+        return edits["single_step_with_arrow"][triplets]
+    if source == "plan":
+        row = {e: r for r, e in enumerate(plan_episodes)}
+        missing = sorted({infos[k].episode_index for k in triplets} - set(row))
+        if missing:
+            raise ValueError(f"edited_targets edits.json field 'plans' has no plan for episode(s) {missing[:5]}: "
+                             "re-materialise edited_targets for this task")
+        return np.stack([edits["plans"][row[infos[k].episode_index], infos[k].step] for k in triplets])
+    raise ValueError(f"unknown edited-goal source {source!r}; known: {', '.join(EDITED_GOAL_SOURCES)}")

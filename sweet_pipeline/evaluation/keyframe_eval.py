@@ -32,3 +32,59 @@ def metric_rows(predictions: dict[str, np.ndarray], targets: np.ndarray, true_po
         row.update(task_state_error(probe, pred, true_points, true_closed, image_size))
         rows.append(row)
     return rows
+
+
+class HeldOutSet:
+    """The held-out transitions of one task, with everything a planner is scored against: source frames,
+    true end keyframes, prompts, cues, the true task state at the end frame and the retrieval baseline
+    (nearest training keyframe). One definition for the assets and the benchmarks."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], infos: list, episodes: list, camera_matrix: np.ndarray,
+                 image_size: int) -> None:
+        from sweet_pipeline.evaluation.probe import transition_truth
+        from sweet_pipeline.planner.base import ArrowCue
+
+        self.indices = [k for k, i in enumerate(infos) if i.split == "heldout"]
+        self.train_indices = [k for k, i in enumerate(infos) if i.split == "train"]
+        held = self.indices
+        self.infos = [infos[k] for k in held]
+        self.image_size = image_size
+        self.sources = arrays["source_frames"][held]
+        self.targets = arrays["target_frames"][held]
+        self.arrow_frames = arrays["arrow_frames"][held]
+        self.prompts = [i.prompt for i in self.infos]
+        self.cues = [ArrowCue.of_transition(i) for i in self.infos]
+        if not held:
+            self.true_points = self.true_closed = self.nearest = None
+            return
+        truth = transition_truth(episodes, self.infos, camera_matrix, image_size)
+        self.true_points, self.true_closed = truth["end_points"], truth["end_closed"]
+        train = self.train_indices
+        self.nearest = nearest_training_keyframe(self.sources, [i.step for i in self.infos],
+                                                 arrays["source_frames"][train], arrays["target_frames"][train],
+                                                 [infos[k].step for k in train])
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def baselines(self) -> dict[str, np.ndarray]:
+        """The do-nothing and retrieval rows every planner table carries."""
+        return {"identity": self.sources, "nearest training keyframe": self.nearest}
+
+    def edits(self, planner, seed: int, with_cue: bool = True) -> np.ndarray:
+        return planner.edit_batch(self.sources, self.prompts, self.cues if with_cue else [None] * len(self), seed=seed)
+
+    def planner_predictions(self, planner, seed: int, label: str | None = None) -> dict[str, np.ndarray]:
+        """The planner's rows: with the cue, language only, and (when it edits from retrieved keyframes)
+        the same editor from pure noise, the paper's way."""
+        label = label or planner.name
+        rows = {f"{label}+arrow": self.edits(planner, seed), f"{label} (language only)": self.edits(planner, seed,
+                                                                                                   with_cue=False)}
+        if getattr(planner, "retrieval_strength", 0.0):
+            rows[f"{label}+arrow (from noise)"] = self.edits(planner.without_retrieval(), seed)
+        return rows
+
+    def score(self, predictions: dict[str, np.ndarray], probe: TaskStateProbe, lpips: LpipsScorer | None = None,
+              **labels) -> list[dict]:
+        return metric_rows(predictions, self.targets, self.true_points, self.true_closed, probe, self.image_size,
+                           lpips, split="heldout", **labels)

@@ -4,7 +4,6 @@ differ in how a training batch becomes a loss (``training_loss``)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +18,13 @@ def full_prompt(subtask_prompt: str) -> str:
 
 
 def local_model_dir(model_path: str, what: str, download_hint: str) -> Path:
-    """A diffusers model directory on this machine (no hub access): checked, offline mode set."""
-    path = Path(model_path)
-    if not (path / "model_index.json").exists():
-        raise FileNotFoundError(f"{path}: not a diffusers {what} directory (no model_index.json); download "
-                                f"{download_hint} elsewhere and give its local path")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    return path
+    """A complete diffusers model directory on this machine (no hub access), checked component by component."""
+    from sweet_pipeline.backends import WeightsMissing, check_diffusers_directory
+
+    try:
+        return check_diffusers_directory(model_path, what)
+    except WeightsMissing as err:
+        raise WeightsMissing(f"{err}; download {download_hint} elsewhere and give its local path") from err
 
 
 class DiffusersLoraBackend:
@@ -34,6 +33,14 @@ class DiffusersLoraBackend:
     ``training_loss(condition, target, prompts, generator)``."""
 
     name = "diffusers"
+    retrieval_strength = 0.0  # every edit sampled from noise; no exemplar bank
+
+    def without_retrieval(self):
+        return self
+
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
 
     def add_lora(self) -> None:
         from peft import LoraConfig

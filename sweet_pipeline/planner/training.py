@@ -56,9 +56,12 @@ def train_editor(
     log: Callable[[str], None] | None = None,
     progress: bool = True,
     on_step: Callable[[int], None] | None = None,
+    loss_fn: Callable[[EditBatch, torch.Generator], torch.Tensor] | None = None,
 ) -> dict:
     """Train the model's trainable parameters; resume from ``checkpoint_dir`` if a checkpoint is there.
 
+    ``loss_fn(batch, generator)`` replaces the default loss (``model.loss`` on the batch with
+    ``text_encoder``'s tokens) for models that encode their own inputs (the diffusers backends).
     Returns a summary: losses per step, seconds, steps resumed from.
     """
     params = {n: p for n, p in model.named_parameters() if p.requires_grad}
@@ -75,14 +78,10 @@ def train_editor(
         rng = np.random.default_rng([cfg.seed, step])
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         batch = sample_batch(rng, cfg.batch_size)
-        # no text for models that ignore it (the autoencoder)
-        tokens, pooled = text_encoder(batch.prompts) if text_encoder is not None else (None, None)
-        # retrieval-aware batches only reach models that take them (kontext-tiny)
-        extra = {} if batch.init is None else {"init": to_model_space(batch.init),
-                                               "init_mask": torch.from_numpy(batch.init_mask),
-                                               "init_t": torch.from_numpy(batch.init_t).float()}
-        loss = model.loss(to_model_space(batch.target), to_model_space(batch.condition),
-                          to_model_space(batch.source), tokens, pooled, generator=gen, **extra)
+        if loss_fn is not None:
+            loss = loss_fn(batch, gen)
+        else:
+            loss = _default_loss(model, batch, text_encoder, gen)
         losses.append(optimizer_step(loss, params, opt, cfg.lr * min(1.0, (step + 1) / max(cfg.warmup, 1)),
                                      cfg.grad_clip))
         done = step + 1
@@ -101,3 +100,15 @@ def train_editor(
     model.eval()
     return {"losses": losses, "seconds": time.perf_counter() - t0, "total_seconds": spent_before +
             time.perf_counter() - t0, "resumed_from": start, "steps_done": done, "config": asdict(cfg)}
+
+
+def _default_loss(model: torch.nn.Module, batch: EditBatch, text_encoder: MiniLMTextEncoder | None,
+                  gen: torch.Generator) -> torch.Tensor:
+    # no text for models that ignore it (the autoencoder)
+    tokens, pooled = text_encoder(batch.prompts) if text_encoder is not None else (None, None)
+    # retrieval-aware batches only reach models that take them (kontext-tiny)
+    extra = {} if batch.init is None else {"init": to_model_space(batch.init),
+                                           "init_mask": torch.from_numpy(batch.init_mask),
+                                           "init_t": torch.from_numpy(batch.init_t).float()}
+    return model.loss(to_model_space(batch.target), to_model_space(batch.condition),
+                      to_model_space(batch.source), tokens, pooled, generator=gen, **extra)

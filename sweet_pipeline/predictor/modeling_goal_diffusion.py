@@ -29,17 +29,18 @@ PREPROCESSOR = "policy_preprocessor.json"
 POSTPROCESSOR = "policy_postprocessor.json"
 
 
-def build_policy(settings: PredictorSettings, stats: dict[str, dict[str, torch.Tensor]]):
-    """(policy, preprocessor, postprocessor) with the dataset's normalisation statistics."""
+def build_policy(settings: PredictorSettings, stats: dict[str, dict[str, torch.Tensor]], device: str = "cpu"):
+    """(policy, preprocessor, postprocessor) with the dataset's normalisation statistics, on ``device``
+    (lerobot's preprocessor moves every batch there)."""
     from lerobot.configs.types import NormalizationMode
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
 
-    config = make_diffusion_config(settings)
+    config = make_diffusion_config(settings, device)
     # proprioception by mean/std: the eef quaternion barely varies in the demos, and min/max would
     # blow a small deviation at test time up to a large input
     config.normalization_mapping = {**config.normalization_mapping, "STATE": NormalizationMode.MEAN_STD}
-    policy = DiffusionPolicy(config)
+    policy = DiffusionPolicy(config).to(device)
     pre, post = make_diffusion_pre_post_processors(config, dataset_stats=stats)
     return policy, pre, post
 
@@ -169,7 +170,8 @@ class GoalPolicy:
         self.set_sampler(settings.inference_sampler, settings.num_inference_steps)
 
     @classmethod
-    def from_pretrained(cls, directory: Path) -> GoalPolicy:
+    def from_pretrained(cls, directory: Path, device: str | None = None) -> GoalPolicy:
+        """A saved predictor; ``device`` moves it (and its preprocessor's device step) from where it trained."""
         from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
         from lerobot.processor import PolicyProcessorPipeline
         from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
@@ -181,8 +183,13 @@ class GoalPolicy:
         raw = json.loads((directory / SETTINGS_FILE).read_text())["settings"]
         settings = PredictorSettings(**{**raw, "down_dims": tuple(raw["down_dims"])})
         policy = DiffusionPolicy.from_pretrained(str(directory), local_files_only=True)
+        overrides = None
+        if device and device != policy.config.device:
+            policy.config.device = device
+            policy.to(device)
+            overrides = {"device_processor": {"device": device}}
         pre = PolicyProcessorPipeline.from_pretrained(str(directory), config_filename=PREPROCESSOR,
-                                                      local_files_only=True)
+                                                      local_files_only=True, overrides=overrides)
         post = PolicyProcessorPipeline.from_pretrained(str(directory), config_filename=POSTPROCESSOR,
                                                        local_files_only=True, to_transition=policy_action_to_transition,
                                                        to_output=transition_to_policy_action)

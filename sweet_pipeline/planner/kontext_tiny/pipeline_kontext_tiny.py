@@ -100,6 +100,15 @@ class KontextTinyPlanner:
         strength = stored_strength if retrieval_strength is None else retrieval_strength
         return cls(model, exemplars=exemplars, retrieval_strength=strength, **kwargs)
 
+    @property
+    def image_size(self) -> int:
+        """Side the editor works at; frames must be resized to it."""
+        return self.model.config.image_size
+
+    def without_retrieval(self) -> KontextTinyPlanner:
+        """The same editor sampling every edit from pure noise (the paper's; the retrieval ablation)."""
+        return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size)
+
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                    seed: int = 0, exclude_episodes: list[int | None] | None = None) -> np.ndarray:
         """``exclude_episodes``: per frame, a training episode whose exemplars retrieval must skip

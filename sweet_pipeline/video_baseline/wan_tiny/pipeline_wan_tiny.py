@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 from safetensors.torch import load_file, save_file
 
 from sweet_pipeline.planner.base import ArrowCue, cue_frames
@@ -72,8 +71,3 @@ class WanTinyPlanner:
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                    seed: int = 0) -> np.ndarray:
         return self.rollout_batch(images, prompts, arrows, seed=seed)[:, -1]
-
-
-@torch.no_grad()
-def count_parameters(model: torch.nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())

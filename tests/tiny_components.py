@@ -1,5 +1,8 @@
-"""Tiny, randomly initialised FLUX.1-Kontext parts built locally (no hub access), so the real
-flux-kontext code path (pipeline, LoRA training, diffusers LoRA save/load) runs on a CPU in tests."""
+"""Tiny, randomly initialised FLUX.1-Kontext and Wan2.2 TI2V parts built locally (no hub access), so the
+real flux-kontext and wan2.2-ti2v code paths (pipelines, LoRA training, diffusers LoRA save/load, the
+asset graph) run on a CPU in tests. Wan shapes follow diffusers' own Wan2.2 5B fast test (VAE z_dim 48,
+patch 2, 16x spatial, 4x temporal). ``save_tiny_*`` write them as local diffusers directories, the layout
+a user's downloaded weights have."""
 
 from __future__ import annotations
 
@@ -45,3 +48,34 @@ def tiny_flux_kontext_pipeline(seed: int = 0):
                                                 base_image_seq_len=256, max_image_seq_len=4096)
     return FluxKontextPipeline(scheduler=scheduler, vae=vae, text_encoder=text_encoder, tokenizer=tokenizer,
                                text_encoder_2=text_encoder_2, tokenizer_2=tokenizer_2, transformer=transformer)
+
+
+def tiny_wan_ti2v_pipeline(seed: int = 0):
+    from diffusers import AutoencoderKLWan, UniPCMultistepScheduler, WanImageToVideoPipeline, WanTransformer3DModel
+    from transformers import T5Config, UMT5EncoderModel
+
+    torch.manual_seed(seed)
+    tokenizer, vocab = _tokenizer(226)
+    text_encoder = UMT5EncoderModel(T5Config(vocab_size=vocab, d_model=32, d_kv=8, d_ff=37, num_layers=2,
+                                             num_heads=4, dropout_rate=0.0)).eval()
+    vae = AutoencoderKLWan(base_dim=3, z_dim=48, in_channels=12, out_channels=12, is_residual=True, patch_size=2,
+                           latents_mean=[0.0] * 48, latents_std=[1.0] * 48, dim_mult=[1, 1, 1, 1], num_res_blocks=1,
+                           scale_factor_spatial=16, scale_factor_temporal=4,
+                           temperal_downsample=[False, True, True]).eval()
+    transformer = WanTransformer3DModel(patch_size=(1, 2, 2), num_attention_heads=2, attention_head_dim=12,
+                                        in_channels=48, out_channels=48, text_dim=32, freq_dim=256, ffn_dim=32,
+                                        num_layers=2, cross_attn_norm=True, qk_norm="rms_norm_across_heads",
+                                        rope_max_seq_len=32).eval()
+    scheduler = UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=3.0)
+    return WanImageToVideoPipeline(tokenizer=tokenizer, text_encoder=text_encoder, vae=vae, scheduler=scheduler,
+                                   transformer=transformer, expand_timesteps=True)
+
+
+def save_tiny_flux_kontext(directory, seed: int = 0):
+    tiny_flux_kontext_pipeline(seed).save_pretrained(str(directory), safe_serialization=True)
+    return directory
+
+
+def save_tiny_wan_ti2v(directory, seed: int = 0):
+    tiny_wan_ti2v_pipeline(seed).save_pretrained(str(directory), safe_serialization=True)
+    return directory

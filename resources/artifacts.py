@@ -1,0 +1,157 @@
+"""Artifact names and formats in one place: every asset's name, the files inside its directory, and
+typed loaders for what a downstream asset reads, so no asset module knows another's file names or
+imports another asset module.
+
+The store (``resources.artifact_store``) owns atomic writes and manifests; this module owns what is
+inside an artifact directory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from resources.artifact_store import ArtifactStore
+from sweet_pipeline.tasks import TASK_NAMES
+
+# asset names
+EPISODES = "raw_episodes"
+ANNOTATIONS = "keyframe_annotations"
+ARROWS = "arrow_frames"
+PROBE = "task_state_probe"
+BASE = "planner_base"
+LORA = "planner_lora"
+EDITS = "edited_targets"
+VIDEO_MODEL = "video_baseline_model"
+VIDEO = "video_baseline"
+FILTERED = "filtered_edits"
+MIXED = "mixed_dataset"
+PREDICTOR = "trained_predictor"
+CLOSED_LOOP = "closed_loop_eval"
+REPORT = "evaluation_report"
+
+# files inside artifact directories
+DATASET_DIR = "dataset"  # raw_episodes: the LeRobotDataset
+ANNOTATIONS_FILE = "annotations.json"
+TRAINING_FILE = "training.json"  # every trained model: losses, seconds, steps
+EDITS_FILE = "edits.safetensors"  # edited_targets: single-step edits and plans
+EDITS_INDEX_FILE = "edits.json"
+METRICS_FILE = "metrics.json"  # held-out keyframe metric rows (edited_targets, video_baseline)
+LATENCY_FILE = "latency.json"
+VIDEO_FILE = "video.safetensors"
+VIDEO_INDEX_FILE = "index.json"
+FILTER_FILE = "filter.json"
+MIXED_INDEX_FILE = "mixed_dataset.json"
+MIXED_GOALS_FILE = "edited_goals.safetensors"
+SNAPSHOTS_DIR = "snapshots"  # trained_predictor: <artifact>/snapshots/step-NNNNNN, lerobot format
+TRIALS_FILE = "trials.json"
+SUCCESS_TABLE_FILE = "success_rates.json"
+SUCCESS_CURVE_FILE = "success_curve.json"
+PROBE_FLOOR_FILE = "heldout_real_frames.json"
+
+
+def predictor_key(task: str, variant: str) -> str:
+    """The multi-partition key string Dagster uses ("lift|mix": dimensions in name order)."""
+    return f"{task}|{variant}"
+
+
+def checkpoints_dir(store: ArtifactStore, name: str) -> Path:
+    """Training checkpoints live outside the atomic artifact dir, so a killed run resumes from them."""
+    path = store.path(name, None).parent / "_checkpoints"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def run_key(inputs: dict[str, str], *settings) -> str:
+    """Name of a training run's checkpoint directory: a hash of every input data version and the
+    settings, so a resumed checkpoint is always one of the same data (new data = a new run)."""
+    blob = json.dumps([sorted(inputs.items()), [str(s) for s in settings]])
+    return "run-" + hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def all_task_inputs(store: ArtifactStore, names: list[str]) -> dict[str, str]:
+    """Data versions of per-task assets over every task (inputs of the all-task planner stages)."""
+    return {f"{n}[{t}]": store.data_version(n, t) for n in names for t in TASK_NAMES}
+
+
+def dataset_root(store: ArtifactStore, task: str) -> Path:
+    return store.path(EPISODES, task) / DATASET_DIR
+
+
+def load_episodes(store: ArtifactStore, task: str, with_images: bool = True):
+    from sweet_pipeline.data.lerobot_io import read_episodes
+
+    return read_episodes(dataset_root(store, task), task, with_images=with_images)
+
+
+def load_dataset_meta(store: ArtifactStore, task: str) -> dict:
+    from sweet_pipeline.data.lerobot_io import read_sweet_meta
+
+    return read_sweet_meta(dataset_root(store, task))
+
+
+def load_task_annotations(store: ArtifactStore, task: str, lengths: dict[int, int] | None = None):
+    from sweet_pipeline.keyframes.annotation_io import load_annotations
+
+    return load_annotations(store.path(ANNOTATIONS, task) / ANNOTATIONS_FILE, lengths)[1]
+
+
+def load_task_data(store: ArtifactStore, task: str):
+    """(episodes, annotations, dataset meta) of one task."""
+    return load_episodes(store, task), load_task_annotations(store, task), load_dataset_meta(store, task)
+
+
+def load_task_triplets(store: ArtifactStore, task: str):
+    from sweet_pipeline.keyframes.triplets import load_triplets
+
+    return load_triplets(store.path(ARROWS, task))
+
+
+def planner_dirs(store: ArtifactStore) -> tuple[Path, Path]:
+    """(planner_base, planner_lora) directories: what ``sweet_pipeline.backends.load_planner`` reads."""
+    return store.path(BASE, None), store.path(LORA, None)
+
+
+def load_training_summary(store: ArtifactStore, name: str, partition: str | None = None) -> dict:
+    return json.loads((store.path(name, partition) / TRAINING_FILE).read_text())
+
+
+def save_training_summary(directory: Path, summary: dict) -> None:
+    (Path(directory) / TRAINING_FILE).write_text(json.dumps(summary))
+
+
+def load_edits(store: ArtifactStore, task: str) -> tuple[dict[str, np.ndarray], dict]:
+    """edited_targets of a task: (arrays, index with 'single_step' and 'plans' records)."""
+    from safetensors.numpy import load_file
+
+    path = store.path(EDITS, task)
+    return load_file(str(path / EDITS_FILE)), json.loads((path / EDITS_INDEX_FILE).read_text())
+
+
+def plan_episode_order(edits_index: dict) -> list[int]:
+    """Episode index of each row of edited_targets' stacked plans."""
+    return [p["episode_index"] for p in edits_index["plans"]]
+
+
+def load_json(store: ArtifactStore, name: str, partition: str | None, filename: str):
+    return json.loads((store.path(name, partition) / filename).read_text())
+
+
+def load_training_set(store: ArtifactStore, task: str):
+    """mixed_dataset of a task: (training episodes, their annotations, {(episode_index, step): (n, H, W, 3)
+    kept edited goals}, chunk stride)."""
+    from safetensors.numpy import load_file
+
+    index = load_json(store, MIXED, task, MIXED_INDEX_FILE)
+    goals = load_file(str(store.path(MIXED, task) / MIXED_GOALS_FILE))["edited_goals"]
+    by_index = {a.episode_index: a for a in load_task_annotations(store, task)}
+    wanted = set(index["episodes"])
+    episodes = [e for e in load_episodes(store, task) if e.meta["episode_index"] in wanted]
+    rows: dict[tuple[int, int], list[int]] = {}
+    for g in index["edited_goals"]:
+        rows.setdefault((g["episode_index"], g["step"]), []).append(g["row"])
+    edited = {key: goals[r] for key, r in rows.items()}
+    return episodes, [by_index[e.meta["episode_index"]] for e in episodes], edited, index["chunk_stride"]

@@ -1,0 +1,71 @@
+"""kontext-tiny behind the registry: base editor and LoRA trained here (CPU), retrieval-initialised edits."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sweet_pipeline.backends import BackendSettings, EditorBackend
+from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
+from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import KontextTiny
+from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import (
+    KontextTinyPlanner,
+    add_lora,
+    load_base,
+    save_base,
+    save_lora,
+)
+from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
+from sweet_pipeline.planner.training import train_editor
+
+
+class KontextTinyBackend(EditorBackend):
+    name = "kontext-tiny"
+    kind = "planner"
+    trains_base = True
+    supports_retrieval = True
+
+    def __init__(self, settings: BackendSettings) -> None:
+        super().__init__(settings)
+        if settings.device != "cpu":
+            raise ValueError("kontext-tiny is the CPU backend (device 'cpu'); on a GPU use flux-kontext")
+        size = settings.image_size
+        # patch 16 at 128 px (64 tokens a frame), 8 below; options override any field
+        self.model_config = KontextTinyConfig(**{"image_size": size, "patch_size": 16 if size >= 128 else 8,
+                                                 "num_inference_steps": settings.inference_steps,
+                                                 **settings.options})
+        self.model: KontextTiny | None = None
+
+    def train_base(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+        self.model = KontextTiny(self.model_config)
+        return self._train(sample_batch, train_config, checkpoint_dir, log)
+
+    def save_base(self, directory: Path) -> None:
+        save_base(self.model, directory)
+        self._write_backend_file(directory)
+
+    def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+        self.model = load_base(base_dir)
+        add_lora(self.model)
+        return self._train(sample_batch, train_config, checkpoint_dir, log)
+
+    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None:
+        save_lora(self.model, directory)
+        if exemplars is not None:
+            exemplars.save(directory, retrieval_strength)
+        self._write_backend_file(directory)
+
+    def _train(self, sample_batch, train_config, checkpoint_dir: Path, log) -> dict:
+        text = MiniLMTextEncoder(max_tokens=self.model.config.text_tokens)
+        return train_editor(self.model, sample_batch, text, train_config, checkpoint_dir, log=log)
+
+    def parameter_counts(self) -> tuple[int, int]:
+        params = list(self.model.parameters())
+        return sum(p.numel() for p in params), sum(p.numel() for p in params if p.requires_grad)
+
+    @classmethod
+    def load(cls, base_dir: Path, lora_dir: Path | None, *, device: str = "cpu", num_steps: int | None = None,
+             retrieval_strength: float | None = None) -> KontextTinyPlanner:
+        if device != "cpu":
+            raise ValueError("kontext-tiny runs on the CPU (device 'cpu')")
+        return KontextTinyPlanner.from_pretrained(base_dir, lora_dir, num_steps=num_steps,
+                                                  retrieval_strength=retrieval_strength)
