@@ -21,6 +21,7 @@ from resources.artifacts import (
     PROBE,
     PROBE_FLOOR_FILE,
     all_task_inputs,
+    backend_run_settings,
     checkpoints_dir,
     load_dataset_meta,
     load_episodes,
@@ -121,19 +122,16 @@ def planner_base(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     cfg = _train_config(sweet_config.planner_base_steps, sweet_config.planner_batch_size, sweet_config.planner_lr,
                         sweet_config.planner_seed)
     ckpt = checkpoints_dir(store, BASE) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr,
-                                                   *_backend_key(sweet_config))
+                                                   *_backend_run_settings(sweet_config))
     summary = backend.train_base(MixedSampler(samplers).sample, cfg, ckpt, log=context.log.info)
     return training_result(context, store, BASE, None, inputs, summary, backend.save_base,
                            backend.parameter_counts() if backend.trains_base else None,
                            extra_metadata={"backend": backend.name})
 
 
-def _backend_key(sweet_config) -> tuple:
-    # runs of the default backend keep their run keys; any other backend or option set is a new run
-    if sweet_config.planner_backend == "kontext-tiny" and not sweet_config.planner_options:
-        return ()
-    return (sweet_config.planner_backend, json.dumps(sweet_config.planner_options, sort_keys=True),
-            sweet_config.planner_image_size, sweet_config.device)
+def _backend_run_settings(sweet_config) -> tuple:
+    return backend_run_settings(sweet_config.planner_backend, "kontext-tiny", sweet_config.planner_options,
+                                sweet_config.planner_image_size, sweet_config.device)
 
 
 @asset(
@@ -159,7 +157,7 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     # the retrieval strength only travels with the LoRA (it changes no weight): a new strength re-saves the
     # finished run instead of retraining it
     ckpt = checkpoints_dir(store, LORA) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr,
-                                                   *_backend_key(sweet_config))
+                                                   *_backend_run_settings(sweet_config))
     summary = backend.train_lora(store.path(BASE, None), MixedSampler(samplers).sample, cfg, ckpt,
                                  log=context.log.info)
     # the exemplar bank = the LoRA's own training transitions, kept for retrieval-initialised edits
@@ -174,12 +172,6 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     return training_result(context, store, LORA, None, inputs, summary, save, backend.parameter_counts(),
                            extra_metadata={"backend": backend.name, "retrieval_strength": strength,
                                            **({"exemplars": len(bank)} if bank is not None else {})})
-
-
-def load_pipeline_planner(store: ArtifactStore, sweet_config):
-    """The materialised planner, by the backend that wrote it; its retrieval strength is the one stored with
-    the LoRA."""
-    return load_planner(*planner_dirs(store), device=sweet_config.device)
 
 
 @asset(
@@ -198,7 +190,8 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
     spec = get_task_spec(task)
     torch.set_num_threads(sweet_config.torch_threads)
     inputs = {LORA: store.data_version(LORA, None), **store.input_versions([ARROWS, EPISODES, PROBE], task)}
-    planner = load_pipeline_planner(store, sweet_config)
+    # the materialised planner, by the backend that wrote it (retrieval strength: the one stored with the LoRA)
+    planner = load_planner(*planner_dirs(store), device=sweet_config.device)
     arrays, infos = load_task_triplets(store, task)
     episodes, annotations, meta = load_task_data(store, task)
     size = meta["image_size"]

@@ -25,6 +25,7 @@ from resources.artifacts import (
     VIDEO_INDEX_FILE,
     VIDEO_MODEL,
     all_task_inputs,
+    backend_run_settings,
     checkpoints_dir,
     load_task_data,
     load_task_triplets,
@@ -91,10 +92,8 @@ def video_baseline_model(context: AssetExecutionContext, sweet_config: SweetConf
                       checkpoint_every=max(1, min(25, sweet_config.video_max_steps)))
     context.log.info(f"{backend.name}: training for {budget:.0f} s (the planner's base + LoRA training time), "
                      f"clips of {cfg.batch_size} x {sweet_config.video_clip_frames} frames")
-    # runs of the default backend keep their run keys; any other backend or option set is a new run
-    extra = () if sweet_config.video_backend == "wan-tiny" and not sweet_config.video_options else (
-        sweet_config.video_backend, json.dumps(sweet_config.video_options, sort_keys=True),
-        sweet_config.planner_image_size, sweet_config.device)
+    extra = backend_run_settings(sweet_config.video_backend, "wan-tiny", sweet_config.video_options,
+                                 sweet_config.planner_image_size, sweet_config.device)
     ckpt = checkpoints_dir(store, VIDEO_MODEL) / wan_run_key(inputs, cfg, sweet_config.video_clip_frames, budget,
                                                               *extra)
     summary = backend.train(MixedSampler(samplers).sample, cfg, ckpt, log=context.log.info)

@@ -72,6 +72,14 @@ def run_key(inputs: dict[str, str], *settings) -> str:
     return "run-" + hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
+def backend_run_settings(backend: str, default_backend: str, options: dict, image_size: int, device: str) -> tuple:
+    """The backend part of a run key: empty for the default backend without options (its finished runs keep
+    their keys), else everything that makes it a different model."""
+    if backend == default_backend and not options:
+        return ()
+    return backend, json.dumps(options, sort_keys=True), image_size, device
+
+
 def all_task_inputs(store: ArtifactStore, names: list[str]) -> dict[str, str]:
     """Data versions of per-task assets over every task (inputs of the all-task planner stages)."""
     return {f"{n}[{t}]": store.data_version(n, t) for n in names for t in TASK_NAMES}

@@ -60,53 +60,67 @@ class WeightsMissing(FileNotFoundError):
 
 
 class EditorBackend(ABC):
-    """The operations the asset graph needs of a planner (``kind = "planner"``) or video baseline
-    (``kind = "video"``). Training is resumable (``checkpoint_dir``) and saving writes into a directory
-    the artifact store hands out; ``load`` gives an object with ``edit_batch`` (and ``rollout_batch``
-    for video backends)."""
+    """What every backend has: its settings, a weight check and the trained module's parameter counts.
+    ``PlannerBackend`` and ``VideoBackend`` add the stage operations the assets call; ``load`` (a
+    classmethod of each) gives an object with ``edit_batch`` (and ``rollout_batch`` for video)."""
 
     name: ClassVar[str]
     kind: ClassVar[str]
-    # kontext-tiny trains its base editor here; FLUX's base is the user's local weights
-    trains_base: ClassVar[bool] = True
-    supports_retrieval: ClassVar[bool] = False
 
     def __init__(self, settings: BackendSettings) -> None:
         self.settings = settings
+        self.module = None  # the torch module that train_* trained (its trainable parameters were optimised)
 
     def check_weights(self) -> None:  # noqa: B027 (backends trained here have no weights to check)
         """Raise ``WeightsMissing`` naming the path and the file expected; no-op for backends trained here."""
 
-    # planner backends: base editor, then LoRA. Video backends: ``train`` / ``save``.
-    def train_base(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None) -> dict:
-        raise NotImplementedError(f"{self.name} has no base-editor training")
-
-    def save_base(self, directory: Path) -> None:
-        raise NotImplementedError
-
-    def train_lora(self, base_dir: Path, sample_batch: Callable, train_config, checkpoint_dir: Path,
-                   log=None) -> dict:
-        raise NotImplementedError
-
-    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None:
-        raise NotImplementedError
-
-    def train(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None) -> dict:
-        raise NotImplementedError
-
-    def save(self, directory: Path) -> None:
-        raise NotImplementedError
-
-    @abstractmethod
     def parameter_counts(self) -> tuple[int, int]:
-        """(all, trainable) parameters of the model just trained."""
+        """(all, trainable) parameters of the module just trained."""
+        params = list(self.module.parameters())
+        return sum(p.numel() for p in params), sum(p.numel() for p in params if p.requires_grad)
 
     def _write_backend_file(self, directory: Path, **extra) -> None:
         (Path(directory) / BACKEND_FILE).write_text(json.dumps({"backend": self.name, **extra}, indent=1))
 
 
-def backend_names(kind: str) -> list[str]:
-    return list(_registry(kind))
+class PlannerBackend(EditorBackend):
+    """Base editor, then LoRA; both resumable from ``checkpoint_dir``."""
+
+    kind = "planner"
+    # kontext-tiny trains its base editor here; FLUX's base is the user's local weights
+    trains_base: ClassVar[bool] = True
+    supports_retrieval: ClassVar[bool] = False
+
+    @abstractmethod
+    def train_base(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None) -> dict:
+        """Train (or, for a pretrained base, only reference) the base editor; the training summary."""
+
+    @abstractmethod
+    def save_base(self, directory: Path) -> None: ...
+
+    @abstractmethod
+    def train_lora(self, base_dir: Path, sample_batch: Callable, train_config, checkpoint_dir: Path,
+                   log=None) -> dict: ...
+
+    @abstractmethod
+    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None: ...
+
+
+class VideoBackend(EditorBackend):
+    """One dense-clip model, resumable from ``checkpoint_dir``."""
+
+    kind = "video"
+
+    @abstractmethod
+    def train(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None) -> dict: ...
+
+    @abstractmethod
+    def save(self, directory: Path) -> None: ...
+
+
+def tiny_patch_size(image_size: int) -> int:
+    """Pixel-patch side of the CPU backends: 16 at 128 px and up (64 tokens a frame), else 8."""
+    return 16 if image_size >= 128 else 8
 
 
 def _registry(kind: str) -> dict[str, str]:
@@ -123,7 +137,7 @@ def get_backend_class(kind: str, name: str) -> type[EditorBackend]:
     return getattr(importlib.import_module(module), attr)
 
 
-def make_backend(kind: str, name: str, settings: BackendSettings) -> EditorBackend:
+def make_backend(kind: str, name: str, settings: BackendSettings) -> PlannerBackend | VideoBackend:
     """A backend ready to check its weights, train and save (the assets' entry point)."""
     return get_backend_class(kind, name)(settings)
 
@@ -137,10 +151,10 @@ def stored_backend(directory: Path, kind: str) -> dict:
     info = json.loads(path.read_text())
     if "backend" not in info:
         raise ValueError(f"{path}: field 'backend' missing")
-    _registry(kind)
-    if info["backend"] not in _registry(kind):
+    registry = _registry(kind)
+    if info["backend"] not in registry:
         raise ValueError(f"{path}: backend {info['backend']!r} is not a registered {kind} backend "
-                         f"({', '.join(_registry(kind))})")
+                         f"({', '.join(registry)})")
     return info
 
 
@@ -149,9 +163,9 @@ def load_planner(base_dir: Path, lora_dir: Path | None = None, *, device: str = 
     """The planner stored in ``base_dir`` (planner_base) + ``lora_dir`` (planner_lora), by the backend that
     wrote them. ``retrieval_strength`` overrides the one stored with the LoRA (backends that support it)."""
     name = stored_backend(base_dir, "planner")["backend"]
-    if lora_dir is not None and stored_backend(lora_dir, "planner")["backend"] != name:
-        raise ValueError(f"{lora_dir}: LoRA of backend {stored_backend(lora_dir, 'planner')['backend']!r} does not "
-                         f"fit the {name!r} base in {base_dir}")
+    lora_name = name if lora_dir is None else stored_backend(lora_dir, "planner")["backend"]
+    if lora_name != name:
+        raise ValueError(f"{lora_dir}: LoRA of backend {lora_name!r} does not fit the {name!r} base in {base_dir}")
     cls = get_backend_class("planner", name)
     return cls.load(Path(base_dir), None if lora_dir is None else Path(lora_dir), device=device, num_steps=num_steps,
                     retrieval_strength=retrieval_strength)

@@ -74,14 +74,13 @@ class HeldOutSet:
     def edits(self, planner, seed: int, with_cue: bool = True) -> np.ndarray:
         return planner.edit_batch(self.sources, self.prompts, self.cues if with_cue else [None] * len(self), seed=seed)
 
-    def planner_predictions(self, planner, seed: int, label: str | None = None) -> dict[str, np.ndarray]:
+    def planner_predictions(self, planner, seed: int) -> dict[str, np.ndarray]:
         """The planner's rows: with the cue, language only, and (when it edits from retrieved keyframes)
         the same editor from pure noise, the paper's way."""
-        label = label or planner.name
-        rows = {f"{label}+arrow": self.edits(planner, seed), f"{label} (language only)": self.edits(planner, seed,
-                                                                                                   with_cue=False)}
-        if getattr(planner, "retrieval_strength", 0.0):
-            rows[f"{label}+arrow (from noise)"] = self.edits(planner.without_retrieval(), seed)
+        rows = {f"{planner.name}+arrow": self.edits(planner, seed),
+                f"{planner.name} (language only)": self.edits(planner, seed, with_cue=False)}
+        if planner.retrieval_strength:
+            rows[f"{planner.name}+arrow (from noise)"] = self.edits(planner.without_retrieval(), seed)
         return rows
 
     def score(self, predictions: dict[str, np.ndarray], probe: TaskStateProbe, lpips: LpipsScorer | None = None,

@@ -88,3 +88,54 @@ class DiffusersLoraBackend:
                 log(f"{self.name} LoRA step {step + 1}/{steps}: loss {np.mean(losses[-100:]):.4f}")
         self.pipe.transformer.eval()
         return losses
+
+
+class LocalDiffusersLora:
+    """Registry-side half shared by the backends whose model is a user's local diffusers directory plus a
+    LoRA trained here (flux-kontext, wan2.2-ti2v). A subclass of it and of a ``PlannerBackend`` /
+    ``VideoBackend`` sets ``weights_name`` (what the directory holds, for messages), ``config_class``,
+    ``planner_class`` and ``pipeline_loader`` (``staticmethod(load_pipeline)``), and ``self.config``."""
+
+    weights_name: str
+    config_class: type
+    planner_class: type
+    pipeline_loader = None
+
+    def check_weights(self) -> None:
+        from sweet_pipeline.backends import check_diffusers_directory
+
+        check_diffusers_directory(self.config.model_path, self.weights_name)
+
+    @classmethod
+    def _planner(cls, config, device: str):
+        return cls.planner_class(cls.pipeline_loader(config.model_path, getattr(torch, config.dtype), device), config)
+
+    def _train_lora(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+        """LoRA on the DiT, trained by the editor's resumable loop on batches resized to the backend's side."""
+        from sweet_pipeline.backends import resize_frames
+        from sweet_pipeline.planner.training import train_editor
+
+        self.planner = self._planner(self.config, self.settings.device)
+        self.planner.add_lora()
+        self.module = self.planner.pipe.transformer
+        size = self.config.image_size
+
+        def loss(batch, generator):
+            return self.planner.training_loss(resize_frames(batch.condition, size), resize_frames(batch.target, size),
+                                              batch.prompts, generator=generator)
+
+        return train_editor(self.module, sample_batch, None, train_config, checkpoint_dir, log=log, loss_fn=loss)
+
+    def _weights_reference(self) -> dict:
+        """Where the local weights are, the configuration they are used with, and their fingerprint."""
+        from sweet_pipeline.backends import weights_fingerprint
+
+        return {"model_path": str(Path(self.config.model_path).resolve()), "config": self.config.__dict__,
+                "weights": weights_fingerprint(self.config.model_path)}
+
+    @classmethod
+    def _from_reference(cls, reference: dict, device: str, num_steps: int | None):
+        config = cls.config_class(**reference["config"])
+        if num_steps:
+            config.num_inference_steps = num_steps
+        return cls._planner(config, device)

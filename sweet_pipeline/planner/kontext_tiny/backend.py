@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sweet_pipeline.backends import BackendSettings, EditorBackend
+from sweet_pipeline.backends import BackendSettings, PlannerBackend, tiny_patch_size
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import KontextTiny
 from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import (
@@ -18,9 +18,8 @@ from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
 from sweet_pipeline.planner.training import train_editor
 
 
-class KontextTinyBackend(EditorBackend):
+class KontextTinyBackend(PlannerBackend):
     name = "kontext-tiny"
-    kind = "planner"
     trains_base = True
     supports_retrieval = True
 
@@ -29,38 +28,33 @@ class KontextTinyBackend(EditorBackend):
         if settings.device != "cpu":
             raise ValueError("kontext-tiny is the CPU backend (device 'cpu'); on a GPU use flux-kontext")
         size = settings.image_size
-        # patch 16 at 128 px (64 tokens a frame), 8 below; options override any field
-        self.model_config = KontextTinyConfig(**{"image_size": size, "patch_size": 16 if size >= 128 else 8,
+        # options override any field
+        self.model_config = KontextTinyConfig(**{"image_size": size, "patch_size": tiny_patch_size(size),
                                                  "num_inference_steps": settings.inference_steps,
                                                  **settings.options})
-        self.model: KontextTiny | None = None
 
     def train_base(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
-        self.model = KontextTiny(self.model_config)
+        self.module = KontextTiny(self.model_config)
         return self._train(sample_batch, train_config, checkpoint_dir, log)
 
     def save_base(self, directory: Path) -> None:
-        save_base(self.model, directory)
+        save_base(self.module, directory)
         self._write_backend_file(directory)
 
     def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
-        self.model = load_base(base_dir)
-        add_lora(self.model)
+        self.module = load_base(base_dir)
+        add_lora(self.module)
         return self._train(sample_batch, train_config, checkpoint_dir, log)
 
     def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None:
-        save_lora(self.model, directory)
+        save_lora(self.module, directory)
         if exemplars is not None:
             exemplars.save(directory, retrieval_strength)
         self._write_backend_file(directory)
 
     def _train(self, sample_batch, train_config, checkpoint_dir: Path, log) -> dict:
-        text = MiniLMTextEncoder(max_tokens=self.model.config.text_tokens)
-        return train_editor(self.model, sample_batch, text, train_config, checkpoint_dir, log=log)
-
-    def parameter_counts(self) -> tuple[int, int]:
-        params = list(self.model.parameters())
-        return sum(p.numel() for p in params), sum(p.numel() for p in params if p.requires_grad)
+        text = MiniLMTextEncoder(max_tokens=self.module.config.text_tokens)
+        return train_editor(self.module, sample_batch, text, train_config, checkpoint_dir, log=log)
 
     @classmethod
     def load(cls, base_dir: Path, lora_dir: Path | None, *, device: str = "cpu", num_steps: int | None = None,
