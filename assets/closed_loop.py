@@ -26,7 +26,7 @@ from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 
 ASSET = CLOSED_LOOP
-CODE_VERSION = "closed-loop-3"
+CODE_VERSION = "closed-loop-4"  # 4: every worker builds the same scene (make_env model seed)
 
 
 def trial_plan(sweet_config: SweetConfig, seed_index: int) -> list[TrialSpec]:

@@ -27,7 +27,7 @@ from sweet_pipeline.sim.rollout import render_episode, run_expert
 from sweet_pipeline.tasks import get_task_spec
 
 ASSET = EPISODES
-CODE_VERSION = "episodes-5"  # 5: Lift expert at full speed (grasp done by step ~32 of 48)
+CODE_VERSION = "episodes-6"  # 6: object models (Lift cube size) drawn from a fixed seed, not the process RNG
 
 
 def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:

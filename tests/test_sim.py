@@ -66,3 +66,21 @@ def test_scene_cues_point_where_the_expert_goes(task):
         assert [s.arrow for s in cue_steps(sim, obs, reference, "none")] == [None] * len(steps)
     finally:
         sim.close()
+
+
+def test_env_construction_is_reproducible_whatever_the_global_rng():
+    """robosuite draws Lift's cube size at construction from numpy's global RNG; two envs built from
+    different RNG states (two processes, two closed-loop workers) must still hold the same cube, and
+    the caller's RNG stream must be left as it was."""
+    sizes = []
+    for state in (1, 2):
+        np.random.seed(state)
+        sim = make_env(get_task_spec("lift"), 32)
+        try:
+            sizes.append(np.array(sim.env.cube.size))
+            after = np.random.random()
+            np.random.seed(state)
+            assert after == np.random.random(), "make_env consumed the caller's global RNG"
+        finally:
+            sim.close()
+    np.testing.assert_array_equal(sizes[0], sizes[1])

@@ -117,10 +117,31 @@ def disable_msaa(env) -> None:
     ctx._set_mujoco_context_and_buffers()
 
 
-def make_env(spec: TaskSpec, image_size: int = 128, msaa: bool = False) -> SimEnv:
-    """Make the task's robosuite env: Panda, OSC_POSE delta (default composite controller)."""
+# robosuite draws some object models once, at construction, from numpy's global RNG (Lift's cube
+# half-size, uniform in [0.020, 0.022] m; hard_reset=False never redraws it). Unseeded, every process
+# built a different cube: two runs of the data stage differed, and each closed-loop worker tested on
+# a cube of its own. Every env is built from this seed instead.
+MODEL_SEED = 0
+
+
+def make_env(spec: TaskSpec, image_size: int = 128, msaa: bool = False, model_seed: int = MODEL_SEED) -> SimEnv:
+    """Make the task's robosuite env: Panda, OSC_POSE delta (default composite controller); the
+    object models robosuite randomises at construction are drawn from ``model_seed`` (the caller's
+    global numpy RNG state is restored afterwards)."""
     suite = _robosuite()
-    env = suite.make(
+    rng_state = np.random.get_state()
+    np.random.seed(model_seed)
+    try:
+        env = _make(suite, spec, image_size)
+    finally:
+        np.random.set_state(rng_state)
+    if not msaa:
+        disable_msaa(env)
+    return SimEnv(spec=spec, env=env, image_size=image_size)
+
+
+def _make(suite, spec: TaskSpec, image_size: int):
+    return suite.make(
         env_name=spec.env_name,
         robots="Panda",
         has_renderer=False,
@@ -136,6 +157,3 @@ def make_env(spec: TaskSpec, image_size: int = 128, msaa: bool = False) -> SimEn
         hard_reset=False,
         reward_shaping=False,
     )
-    if not msaa:
-        disable_msaa(env)
-    return SimEnv(spec=spec, env=env, image_size=image_size)
