@@ -21,6 +21,14 @@ def test_psnr_matches_its_definition():
     assert float(psnr(a, b)) == pytest.approx(20.0, abs=1e-4)  # 10 log10(1 / 0.01)
 
 
+def test_ssim_pinned_to_its_closed_form_on_flat_images():
+    """Two flat images leave only SSIM's luminance term: (2 mu_a mu_b + C1) / (mu_a^2 + mu_b^2 + C1) with
+    C1 = 0.01^2 (the contrast-structure term is C2 / C2 = 1). Pins the library's windowing and constants."""
+    a, b = torch.full((1, 3, 32, 32), 0.2), torch.full((1, 3, 32, 32), 0.4)
+    c1 = 0.01**2
+    assert float(ssim(a, b)) == pytest.approx((2 * 0.2 * 0.4 + c1) / (0.2**2 + 0.4**2 + c1), abs=1e-5)
+
+
 def test_ssim_is_symmetric_and_sees_structure():
     rng = np.random.default_rng(1)
     a = to_unit(rng.integers(0, 255, (1, 32, 32, 3), dtype=np.uint8))

@@ -1,9 +1,10 @@
 """Keyframe metrics on [0, 1] images: MSE, PSNR, SSIM, and LPIPS when its backbone weights exist.
 
-SSIM follows Wang et al. (2004): 11x11 Gaussian window (sigma 1.5), K1=0.01, K2=0.03, computed per
-channel and averaged. LPIPS uses the `lpips` package with backbone weights from a path the user
-gives; without them LPIPS is reported as unavailable (None plus the reason), never replaced by a
-different network.
+PSNR and SSIM are torchmetrics' (maintained, and the definitions the paper's numbers use): SSIM as
+Wang et al. (2004), 11x11 Gaussian window (sigma 1.5), K1=0.01, K2=0.03, data range 1, per channel
+and averaged over the valid windows; PSNR per image with data range 1. LPIPS uses the `lpips`
+package with backbone weights from a path the user gives; without them LPIPS is reported as
+unavailable (None plus the reason), never replaced by a different network.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 
 def to_unit(images: np.ndarray) -> torch.Tensor:
@@ -29,31 +29,18 @@ def mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return 10.0 * torch.log10(1.0 / mse(a, b).clamp_min(1e-10))
+    """Per-image PSNR (dB) of (N, C, H, W) tensors in [0, 1]."""
+    from torchmetrics.functional.image import peak_signal_noise_ratio
 
-
-def _gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
-    g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :])[None, None]
+    return peak_signal_noise_ratio(a, b, data_range=1.0, reduction="none", dim=(1, 2, 3))
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Per-image SSIM of (N, C, H, W) tensors in [0, 1] (valid-window mean)."""
-    c1, c2 = 0.01**2, 0.03**2
-    channels = a.shape[1]
-    w = _gaussian_window().to(a).repeat(channels, 1, 1, 1)
+    """Per-image SSIM of (N, C, H, W) tensors in [0, 1]."""
+    from torchmetrics.functional.image import structural_similarity_index_measure
 
-    def blur(x):
-        return F.conv2d(x, w, groups=channels)
-
-    mu_a, mu_b = blur(a), blur(b)
-    var_a = blur(a * a) - mu_a**2
-    var_b = blur(b * b) - mu_b**2
-    cov = blur(a * b) - mu_a * mu_b
-    s = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2))
-    return s.flatten(1).mean(1)
+    return structural_similarity_index_measure(a, b, gaussian_kernel=True, sigma=1.5, kernel_size=11,
+                                               data_range=1.0, k1=0.01, k2=0.03, reduction="none")
 
 
 @dataclass

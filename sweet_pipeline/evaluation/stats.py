@@ -2,23 +2,17 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion (well behaved at 0 % and 100 %)."""
+def wilson_interval(successes: int, trials: int, alpha: float = 0.05) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (statsmodels; well behaved at 0 % and 100 %)."""
+    from statsmodels.stats.proportion import proportion_confint
+
     if trials == 0:
         return 0.0, 1.0
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    low, high = max(0.0, centre - half), min(1.0, centre + half)
-    # at 0 % / 100 % the bound is exactly 0 / 1; in floats centre + half can land a hair below 1,
-    # which put the rate outside its own interval (a negative error bar in the report's plot)
-    return (0.0 if successes == 0 else low), (1.0 if successes == trials else high)
+    low, high = proportion_confint(successes, trials, alpha=alpha, method="wilson")
+    return float(low), float(high)
 
 
 def success_table(results: list[dict]) -> list[dict]:
