@@ -44,23 +44,25 @@ def sweep_sampling_steps(args) -> None:
 def sweep_retrieval(args) -> None:
     """Held-out single-step edits (with the cue) of every task at each retrieval strength, beside the
     same editor from pure noise, identity and the retrieved keyframe itself (nearest training keyframe)."""
-    from benchmarks.planner_lora_steps import HeldOut
-    from sweet_pipeline.evaluation.keyframe_eval import metric_rows
+    from resources import ArtifactStore
+    from resources.artifacts import load_held_out
 
+    store = ArtifactStore(root=args.home) if args.home else ArtifactStore()
     planner = load_planner(artifact_dir("planner_base", None, args.home), artifact_dir("planner_lora", None, args.home))
-    if planner.exemplars is None:
-        raise SystemExit("the materialised planner_lora has no exemplar bank (re-materialise it: code version lora-3)")
+    if getattr(planner, "exemplars", None) is None:
+        raise SystemExit("the materialised planner_lora has no exemplar bank (a backend without retrieval, or a "
+                         "LoRA from before code version lora-3: re-materialise it)")
     strengths = [float(x) for x in args.retrieval_strengths.split(",")]
     print("| task | method | SSIM | PSNR | gripper px | object px | task-state px |\n|---|---|---|---|---|---|---|")
     for task in TASK_NAMES:
-        h = HeldOut(task, args.home)
-        nearest = planner.exemplars.nearest(h.source, h.prompts)
-        predictions = {"identity": h.source, "nearest training keyframe": nearest}
+        h, probe = load_held_out(store, task)
+        nearest = planner.exemplars.nearest(h.sources, h.prompts)
+        predictions = {"identity": h.sources, "nearest training keyframe": nearest}
         for strength in [0.0, *strengths]:
             planner.retrieval_strength = strength
             name = "from noise" if strength == 0 else f"retrieval strength {strength}"
-            predictions[name] = planner.edit_batch(h.source, h.prompts, h.cues, seed=0)
-        for r in metric_rows(predictions, h.target, h.points, h.closed, h.probe, h.size, task=task):
+            predictions[name] = h.edits(planner, seed=0)
+        for r in h.score(predictions, probe, task=task):
             print(f"| {task} | {r['method']} | {r['ssim']:.4f} | {r['psnr']:.2f} | {r['gripper_px']:.1f} | "
                   f"{r['object_px']:.1f} | {r['task_state_error']:.1f} |", flush=True)
 

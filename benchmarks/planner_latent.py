@@ -8,7 +8,9 @@ transitions) and scores single-step edits of every held-out transition against i
     python -m benchmarks.planner_latent --out /tmp/latent --autoencoder-steps 600 --base-steps 400 \\
         --latent-channels 8 --downsample 4
 
-Pictures (reconstructions, edits) go to --out; the numbers are printed as JSON.
+Pictures (reconstructions, edits) go to --out; the numbers are printed as JSON. The editor is built,
+trained, saved and loaded through the backend registry (kontext-tiny with its latent-mode options and
+the autoencoder trained here as ``autoencoder_weights``).
 """
 
 import argparse
@@ -19,7 +21,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from safetensors.torch import save_file
 
+from sweet_pipeline.backends import BackendSettings, load_planner, make_backend
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
 from sweet_pipeline.evaluation.metrics import keyframe_metrics
 from sweet_pipeline.keyframes.annotation_io import load_annotations
@@ -27,10 +31,7 @@ from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.paths import artifact_dir
 from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
-from sweet_pipeline.planner.kontext_tiny import KontextTiny, KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoder, TinyAutoencoderConfig
-from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import KontextTinyPlanner, add_lora
-from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
 from sweet_pipeline.planner.training import TrainConfig, from_model_space, to_model_space, train_editor
 from sweet_pipeline.tasks import TASK_NAMES
 
@@ -79,29 +80,34 @@ def main() -> None:
     _save_strip(out / "autoencoder.png", [np.concatenate(list(held[::12][:6]), 1),
                                           np.concatenate(list(recon[::12][:6]), 1)])
 
-    side = 128 // args.downsample
-    config = KontextTinyConfig(image_size=128, patch_size=max(1, side // 8), latent_channels=args.latent_channels,
-                               autoencoder=ae.config.to_dict())
-    model = KontextTiny(config)
-    model.autoencoder.load_state_dict(ae.state_dict())
-    text = MiniLMTextEncoder(max_tokens=config.text_tokens)
+    image_size = held.shape[1]  # the run's frame side
+    side = image_size // args.downsample
+    save_file(ae.state_dict(), str(out / "autoencoder.safetensors"))
+    backend = make_backend("planner", "kontext-tiny", BackendSettings(
+        image_size=image_size, inference_steps=8,
+        options={"patch_size": max(1, side // 8), "latent_channels": args.latent_channels,
+                 "autoencoder": ae.config.to_dict(), "autoencoder_weights": str(out / "autoencoder.safetensors")}))
     t0 = time.perf_counter()
-    train_editor(model, pairs.sample, text, TrainConfig(steps=args.base_steps, batch_size=16, lr=1e-3, warmup=100,
-                                                        checkpoint_every=100), out / "base")
+    backend.train_base(pairs.sample, TrainConfig(steps=args.base_steps, batch_size=16, lr=1e-3, warmup=100,
+                                                 checkpoint_every=100), out / "base")
+    base_dir, lora_dir = out / "base_model", None
+    base_dir.mkdir(exist_ok=True)
+    backend.save_base(base_dir)
     if args.lora_steps:
-        add_lora(model)
         lora_data = MixedSampler([TransitionSampler(*transitions[t], arrow_dropout=0.5) for t in TASK_NAMES])
-        train_editor(model, lora_data.sample, text, TrainConfig(steps=args.lora_steps, batch_size=16, lr=1e-3,
-                                                                warmup=20, seed=1, checkpoint_every=50), out / "lora")
+        lora_config = TrainConfig(steps=args.lora_steps, batch_size=16, lr=1e-3, warmup=20, seed=1, checkpoint_every=50)
+        backend.train_lora(base_dir, lora_data.sample, lora_config, out / "lora")
+        lora_dir = out / "lora_model"
+        lora_dir.mkdir(exist_ok=True)
+        backend.save_lora(lora_dir)
     report["editor_seconds"] = time.perf_counter() - t0
-    planner = KontextTinyPlanner(model.eval(), text)
+    planners = {steps: load_planner(base_dir, lora_dir, num_steps=steps) for steps in (2, 8)}
     for task, (arrays, infos) in transitions.items():
         ks = [k for k, i in enumerate(infos) if i.split == "heldout"]
         cues = [ArrowCue.of_transition(infos[k]) for k in ks]
         src, tgt = arrays["source_frames"][ks], arrays["target_frames"][ks]
         row = {"identity_ssim": keyframe_metrics(src, tgt)["ssim"]}
-        for steps in (2, 8):
-            planner.num_steps = steps
+        for steps, planner in planners.items():
             edits = planner.edit_batch(src, [infos[k].prompt for k in ks], cues, seed=0)
             m = keyframe_metrics(edits, tgt)
             row[f"ssim_{steps}_steps"], row[f"psnr_{steps}_steps"] = m["ssim"], m["psnr"]

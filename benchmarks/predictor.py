@@ -48,8 +48,6 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
     train_predictor,
 )
 
-EVAL_SEED_BASE = 910_000  # = assets.closed_loop.EVAL_SEED_BASE
-
 
 def _episodes(task: str, home: str | None, split: str):
     episodes = read_episodes(artifact_dir("raw_episodes", task, home) / "dataset", task)
@@ -115,6 +113,8 @@ def main() -> None:
                    "diffusion noise (the profile's predictor_seed; default 0): rerun with others to see how "
                    "much of a difference between two configurations is training noise")
     p.add_argument("--trials", type=int, default=20, help="closed-loop seeds (default 20; 0 skips)")
+    p.add_argument("--eval-seed-base", type=int, default=None, help="first closed-loop reset seed (default: the "
+                   "profile's eval_seed_base, 910000; use a block nothing was tuned on for a figure you report)")
     p.add_argument("--workers", type=int, default=2, help="trial processes (default 2)")
     p.add_argument("--lora", default=None, help="planner LoRA directory of the generated targets (default: the "
                    "materialised planner_lora)")
@@ -176,8 +176,12 @@ def main() -> None:
         eps, anns = _episodes(args.task, args.home, split)
         report[f"offline_{split}"] = offline_mae(policy, eps[:3], anns[:3])
     if args.trials:
+        from resources import load_profile
+
+        seed_base = args.eval_seed_base if args.eval_seed_base is not None else load_profile().eval_seed_base
+        report["eval_seeds"] = [seed_base, seed_base + args.trials - 1]
         t0 = time.perf_counter()
-        results = evaluate(args.task, 128, {"real": str(model_dir)}, [EVAL_SEED_BASE + i for i in range(args.trials)],
+        results = evaluate(args.task, 128, {"real": str(model_dir)}, [seed_base + i for i in range(args.trials)],
                            lambda s: [TrialSpec("real", "generated"), TrialSpec("real", "real")]
                            + ([TrialSpec("real", "generated", "feedback")] if args.feedback else []),
                            planner_dirs=(str(artifact_dir("planner_base", None, args.home)),

@@ -118,6 +118,19 @@ def load_task_triplets(store: ArtifactStore, task: str):
     return load_triplets(store.path(ARROWS, task))
 
 
+def load_held_out(store: ArtifactStore, task: str, with_images: bool = False):
+    """(HeldOutSet, task-state probe) of one task: what every held-out planner table is scored against.
+    ``with_images`` also returns the episodes' frames (the planner asset plans from them)."""
+    from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
+    from sweet_pipeline.evaluation.probe import load_probe
+
+    arrays, infos = load_task_triplets(store, task)
+    meta = load_dataset_meta(store, task)
+    episodes = load_episodes(store, task, with_images=with_images)
+    held_out = HeldOutSet(arrays, infos, episodes, np.asarray(meta["camera_matrix"]), meta["image_size"])
+    return held_out, load_probe(store.path(PROBE, task))
+
+
 def planner_dirs(store: ArtifactStore) -> tuple[Path, Path]:
     """(planner_base, planner_lora) directories: what ``sweet_pipeline.backends.load_planner`` reads."""
     return store.path(BASE, None), store.path(LORA, None)

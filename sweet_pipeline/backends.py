@@ -92,15 +92,17 @@ class PlannerBackend(EditorBackend):
     supports_retrieval: ClassVar[bool] = False
 
     @abstractmethod
-    def train_base(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None) -> dict:
-        """Train (or, for a pretrained base, only reference) the base editor; the training summary."""
+    def train_base(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None,
+                   on_step: Callable[[int], None] | None = None) -> dict:
+        """Train (or, for a pretrained base, only reference) the base editor; the training summary.
+        ``on_step(step)`` runs after every optimiser step (the benchmarks score intermediate models)."""
 
     @abstractmethod
     def save_base(self, directory: Path) -> None: ...
 
     @abstractmethod
     def train_lora(self, base_dir: Path, sample_batch: Callable, train_config, checkpoint_dir: Path,
-                   log=None) -> dict: ...
+                   log=None, on_step: Callable[[int], None] | None = None) -> dict: ...
 
     @abstractmethod
     def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None: ...
@@ -112,7 +114,8 @@ class VideoBackend(EditorBackend):
     kind = "video"
 
     @abstractmethod
-    def train(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None) -> dict: ...
+    def train(self, sample_batch: Callable, train_config, checkpoint_dir: Path, log=None,
+              on_step: Callable[[int], None] | None = None) -> dict: ...
 
     @abstractmethod
     def save(self, directory: Path) -> None: ...

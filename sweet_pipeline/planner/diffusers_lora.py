@@ -110,7 +110,7 @@ class LocalDiffusersLora:
     def _planner(cls, config, device: str):
         return cls.planner_class(cls.pipeline_loader(config.model_path, getattr(torch, config.dtype), device), config)
 
-    def _train_lora(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+    def _train_lora(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
         """LoRA on the DiT, trained by the editor's resumable loop on batches resized to the backend's side."""
         from sweet_pipeline.backends import resize_frames
         from sweet_pipeline.planner.training import train_editor
@@ -124,7 +124,8 @@ class LocalDiffusersLora:
             return self.planner.training_loss(resize_frames(batch.condition, size), resize_frames(batch.target, size),
                                               batch.prompts, generator=generator)
 
-        return train_editor(self.module, sample_batch, None, train_config, checkpoint_dir, log=log, loss_fn=loss)
+        return train_editor(self.module, sample_batch, None, train_config, checkpoint_dir, log=log, loss_fn=loss,
+                            on_step=on_step)
 
     def _weights_reference(self) -> dict:
         """Where the local weights are, the configuration they are used with, and their fingerprint."""

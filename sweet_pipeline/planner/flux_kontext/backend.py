@@ -27,7 +27,7 @@ class FluxKontextBackend(LocalDiffusersLora, PlannerBackend):
                                            "num_inference_steps": settings.inference_steps, **settings.options})
         self.planner: FluxKontextPlanner | None = None
 
-    def train_base(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+    def train_base(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
         if log:
             log(f"flux-kontext: the base editor is {self.weights_name} at {self.config.model_path} (not trained here)")
         return {"losses": [], "seconds": 0.0, "total_seconds": 0.0, "resumed_from": 0, "steps_done": 0}
@@ -35,8 +35,9 @@ class FluxKontextBackend(LocalDiffusersLora, PlannerBackend):
     def save_base(self, directory: Path) -> None:
         self._write_backend_file(directory, **self._weights_reference())
 
-    def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
-        return self._train_lora(sample_batch, train_config, checkpoint_dir, log)
+    def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None,
+                   on_step=None) -> dict:
+        return self._train_lora(sample_batch, train_config, checkpoint_dir, log, on_step)
 
     def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None:
         if retrieval_strength:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from safetensors.torch import load_file
+
 from sweet_pipeline.backends import BackendSettings, PlannerBackend, tiny_patch_size
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import KontextTiny
@@ -28,23 +30,30 @@ class KontextTinyBackend(PlannerBackend):
         if settings.device != "cpu":
             raise ValueError("kontext-tiny is the CPU backend (device 'cpu'); on a GPU use flux-kontext")
         size = settings.image_size
+        options = dict(settings.options)
+        # latent mode: a pretrained autoencoder's safetensors (benchmarks.planner_latent trains one)
+        self.autoencoder_weights = options.pop("autoencoder_weights", None)
+        if self.autoencoder_weights and not options.get("latent_channels"):
+            raise ValueError("kontext-tiny option autoencoder_weights needs latent_channels > 0 (latent mode)")
         # options override any field
         self.model_config = KontextTinyConfig(**{"image_size": size, "patch_size": tiny_patch_size(size),
-                                                 "num_inference_steps": settings.inference_steps,
-                                                 **settings.options})
+                                                 "num_inference_steps": settings.inference_steps, **options})
 
-    def train_base(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+    def train_base(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
         self.module = KontextTiny(self.model_config)
-        return self._train(sample_batch, train_config, checkpoint_dir, log)
+        if self.autoencoder_weights:
+            self.module.autoencoder.load_state_dict(load_file(self.autoencoder_weights))
+        return self._train(sample_batch, train_config, checkpoint_dir, log, on_step)
 
     def save_base(self, directory: Path) -> None:
         save_base(self.module, directory)
         self._write_backend_file(directory)
 
-    def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+    def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None,
+                   on_step=None) -> dict:
         self.module = load_base(base_dir)
         add_lora(self.module)
-        return self._train(sample_batch, train_config, checkpoint_dir, log)
+        return self._train(sample_batch, train_config, checkpoint_dir, log, on_step)
 
     def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None:
         save_lora(self.module, directory)
@@ -52,9 +61,9 @@ class KontextTinyBackend(PlannerBackend):
             exemplars.save(directory, retrieval_strength)
         self._write_backend_file(directory)
 
-    def _train(self, sample_batch, train_config, checkpoint_dir: Path, log) -> dict:
+    def _train(self, sample_batch, train_config, checkpoint_dir: Path, log, on_step) -> dict:
         text = MiniLMTextEncoder(max_tokens=self.module.config.text_tokens)
-        return train_editor(self.module, sample_batch, text, train_config, checkpoint_dir, log=log)
+        return train_editor(self.module, sample_batch, text, train_config, checkpoint_dir, log=log, on_step=on_step)
 
     @classmethod
     def load(cls, base_dir: Path, lora_dir: Path | None, *, device: str = "cpu", num_steps: int | None = None,

@@ -25,8 +25,8 @@ class WanTI2VBackend(LocalDiffusersLora, VideoBackend):
                                        "num_inference_steps": settings.inference_steps, **settings.options})
         self.planner: WanTI2VPlanner | None = None
 
-    def train(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
-        return self._train_lora(sample_batch, train_config, checkpoint_dir, log)
+    def train(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
+        return self._train_lora(sample_batch, train_config, checkpoint_dir, log, on_step)
 
     def save(self, directory: Path) -> None:
         self.planner.save_lora(directory)

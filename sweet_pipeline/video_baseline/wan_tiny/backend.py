@@ -24,10 +24,10 @@ class WanTinyBackend(VideoBackend):
                                              "clip_frames": settings.clip_frames,
                                              "num_inference_steps": settings.inference_steps, **settings.options})
 
-    def train(self, sample_batch, train_config, checkpoint_dir: Path, log=None) -> dict:
+    def train(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
         self.module = WanTiny(self.model_config)
         text = MiniLMTextEncoder(max_tokens=self.module.config.text_tokens)
-        return train_editor(self.module, sample_batch, text, train_config, checkpoint_dir, log=log)
+        return train_editor(self.module, sample_batch, text, train_config, checkpoint_dir, log=log, on_step=on_step)
 
     def save(self, directory: Path) -> None:
         save_wan_tiny(self.module, directory)
