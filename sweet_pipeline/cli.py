@@ -12,36 +12,79 @@ import argparse
 import sys
 from pathlib import Path
 
+from sweet_pipeline.errors import InputError, reading
 from sweet_pipeline.tasks import TASK_NAMES
+
+MAX_IMAGE_SIDE = 4096  # sweet plan: larger inputs are refused from their header, before decoding
+MAX_IMAGE_PIXELS = MAX_IMAGE_SIDE * MAX_IMAGE_SIDE
+
+
+def bounded_int(low: int, high: int | None = None):
+    """argparse type: an integer in [low, high] (high None = unbounded)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from exc
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"{value} is outside [{low}, {high if high is not None else 'inf'}]")
+        return value
+    return parse
+
+
+def bounded_float(low: float, high: float):
+    """argparse type: a finite number in [low, high]."""
+    def parse(text: str) -> float:
+        import math
+
+        try:
+            value = float(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from exc
+        if not math.isfinite(value) or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text} is not a finite number in [{low}, {high}]")
+        return value
+    return parse
+
+
+IMAGE_SIZE = bounded_int(32, 1024)
+THREADS = bounded_int(1, 256)
+SEED = bounded_int(0, 2**32 - 1)
 
 
 def _import_robomimic(args: argparse.Namespace) -> int:
+    import shutil
+
     from sweet_pipeline.data.lerobot_io import write_episodes
-    from sweet_pipeline.data.robomimic import import_robomimic, list_demos
+    from sweet_pipeline.data.robomimic import check_task, import_robomimic, list_demos
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
 
     spec = get_task_spec(args.task)
-    out = Path(args.out)
+    source, out = Path(args.file), Path(args.out)
     if out.exists():
-        print(f"error: {out} exists; choose a new --out directory", file=sys.stderr)
-        return 2
-    demos = list_demos(Path(args.file))
+        raise InputError(out, "exists; choose a new --out directory", field="--out")
+    if not source.is_file():
+        raise InputError(source, "no such file (a robomimic HDF5 file)")
+    with reading(source, "robomimic HDF5 file"):
+        demos = list_demos(source)
+        check_task(source, spec)
     if args.max_demos:
         demos = demos[: args.max_demos]
     sim = make_env(spec, args.image_size)
     tmp = out.with_name(f".{out.name}.partial")
-    if tmp.exists():
-        import shutil
-
-        shutil.rmtree(tmp)
-    count = write_episodes(
-        import_robomimic(Path(args.file), spec, args.image_size, demos=demos, sim=sim), tmp,
-        repo_id=args.repo_id or f"sweet/{spec.name}-robomimic", task_text=spec.task_text,
-        extra_meta={"task": spec.name, "camera_matrix": sim.camera_matrix(args.image_size),
-                    "image_size": args.image_size, "camera": "agentview", "imported_from": str(args.file)},
-    )
-    tmp.rename(out)  # only a finished dataset appears under --out
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        with reading(source, "robomimic HDF5 file"):
+            count = write_episodes(
+                import_robomimic(source, spec, args.image_size, demos=demos, sim=sim), tmp,
+                repo_id=args.repo_id or f"sweet/{spec.name}-robomimic", task_text=spec.task_text,
+                extra_meta={"task": spec.name, "camera_matrix": sim.camera_matrix(args.image_size),
+                            "image_size": args.image_size, "camera": "agentview", "imported_from": str(source)},
+            )
+        tmp.rename(out)  # only a finished dataset appears under --out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # nothing partial is left behind, whatever happened
     print(f"wrote {count} episodes of task {spec.name} to {out}")
     return 0
 
@@ -51,36 +94,80 @@ def _import_release_annotations(args: argparse.Namespace) -> int:
 
     from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
     from sweet_pipeline.keyframes.annotate import EpisodeAnnotation, build_transitions, gripper_image_points
-    from sweet_pipeline.keyframes.annotation_io import load_release_annotations, save_annotations
+    from sweet_pipeline.keyframes.annotation_io import AnnotationError, load_release_annotations, save_annotations
     from sweet_pipeline.tasks import get_task_spec
 
     spec = get_task_spec(args.task)
-    episodes = {e.meta["episode_index"]: e for e in read_episodes(Path(args.dataset), spec.name, with_images=False)}
-    spans = load_release_annotations(Path(args.file), {i: len(e) for i, e in episodes.items()})
-    meta = read_sweet_meta(Path(args.dataset))
+    dataset, out, source = Path(args.dataset), Path(args.out), Path(args.file)
+    if out.is_dir():
+        raise InputError(out, "is a directory; --out names the annotation file to write", field="--out")
+    with reading(dataset, "episode dataset"):
+        meta = read_sweet_meta(dataset)
+    if meta.get("task") != spec.name:
+        raise InputError(dataset, f"dataset of task {meta.get('task')!r}, but --task {spec.name!r}: its prompts "
+                         "would not describe its frames", field="meta/sweet.json task")
+    with reading(dataset, "episode dataset"):
+        episodes = {e.meta["episode_index"]: e for e in read_episodes(dataset, spec.name, with_images=False)}
+    spans = load_release_annotations(source, {i: len(e) for i, e in episodes.items()})
     camera = np.asarray(meta["camera_matrix"])
     annotations = []
     for ep, rows in sorted(spans.items()):
         if ep not in episodes:
-            print(f"error: {args.file}: episode {ep}: not in dataset {args.dataset}", file=sys.stderr)
-            return 2
+            raise AnnotationError(source, ep, "episode", f"not in dataset {dataset}")
+        if len(rows) != spec.editing_horizon:
+            raise AnnotationError(source, ep, "transitions", f"{len(rows)} transitions; task {spec.name!r} has "
+                                  f"{spec.editing_horizon} subtasks ({', '.join(k.text for k in spec.keyframes)})")
         episode = episodes[ep]
-        keyframes = [rows[0][0]] + [end for _, end, _ in rows]
+        keyframes = [rows[0][0]] + [end for _, end, _ in rows]  # the chain (load_release_annotations checked it)
         points = gripper_image_points(episode, camera, meta["image_size"])
         transitions = build_transitions(spec, episode, keyframes, points, texts=[p for _, _, p in rows])
         annotations.append(EpisodeAnnotation(task=spec.name, episode_index=ep, seed=episode.seed,
-                                             num_frames=len(episode), transitions=transitions, source=str(args.file)))
-    save_annotations(Path(args.out), spec.name, annotations)
-    print(f"wrote {len(annotations)} annotated episodes to {args.out}")
+                                             num_frames=len(episode), transitions=transitions, source=str(source)))
+    previous = _describe_existing_annotations(out)
+    save_annotations(out, spec.name, annotations)
+    if previous:
+        print(f"note: replaced {out} ({previous}) with {len(annotations)} annotated episodes", file=sys.stderr)
+    print(f"wrote {len(annotations)} annotated episodes to {out}")
     return 0
 
 
-def _parse_arrow(text: str, size: int) -> tuple[float, float, float, float]:
+def _describe_existing_annotations(path: Path) -> str | None:
+    """What an existing output file held, so that replacing it is said out loud."""
+    if not path.exists():
+        return None
     try:
-        x1, y1, x2, y2 = (float(v) for v in text.split(","))
+        import json
+
+        return f"{len(json.loads(path.read_text()).get('episodes', []))} annotated episodes before"
+    except (OSError, ValueError, AttributeError):
+        return "a file that was not a readable annotation file"
+
+
+def _parse_arrow(text: str, size: int) -> tuple[float, float, float, float]:
+    import math
+
+    try:
+        values = [float(v) for v in text.split(",")]
     except ValueError as exc:
-        raise ValueError(f"--arrow {text!r}: expected x1,y1,x2,y2 (pixels of the input image)") from exc
+        raise InputError("--arrow", f"{text!r}: expected x1,y1,x2,y2 (pixels of the input image)") from exc
+    if len(values) != 4:
+        raise InputError("--arrow", f"{text!r}: expected 4 numbers x1,y1,x2,y2, got {len(values)}")
+    if not all(math.isfinite(v) and 0 <= v <= size for v in values):
+        raise InputError("--arrow", f"{text!r}: every coordinate must be a finite pixel position inside the "
+                         f"{size} x {size} image")
+    x1, y1, x2, y2 = values
     return (x1 / size, y1 / size, x2 / size, y2 / size)
+
+
+def _image_header(path: Path) -> tuple[int, int]:
+    """(width, height) from the file header, without decoding the pixels."""
+    from PIL import Image
+
+    if not path.is_file():
+        raise InputError(path, "no such image file", field="--image")
+    with reading(path, "image (PNG/JPEG)", field="--image"):
+        with Image.open(path) as img:
+            return img.size
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -95,24 +182,30 @@ def _plan(args: argparse.Namespace) -> int:
     from sweet_pipeline.tasks import get_task_spec
 
     spec = get_task_spec(args.task)
-    frame = cv2.imread(args.image, cv2.IMREAD_COLOR)
-    if frame is None:
-        print(f"error: {args.image}: not a readable image", file=sys.stderr)
-        return 2
-    frame = np.ascontiguousarray(frame[:, :, ::-1])
+    image = Path(args.image)
+    # everything that can be checked is checked before the image is decoded or a model is loaded
+    w, h = _image_header(image)
+    if w * h > MAX_IMAGE_PIXELS or max(w, h) > MAX_IMAGE_SIDE:
+        raise InputError(image, f"{w} x {h} pixels; at most {MAX_IMAGE_SIDE} x {MAX_IMAGE_SIDE} (the planner works "
+                         "at a few hundred pixels)", field="--image")
+    if h != w:
+        raise InputError(image, f"the planner edits square frames, got {w} x {h}", field="--image")
+    arrows = [_parse_arrow(a, w) for a in args.arrow]
+    steps = from_user_points(spec, arrows, args.text)
     base = Path(args.planner) if args.planner else artifact_dir("planner_base")
     lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
     if not (base / "backend.json").exists():
-        print(f"error: no planner at {base}; materialise planner_base (make run) or pass --planner", file=sys.stderr)
-        return 2
-    planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
-                           num_steps=args.steps, retrieval_strength=args.retrieval_strength)
+        raise InputError(base, "no planner here; materialise planner_base (make run) or pass --planner",
+                         field="--planner")
+    with reading(image, "image (PNG/JPEG)", field="--image"):
+        frame = cv2.imread(str(image), cv2.IMREAD_COLOR)
+    if frame is None:
+        raise InputError(image, "not a readable image (PNG/JPEG)", field="--image")
+    frame = np.ascontiguousarray(frame[:, :, ::-1])
+    with reading(base, "planner directory", field="--planner"):
+        planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
+                               num_steps=args.steps, retrieval_strength=args.retrieval_strength)
     size = planner.image_size
-    h, w = frame.shape[:2]
-    if h != w:
-        print(f"error: {args.image}: the planner edits square frames, got {w}x{h}", file=sys.stderr)
-        return 2
-    steps = from_user_points(spec, [_parse_arrow(a, w) for a in args.arrow], args.text)
     o0 = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA) if w != size else frame
     keyframes = plan(planner, o0, steps, seed=args.seed)
     shown = [keyframes[0] if steps[0].arrow is None else draw_cue(keyframes[0], steps[0].arrow.start_point,
@@ -141,7 +234,11 @@ def _rollout(args: argparse.Namespace) -> int:
     spec = get_task_spec(args.task)
     predictor_dir = Path(args.predictor) if args.predictor else artifact_dir("trained_predictor",
                                                                              f"{args.task}|{args.variant}")
-    policy = GoalPolicy.from_pretrained(predictor_dir, device=args.device)
+    if not (predictor_dir / "config.json").is_file():
+        raise InputError(predictor_dir, "not a saved predictor (no config.json); materialise trained_predictor or "
+                         "pass --predictor", field="--predictor")
+    with reading(predictor_dir, "saved predictor directory (lerobot format)", field="--predictor"):
+        policy = GoalPolicy.from_pretrained(predictor_dir, device=args.device)
     if args.sampler:
         policy.set_sampler(args.sampler, args.sampler_steps)
     planner = None
@@ -149,10 +246,10 @@ def _rollout(args: argparse.Namespace) -> int:
         base = Path(args.planner) if args.planner else artifact_dir("planner_base")
         lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
         if not (base / "backend.json").exists():
-            print(f"error: no planner at {base}; materialise planner_base or pass --planner", file=sys.stderr)
-            return 2
-        planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
-                               retrieval_strength=args.retrieval_strength)
+            raise InputError(base, "no planner here; materialise planner_base or pass --planner", field="--planner")
+        with reading(base, "planner directory", field="--planner"):
+            planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
+                                   retrieval_strength=args.retrieval_strength)
     sim = make_env(spec, args.image_size)
     result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
                        video=Path(args.video) if args.video else None, expert_noise=args.expert_noise,
@@ -173,6 +270,8 @@ RETRIEVAL_HELP = ("start each edit from the nearest same-prompt training keyfram
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sweet", description="SWEET pipeline tools (the Dagster graph runs "
                                      "with `dagster dev` or `make run`).")
+    parser.add_argument("--debug", action="store_true", help="show the Python traceback of an error instead of "
+                        "the one-line message")
     verbs = parser.add_subparsers(dest="verb", required=True)
 
     imp = verbs.add_parser("import", help="import demonstrations from another format")
@@ -185,8 +284,10 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("file", help="robomimic HDF5 file (data/demo_N/{states,actions}, data.attrs['env_args'])")
     rm.add_argument("--task", required=True, choices=TASK_NAMES, help="task spec the file must match")
     rm.add_argument("--out", required=True, help="output dataset directory (must not exist)")
-    rm.add_argument("--image-size", type=int, default=128, help="rendered agentview side in pixels (default 128)")
-    rm.add_argument("--max-demos", type=int, default=0, help="import only the first N demos (default: all)")
+    rm.add_argument("--image-size", type=IMAGE_SIZE, default=128,
+                    help="rendered agentview side in pixels, 32-1024 (default 128)")
+    rm.add_argument("--max-demos", type=bounded_int(0), default=0,
+                    help="import only the first N demos (default 0: all)")
     rm.add_argument("--repo-id", default=None, help="LeRobot repo id written into the metadata "
                     "(default sweet/<task>-robomimic)")
     rm.set_defaults(func=_import_robomimic)
@@ -223,10 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
                     help="where the planner runs (default cpu; flux-kontext wants cuda)")
     pl.add_argument("--lora", default=None, help="planner LoRA directory (default: latest materialised planner_lora)")
-    pl.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    pl.add_argument("--steps", type=int, default=None, help="denoising steps per edit from pure noise (default: "
+    pl.add_argument("--seed", type=SEED, default=0, help="sampling seed (default 0)")
+    pl.add_argument("--steps", type=bounded_int(1, 1000), default=None,
+                    help="denoising steps per edit from pure noise, 1-1000 (default: "
                     "the model's; retrieval-initialised edits run that fraction of them)")
-    pl.add_argument("--retrieval-strength", type=float, default=None, help=RETRIEVAL_HELP)
+    pl.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
     pl.set_defaults(func=_plan)
 
     ro = verbs.add_parser(
@@ -237,14 +339,14 @@ def build_parser() -> argparse.ArgumentParser:
         "the last subgoal) and the endpoint MSE; exit status 0 on success, 1 on failure.",
     )
     ro.add_argument("--task", required=True, choices=TASK_NAMES, help="task to run")
-    ro.add_argument("--seed", type=int, required=True, help="reset seed (held-out seeds start at 900000)")
+    ro.add_argument("--seed", type=SEED, required=True, help="reset seed (held-out seeds start at 900000)")
     ro.add_argument("--predictor", default=None, help="saved predictor directory (lerobot format; default: the "
                     "latest materialised trained_predictor of --task and --variant under $SWEET_HOME)")
     ro.add_argument("--variant", default="mix", choices=["real", "gen", "mix"],
                     help="which materialised predictor to use when --predictor is not given (default mix)")
     ro.add_argument("--planner", default=None, help="planner base directory (default: latest planner_base)")
     ro.add_argument("--lora", default=None, help="planner LoRA directory (default: latest planner_lora)")
-    ro.add_argument("--retrieval-strength", type=float, default=None, help=RETRIEVAL_HELP)
+    ro.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
     ro.add_argument("--target", default="generated", choices=["generated", "real"],
                     help="track the planner's keyframes (generated, default) or the expert's (real)")
     ro.add_argument("--mode", default="one-shot", choices=["one-shot", "feedback"],
@@ -255,13 +357,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "computed from the object and target poses (the user-specified mode), or none (language only)")
     ro.add_argument("--video", default=None, help="write an MP4 of the agentview camera with the target keyframe "
                     "beside it")
-    ro.add_argument("--image-size", type=int, default=128, help="camera side in pixels; must be the planner's "
+    ro.add_argument("--image-size", type=IMAGE_SIZE, default=128, help="camera side in pixels; must be the planner's "
                     "(default 128)")
     ro.add_argument("--sampler", default=None, choices=["ddim", "ddpm"], help="override the predictor's sampler")
-    ro.add_argument("--sampler-steps", type=int, default=None, help="DDIM steps when --sampler ddim")
-    ro.add_argument("--expert-noise", type=float, default=0.08, help="noise of the expert run that gives the "
+    ro.add_argument("--sampler-steps", type=bounded_int(1, 1000), default=None, help="DDIM steps when --sampler ddim")
+    ro.add_argument("--expert-noise", type=bounded_float(0.0, 1.0), default=0.08,
+                    help="noise of the expert run that gives the "
                     "seed's real keyframes and cues (default 0.08, as the demonstrations)")
-    ro.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ro.add_argument("--threads", type=THREADS, default=2, help="torch CPU threads, 1-256 (default 2)")
     ro.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
                     help="where the predictor and planner run (default cpu)")
     ro.set_defaults(func=_rollout)
@@ -272,8 +375,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (InputError, ValueError, FileNotFoundError, KeyError, OSError) as exc:
+        if args.debug:
+            raise
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"error: {message}", file=sys.stderr)
         return 2
 
 

@@ -84,7 +84,11 @@ def replay_demo(sim: SimEnv, path: Path, demo: str, image_size: int) -> Episode:
                                  f"shape {states.shape}, expected ({actions.shape[0]}, S): one state per action")
     if model_xml is not None:
         model_xml = model_xml.decode() if isinstance(model_xml, bytes) else str(model_xml)
-        sim.env.reset_from_xml_string(sim.env.edit_model_xml(model_xml))
+        try:
+            sim.env.reset_from_xml_string(sim.env.edit_model_xml(model_xml))
+        except Exception as exc:  # ElementTree's ParseError, MuJoCo's ValueError on a model it cannot compile
+            raise EpisodeFormatError(source, demo, f"data/{demo}.attrs['model_file']",
+                                     f"not a MuJoCo model robosuite can load ({type(exc).__name__}: {exc})") from exc
         disable_msaa(sim.env)
         expected_state = sim.flat_state().shape[0]
     if states.shape[1] != expected_state:

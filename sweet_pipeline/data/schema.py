@@ -6,16 +6,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sweet_pipeline.errors import InputError
+
 ACTION_DIM = 7
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz", "eef_qw", "finger_left", "finger_right"]
 
 
-class EpisodeFormatError(ValueError):
+class EpisodeFormatError(InputError):
     """Bad episode data; the message names the source file, the episode and the field."""
 
     def __init__(self, source: str, episode: str | int, field_name: str, problem: str) -> None:
-        super().__init__(f"{source}: episode {episode}: field {field_name!r}: {problem}")
-        self.source, self.episode, self.field_name = source, episode, field_name
+        super().__init__(source, problem, episode, field_name)
+        self.source, self.field_name = source, field_name
 
 
 @dataclass

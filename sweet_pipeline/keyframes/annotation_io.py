@@ -24,16 +24,17 @@ import os
 import re
 from pathlib import Path
 
+from sweet_pipeline.errors import InputError, reading
 from sweet_pipeline.keyframes.annotate import GRIPPER_TRANSITIONS, EpisodeAnnotation, Transition
 
 SCHEMA_ID = "sweet-annotations/1"
 
 
-class AnnotationError(ValueError):
+class AnnotationError(InputError):
     """Invalid annotation; names the file, the episode and the field."""
 
     def __init__(self, path: str | Path, episode: object, field_name: str, problem: str) -> None:
-        super().__init__(f"{path}: episode {episode}: field {field_name!r}: {problem}")
+        super().__init__(path, problem, episode, field_name)
 
 
 def _require(cond: bool, path, episode, field_name, problem) -> None:
@@ -70,8 +71,10 @@ def load_annotations(path: Path, num_frames: dict[int, int] | None = None) -> tu
     """Load and validate a ``sweet-annotations/1`` file; ``num_frames`` (episode -> length) adds the
     check that indices lie inside the episodes."""
     path = Path(path)
+    with reading(path, "annotation file"):
+        text = path.read_text()
     try:
-        payload = json.loads(path.read_text())
+        payload = json.loads(text)
     except json.JSONDecodeError as exc:
         raise AnnotationError(path, "-", "<file>", f"not valid JSON: {exc}") from exc
     _require(isinstance(payload, dict) and payload.get("schema") == SCHEMA_ID, path, "-", "schema",
@@ -83,6 +86,9 @@ def load_annotations(path: Path, num_frames: dict[int, int] | None = None) -> tu
         for key in ("episode_index", "num_frames", "transitions"):
             _require(key in ep, path, ep.get("episode_index", f"#{i}"), key, "missing")
         idx = ep["episode_index"]
+        _require(isinstance(idx, int) and not isinstance(idx, bool) and idx >= 0, path, idx, "episode_index",
+                 "must be a non-negative integer")
+        _require(idx not in {a.episode_index for a in out}, path, idx, "episode_index", "episode annotated twice")
         transitions = []
         for j, tr in enumerate(ep["transitions"]):
             for key in ("step", "start_frame", "end_frame", "text", "prompt", "gripper_transition", "cue",
@@ -121,23 +127,44 @@ def _pick(record: dict, kind: str, path, episode, j):
 
 
 def _episode_number(name) -> int:
+    """An episode index from an integer or a name ``N``, ``demo_N`` or ``episode_N``; anything else
+    (``1.0``, ``demo_1_b``, ``true``) is refused rather than guessed."""
+    if isinstance(name, bool):
+        raise ValueError(name)
     if isinstance(name, int):
+        if name < 0:
+            raise ValueError(name)
         return name
-    m = re.search(r"(\d+)$", str(name))
+    m = re.fullmatch(r"(?:demo_|episode_)?(\d+)", str(name))
     if not m:
         raise ValueError(name)
     return int(m.group(1))
 
 
+def _no_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
+    seen: dict = {}
+    for key, value in pairs:
+        if key in seen:
+            raise ValueError(f"key {key!r} appears twice")
+        seen[key] = value
+    return seen
+
+
 def load_release_annotations(
     path: Path, num_frames: dict[int, int] | None = None
 ) -> dict[int, list[tuple[int, int, str]]]:
-    """Read the authors' release-style file: episode -> [(start, end, prompt), ...], validated."""
+    """Read the authors' release-style file: episode -> [(start, end, prompt), ...], validated and kept
+    exactly: an episode named twice, a name that is not an episode number, or transitions that do not
+    chain (each starting where the previous ended, the keyframe chain the plan is made of) are refused."""
     path = Path(path)
+    with reading(path, "JSON annotation file"):
+        text = path.read_text()
     try:
-        payload = json.loads(path.read_text())
+        payload = json.loads(text, object_pairs_hook=_no_duplicate_keys)
     except json.JSONDecodeError as exc:
         raise AnnotationError(path, "-", "<file>", f"not valid JSON: {exc}") from exc
+    except ValueError as exc:  # a duplicate key: json would silently keep the last
+        raise AnnotationError(path, "-", "<file>", f"{exc} (each episode once)") from exc
     if isinstance(payload, dict):
         items = list(payload.items())
     elif isinstance(payload, list):
@@ -148,14 +175,22 @@ def load_release_annotations(
     else:
         raise AnnotationError(path, "-", "<file>", "expected a JSON object or list")
     out: dict[int, list[tuple[int, int, str]]] = {}
+    names: dict[int, object] = {}
     for name, records in items:
         try:
             ep = _episode_number(name)
         except ValueError as exc:
-            raise AnnotationError(path, name, "episode", "cannot read an episode number from the name") from exc
+            raise AnnotationError(path, name, "episode", "not an episode number (an integer, or demo_N / "
+                                  "episode_N)") from exc
+        if ep in out:
+            raise AnnotationError(path, name, "episode", f"episode {ep} is annotated twice (also as {names[ep]!r})")
         _require(isinstance(records, list) and records, path, name, "transitions", "expected a non-empty list")
         spans = [tuple(_pick(r, kind, path, name, j) for kind in ("start", "end", "prompt"))
                  for j, r in enumerate(records)]
         validate_transitions(path, name, spans, (num_frames or {}).get(ep))
-        out[ep] = spans
+        for j in range(1, len(spans)):
+            _require(spans[j][0] == spans[j - 1][1], path, name, f"transitions[{j}].start_frame",
+                     f"starts at {spans[j][0]}, the previous transition ends at {spans[j - 1][1]}: a plan is a "
+                     "chain of keyframes, so each subtask must start where the previous one ended")
+        out[ep], names[ep] = spans, name
     return out
