@@ -10,6 +10,7 @@ from dagster import (
     AssetCheckSpec,
     AssetExecutionContext,
     DataVersion,
+    Failure,
     MaterializeResult,
     MetadataValue,
     asset,
@@ -69,6 +70,9 @@ def keyframe_annotations(context: AssetExecutionContext, sweet_config: SweetConf
                          for a in reloaded if len(a.transitions) != spec.editing_horizon]
         except AnnotationError as exc:
             problems.append(str(exc))
+        if problems:  # blocking, and before the switch: the last good annotations stay in place
+            raise Failure(description=f"{task}: annotations fail their integrity check, the last good artifact is "
+                          f"kept: {'; '.join(problems[:5])}", metadata={"problems": MetadataValue.json(problems[:20])})
     cues = Counter(t.cue for a in annotations for t in a.transitions)
     colours = Counter(t.gripper_transition for a in annotations for t in a.transitions)
     gaps = [t.end_frame - t.start_frame for a in annotations for t in a.transitions]

@@ -11,6 +11,7 @@ Extra per-dataset facts (task name, camera matrix, image size, success rates) go
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -112,7 +113,10 @@ def read_sweet_meta(root: Path) -> dict:
 def update_sweet_meta(root: Path, **values) -> dict:
     meta = read_sweet_meta(root)
     meta.update(values)
-    (Path(root) / SWEET_META).write_text(json.dumps(meta, indent=2, default=_json_default))
+    path = Path(root) / SWEET_META
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(meta, indent=2, default=_json_default))
+    os.replace(tmp, path)  # never a half-written sweet.json
     return meta
 
 
