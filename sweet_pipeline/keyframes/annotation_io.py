@@ -47,7 +47,7 @@ def validate_transitions(path, episode, spans: list[tuple[int, int, str]], num_f
     previous_end = -1
     for i, (start, end, text) in enumerate(spans):
         where = f"transitions[{i}]"
-        _require(isinstance(start, int) and isinstance(end, int), path, episode, f"{where}.start_frame",
+        _require(_is_int(start) and _is_int(end), path, episode, f"{where}.start_frame",
                  f"frame indices must be integers, got {start!r}, {end!r}")
         _require(start >= 0, path, episode, f"{where}.start_frame", f"negative index {start}")
         _require(end > start, path, episode, f"{where}.end_frame", f"end {end} not after start {start}")
@@ -83,24 +83,36 @@ def load_annotations(path: Path, num_frames: dict[int, int] | None = None) -> tu
     _require(isinstance(payload.get("episodes"), list), path, "-", "episodes", "missing list of episodes")
     out = []
     for i, ep in enumerate(payload["episodes"]):
+        _require(isinstance(ep, dict), path, f"#{i}", "episodes", f"expected an object, got {type(ep).__name__}")
         for key in ("episode_index", "num_frames", "transitions"):
             _require(key in ep, path, ep.get("episode_index", f"#{i}"), key, "missing")
         idx = ep["episode_index"]
+        _require(isinstance(ep["transitions"], list), path, idx, "transitions", "expected a list")
+        _require(_is_int(ep["num_frames"]) and ep["num_frames"] > 0, path, idx, "num_frames",
+                 "must be a positive integer")
+        _require(_is_int(ep.get("seed", -1)), path, idx, "seed", "must be an integer")
         _require(isinstance(idx, int) and not isinstance(idx, bool) and idx >= 0, path, idx, "episode_index",
                  "must be a non-negative integer")
         _require(idx not in {a.episode_index for a in out}, path, idx, "episode_index", "episode annotated twice")
         transitions = []
         for j, tr in enumerate(ep["transitions"]):
-            for key in ("step", "start_frame", "end_frame", "text", "prompt", "gripper_transition", "cue",
-                        "start_point", "end_point"):
-                _require(key in tr, path, idx, f"transitions[{j}].{key}", "missing")
+            where = f"transitions[{j}]"
+            _require(isinstance(tr, dict), path, idx, where, f"expected an object, got {type(tr).__name__}")
+            for key in TRANSITION_FIELDS:
+                _require(key in tr, path, idx, f"{where}.{key}", "missing")
+            unknown = sorted(set(tr) - set(TRANSITION_FIELDS))
+            _require(not unknown, path, idx, f"{where}.{unknown[0] if unknown else ''}",
+                     f"unknown field (known: {', '.join(TRANSITION_FIELDS)})")
+            _require(_is_int(tr["step"]) and tr["step"] >= 1, path, idx, f"{where}.step", "must be an integer >= 1")
+            for key in ("text", "prompt"):
+                _require(isinstance(tr[key], str), path, idx, f"{where}.{key}", "must be a string")
             _require(tr["gripper_transition"] in GRIPPER_TRANSITIONS, path, idx,
                      f"transitions[{j}].gripper_transition", f"must be one of {GRIPPER_TRANSITIONS}")
             _require(tr["cue"] in ("arrow", "circle"), path, idx, f"transitions[{j}].cue", "must be arrow or circle")
             for key in ("start_point", "end_point"):
                 pt = tr[key]
-                _require(isinstance(pt, list | tuple) and len(pt) == 2, path, idx, f"transitions[{j}].{key}",
-                         "must be [x, y]")
+                _require(isinstance(pt, list | tuple) and len(pt) == 2 and all(_is_number(v) for v in pt), path,
+                         idx, f"transitions[{j}].{key}", "must be [x, y] (finite numbers)")
             transitions.append(Transition(**{**tr, "start_point": tuple(tr["start_point"]),
                                              "end_point": tuple(tr["end_point"])}))
         limit = num_frames.get(idx) if num_frames else ep["num_frames"]
@@ -109,6 +121,20 @@ def load_annotations(path: Path, num_frames: dict[int, int] | None = None) -> tu
                                      num_frames=ep["num_frames"], transitions=transitions,
                                      source=ep.get("source", str(path))))
     return payload["task"], out
+
+
+TRANSITION_FIELDS = ("step", "start_frame", "end_frame", "text", "prompt", "gripper_transition", "cue",
+                     "start_point", "end_point")
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    import math
+
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 _KEYS = {
@@ -185,6 +211,9 @@ def load_release_annotations(
         if ep in out:
             raise AnnotationError(path, name, "episode", f"episode {ep} is annotated twice (also as {names[ep]!r})")
         _require(isinstance(records, list) and records, path, name, "transitions", "expected a non-empty list")
+        for j, r in enumerate(records):
+            _require(isinstance(r, dict), path, name, f"transitions[{j}]", "expected an object with start, end and "
+                     f"prompt, got {type(r).__name__}")
         spans = [tuple(_pick(r, kind, path, name, j) for kind in ("start", "end", "prompt"))
                  for j, r in enumerate(records)]
         validate_transitions(path, name, spans, (num_frames or {}).get(ep))
