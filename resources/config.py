@@ -8,10 +8,10 @@ import os
 import tomllib
 import types
 from importlib import resources as importlib_resources
-from typing import Any
+from typing import Any, Literal
 
 from dagster import ConfigurableResource
-from pydantic import Field
+from pydantic import Field, ValidationError
 
 DEFAULT_PROFILE = "cpu"
 # Reset seeds: training episodes start at seed_base; evaluation draws from HELD_OUT_SEED_BASE on,
@@ -23,105 +23,115 @@ class SweetConfig(ConfigurableResource):
     """Sizes and seeds of one run. Every task constant lives in the task specs, not here."""
 
     profile: str = Field(default=DEFAULT_PROFILE, description="profile name (tiny, cpu, paper)")
-    episodes_per_task: int = Field(description="successful scripted demonstrations to keep per task")
+    episodes_per_task: int = Field(ge=1, description="successful scripted demonstrations to keep per task")
     task_episodes: dict[str, int] = Field(default={}, description="per-task override of episodes_per_task "
                                           "(e.g. more Lift demonstrations for the predictor)")
-    image_size: int = Field(description="agentview side in pixels (square), stored in the dataset")
-    heldout_per_task: int = Field(default=0, description="extra episodes from held-out seeds, for evaluation only")
-    seed_base: int = Field(default=1000, description="first reset seed of the training episodes")
-    max_attempts_factor: float = Field(default=1.5, description="give up after this many x episodes attempts")
-    expert_noise: float = Field(default=0.08, description="std of Gaussian noise on the expert's position action")
-    device: str = Field(default="cpu", description="where every model trains and runs: cpu or cuda")
+    image_size: int = Field(ge=32, le=1024, description="agentview side in pixels (square), stored in the dataset")
+    heldout_per_task: int = Field(ge=0, default=0,
+                                  description="extra episodes from held-out seeds, for evaluation only")
+    seed_base: int = Field(ge=0, default=1000, description="first reset seed of the training episodes")
+    max_attempts_factor: float = Field(ge=1, default=1.5, description="give up after this many x episodes attempts")
+    expert_noise: float = Field(ge=0, le=1, default=0.08,
+                                description="std of Gaussian noise on the expert's position action")
+    device: Literal["cpu", "cuda"] = Field(default="cpu", description="where every model trains and runs: cpu or cuda")
     planner_backend: str = Field(default="kontext-tiny", description="planner backend, by registered name "
                                  "(sweet_pipeline.backends.PLANNER_BACKENDS: kontext-tiny, flux-kontext)")
     planner_options: dict[str, Any] = Field(default={}, description="the planner backend's own configuration "
                                             "fields (its configuration dataclass, e.g. FluxKontextConfig: "
                                             "model_path, dtype, lora_rank, steps ...), passed through unchanged")
-    planner_image_size: int = Field(default=128, description="side the planner edits at (frames are resized)")
-    planner_base_steps: int = Field(default=700, description="base editor training steps (frame pairs)")
-    planner_lora_steps: int = Field(default=250, description="planner LoRA steps (keyframe transitions)")
-    planner_batch_size: int = Field(default=16, description="editor training batch size")
-    planner_lr: float = Field(default=1e-3, description="editor learning rate (base); LoRA uses lora_lr")
-    lora_lr: float = Field(default=1e-3, description="LoRA learning rate")
-    arrow_dropout: float = Field(default=0.5, description="probability of training an edit without its cue")
-    planner_inference_steps: int = Field(default=8, description="flow-matching Euler steps per edit")
-    planner_seed: int = Field(default=0, description="seed of training batches and of sampling noise")
-    planner_retrieval_strength: float = Field(default=0.3, description="kontext-tiny: start each edit from the "
+    planner_image_size: int = Field(ge=16, le=2048, default=128,
+                                    description="side the planner edits at (frames are resized)")
+    planner_base_steps: int = Field(ge=0, default=700, description="base editor training steps (frame pairs)")
+    planner_lora_steps: int = Field(ge=1, default=250, description="planner LoRA steps (keyframe transitions)")
+    planner_batch_size: int = Field(ge=1, default=16, description="editor training batch size")
+    planner_lr: float = Field(gt=0, le=1, default=1e-3, description="editor learning rate (base); LoRA uses lora_lr")
+    lora_lr: float = Field(gt=0, le=1, default=1e-3, description="LoRA learning rate")
+    arrow_dropout: float = Field(ge=0, le=1, default=0.5, description="probability of training an edit without its cue")
+    planner_inference_steps: int = Field(ge=1, le=1000, default=8, description="flow-matching Euler steps per edit")
+    planner_seed: int = Field(ge=0, default=0, description="seed of training batches and of sampling noise")
+    planner_retrieval_strength: float = Field(ge=0, le=1, default=0.3,
+                                              description="kontext-tiny: start each edit from the "
                                               "nearest same-prompt training keyframe noised to this flow time "
                                               "(SDEdit) instead of pure noise; 0 = from noise (the paper's). "
                                               "Stored with the LoRA with its exemplar bank (docs/BENCHMARKS.md)")
-    probe_steps: int = Field(default=600, description="task-state probe training steps")
-    torch_threads: int = Field(default=2, description="torch CPU threads for training")
+    probe_steps: int = Field(ge=1, default=600, description="task-state probe training steps")
+    torch_threads: int = Field(ge=1, le=256, default=2, description="torch CPU threads for training")
     lpips_weights: str | None = Field(default=None, description="AlexNet state dict for LPIPS; absent = LPIPS "
                                       "reported unavailable")
-    filter_background_psnr_min: float = Field(default=24.0, description="edit filter: PSNR (dB) floor outside "
+    filter_background_psnr_min: float = Field(ge=0, default=24.0, description="edit filter: PSNR (dB) floor outside "
                                               "the robot/object region (background distortion)")
-    filter_object_match_min: float = Field(default=0.5, description="edit filter: normalised cross-correlation "
+    filter_object_match_min: float = Field(ge=-1, le=1, default=0.5,
+                                           description="edit filter: normalised cross-correlation "
                                            "floor of the object's patch near its true position (disappearance)")
-    filter_robot_region_ratio_max: float = Field(default=0.8, description="edit filter: MSE(edit) / MSE(unedited "
+    filter_robot_region_ratio_max: float = Field(gt=0, default=0.8, description="edit filter: MSE(edit) / MSE(unedited "
                                                  "source) ceiling inside the robot/object region (robot "
                                                  "inconsistency: the edit must move the robot clearly closer)")
-    filter_robot_region_mse_max: float = Field(default=1.0, description="edit filter: absolute MSE ceiling inside "
+    filter_robot_region_mse_max: float = Field(gt=0, default=1.0,
+                                               description="edit filter: absolute MSE ceiling inside "
                                                "the robot/object region (robot inconsistency); 1.0 = off")
     edited_goal_sources: list[str] = Field(default=["single_step", "plan"], description="which planner outputs "
                                            "are candidate edited goals: single_step (the edit of the real source "
                                            "keyframe, the paper's) and/or plan (the keyframe of the successive plan "
                                            "from the episode's first frame, what the predictor sees at run time)")
-    filter_gripper_max: float = Field(default=0.1, description="edit filter: probe gripper-position error "
+    filter_gripper_max: float = Field(gt=0, default=0.1, description="edit filter: probe gripper-position error "
                                       "ceiling, fraction of the image side (wrong task state)")
-    filter_object_max: float = Field(default=0.2, description="edit filter: probe object-position error ceiling, "
+    filter_object_max: float = Field(gt=0, default=0.2, description="edit filter: probe object-position error ceiling, "
                                      "fraction of the image side (wrong task state)")
     filter_require_gripper_state: bool = Field(default=True, description="edit filter: the probe's open/closed "
                                                "reading of the edit must agree with the truth (wrong task state)")
-    chunk_stride: int = Field(default=8, description="window stride of training chunks inside keyframe intervals")
-    predictor_image_size: int = Field(default=84, description="side the predictor sees frames and goals at")
-    predictor_crop_ratio: float = Field(default=0.9, description="random crop (training) / centre crop "
+    chunk_stride: int = Field(ge=1, default=8, description="window stride of training chunks inside keyframe intervals")
+    predictor_image_size: int = Field(ge=16, le=1024, default=84,
+                                      description="side the predictor sees frames and goals at")
+    predictor_crop_ratio: float = Field(gt=0, le=1, default=0.9, description="random crop (training) / centre crop "
                                         "(inference) side as a fraction of the predictor image; 1 = no crop")
     predictor_down_dims: list[int] = Field(default=[64, 128, 256], description="U-Net widths of the predictor")
-    predictor_goal_resolution: int = Field(default=0, description="low-pass goal keyframes to this side before "
+    predictor_goal_resolution: int = Field(ge=0, default=0, description="low-pass goal keyframes to this side before "
                                            "the goal encoder (0: full detail)")
-    predictor_n_obs_steps: int = Field(default=1, description="observation frames per action chunk")
-    predictor_steps: int = Field(default=1200, description="predictor training steps per variant")
-    predictor_batch_size: int = Field(default=16, description="predictor training batch size")
-    predictor_lr: float = Field(default=1e-4, description="predictor AdamW learning rate")
-    predictor_ema_power: float = Field(default=0.0, description="EMA of the predictor's weights (Diffusion "
+    predictor_n_obs_steps: int = Field(ge=1, default=1, description="observation frames per action chunk")
+    predictor_steps: int = Field(ge=1, default=1200, description="predictor training steps per variant")
+    predictor_batch_size: int = Field(ge=1, default=16, description="predictor training batch size")
+    predictor_lr: float = Field(gt=0, le=1, default=1e-4, description="predictor AdamW learning rate")
+    predictor_ema_power: float = Field(ge=0, le=1, default=0.0, description="EMA of the predictor's weights (Diffusion "
                                        "Policy's warm-up schedule, decay 1 - (1 + step)^-power, at most 0.9999; "
                                        "0.75 is Diffusion Policy's); the saved policy carries the averaged "
                                        "weights; 0 = no EMA (measured no gain under the cosine schedule, "
                                        "docs/BENCHMARKS.md)")
-    predictor_prediction_type: str = Field(default="epsilon", description="what the U-Net predicts: epsilon "
+    predictor_prediction_type: Literal["epsilon", "sample"] = Field(default="epsilon",
+                                                                    description="what the U-Net predicts: epsilon "
                                            "(the paper) or sample (the clean action chunk)")
-    predictor_seed: int = Field(default=0, description="seed of predictor init, batches and diffusion noise")
-    predictor_sampler: str = Field(default="ddim", description="inference sampler: ddim or ddpm (100 steps)")
-    predictor_inference_steps: int = Field(default=10, description="DDIM steps per action chunk")
+    predictor_seed: int = Field(ge=0, default=0, description="seed of predictor init, batches and diffusion noise")
+    predictor_sampler: Literal["ddim", "ddpm"] = Field(default="ddim",
+                                                       description="inference sampler: ddim or ddpm (100 steps)")
+    predictor_inference_steps: int = Field(ge=1, le=1000, default=10, description="DDIM steps per action chunk")
     predictor_tasks: list[str] = Field(default=["lift"], description="tasks the predictor stage (training and "
                                        "closed-loop evaluation) runs on")
     predictor_snapshot_steps: list[int] = Field(default=[], description="training steps at which an intermediate "
                                                 "policy is kept, for the success-vs-training-step curve")
     predictor_snapshot_variants: list[str] = Field(default=["mix"], description="variants that keep snapshots")
-    eval_curve_trials: int = Field(default=10, description="seeds per snapshot for the success-vs-step curve "
+    eval_curve_trials: int = Field(ge=0, default=10, description="seeds per snapshot for the success-vs-step curve "
                                    "(Mix-trained, generated targets); 0 = no curve")
-    eval_seed_base: int = Field(default=HELD_OUT_SEED_BASE + 10_000, description="first reset seed of the "
+    eval_seed_base: int = Field(ge=0, default=HELD_OUT_SEED_BASE + 10_000, description="first reset seed of the "
                                 "closed-loop trials (held out from every training split and from the planner's "
                                 "held-out episodes); move it to a fresh block to report on seeds nothing was "
                                 "tuned on")
-    eval_trials: int = Field(default=50, description="closed-loop trials per (variant, target) cell")
-    eval_workers: int = Field(default=2, description="parallel trial processes (one per core)")
-    eval_videos: int = Field(default=2, description="trials per cell that write an MP4")
+    eval_trials: int = Field(ge=0, default=50, description="closed-loop trials per (variant, target) cell")
+    eval_workers: int = Field(ge=1, le=256, default=2, description="parallel trial processes (one per core)")
+    eval_videos: int = Field(ge=0, default=2, description="trials per cell that write an MP4")
     eval_feedback: bool = Field(default=True, description="also run the Mix predictor with feedback replanning")
     video_backend: str = Field(default="wan-tiny", description="video baseline backend, by registered name "
                                "(sweet_pipeline.backends.VIDEO_BACKENDS: wan-tiny, wan2.2-ti2v)")
     video_options: dict[str, Any] = Field(default={}, description="the video backend's own configuration fields "
                                           "(e.g. WanTI2VConfig: model_path, dtype, lora_rank ...)")
-    video_clip_frames: int = Field(default=5, description="frames per generated clip, condition frame included; "
+    video_clip_frames: int = Field(ge=2, default=5, description="frames per generated clip, condition frame included; "
                                    "the last is the keyframe")
     video_budget_seconds: float | None = Field(default=None, description="wan-tiny training wall-clock budget; "
                                                "unset = the planner's measured base + LoRA training seconds "
                                                "(the paper's controlled comparison)")
-    video_max_steps: int = Field(default=100_000, description="cap on wan-tiny training steps (the budget "
+    video_max_steps: int = Field(ge=1, default=100_000, description="cap on wan-tiny training steps (the budget "
                                  "normally ends training first)")
-    video_batch_size: int = Field(default=16, description="wan-tiny training batch size (clips)")
-    video_latency_plans: int = Field(default=4, description="held-out plans timed per method for seconds per plan")
+    video_batch_size: int = Field(ge=1, default=16, description="wan-tiny training batch size (clips)")
+    video_latency_plans: int = Field(ge=1, default=4,
+                                     description="held-out plans timed per method for seconds per plan")
     annotations_dir: str | None = Field(
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")
@@ -264,4 +274,11 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
     unknown = sorted(set(values) - set(SweetConfig.model_fields))
     if unknown:
         raise ValueError(f"profile {name!r}: unknown setting(s) {unknown} (see resources/config.py SweetConfig)")
-    return SweetConfig(profile=name, **values)
+    try:
+        return SweetConfig(profile=name, **values)
+    except ValidationError as err:
+        where = f"profile {name!r}" + (f" with SWEET_CONFIG={os.environ['SWEET_CONFIG']}"
+                                       if os.environ.get("SWEET_CONFIG") else "")
+        problems = "; ".join(f"setting {'.'.join(str(x) for x in e['loc'])} = {e.get('input')!r}: {e['msg']}"
+                             for e in err.errors())
+        raise ValueError(f"{where}: {problems}") from None

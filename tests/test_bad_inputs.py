@@ -188,8 +188,24 @@ def test_broken_model_folders_are_named(tmp_path, capsys):
     predictor = tmp_path / "predictor"
     predictor.mkdir()
     (predictor / "config.json").write_text('{"type": "diffusion", ')
-    refused(capsys, ["rollout", "--task", "lift", "--seed", "900000", "--predictor", predictor,
-                     "--target", "real"], predictor)
+    rollout = ["rollout", "--task", "lift", "--seed", "900000", "--predictor", predictor, "--target", "real"]
+    refused(capsys, rollout, predictor)
+
+
+def test_a_predictor_settings_file_without_down_dims_names_file_and_field(tmp_path, capsys):
+    """The review's case: 'error: 'down_dims'' named neither the file nor the field."""
+    from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
+    from sweet_pipeline.predictor.modeling_goal_diffusion import SETTINGS_FILE
+
+    predictor = tmp_path / "predictor"
+    predictor.mkdir()
+    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+        (predictor / name).write_text("{}")
+    settings = PredictorSettings().to_json()
+    del settings["down_dims"]
+    (predictor / SETTINGS_FILE).write_text(json.dumps({"settings": settings}))
+    refused(capsys, ["rollout", "--task", "lift", "--seed", "900000", "--predictor", predictor, "--target", "real"],
+            predictor / SETTINGS_FILE, "settings.down_dims")
 
 
 @pytest.mark.parametrize("option", [["--threads", "0"], ["--seed", "-3"], ["--expert-noise", "nan"],

@@ -15,6 +15,7 @@ import torch
 from tqdm import tqdm
 
 from sweet_pipeline.checkpointing import CHECKPOINT, checkpoint_tensors, optimizer_step, resume, save_checkpoint
+from sweet_pipeline.errors import InputError, reading
 from sweet_pipeline.predictor.configuration_goal_diffusion import (
     CURRENT_IMAGE,
     GOAL_IMAGE,
@@ -162,6 +163,31 @@ def save_predictor(directory: Path, policy, preprocessor, postprocessor, setting
     (directory / SETTINGS_FILE).write_text(json.dumps({"settings": settings.to_json(), **(extra or {})}, indent=1))
 
 
+def read_settings(path: Path) -> PredictorSettings:
+    """The ``PredictorSettings`` a predictor was saved with; a missing, unknown or mistyped field is an
+    ``InputError`` naming the file and the field."""
+    from dataclasses import fields
+
+    with reading(path, "predictor settings file (JSON)"):
+        raw = json.loads(Path(path).read_text())
+    if not isinstance(raw, dict) or not isinstance(raw.get("settings"), dict):
+        raise InputError(path, "expected an object with a 'settings' object", field="settings")
+    raw = raw["settings"]
+    known = {f.name for f in fields(PredictorSettings)}
+    for name in sorted(set(raw) - known):
+        raise InputError(path, f"unknown field (known: {', '.join(sorted(known))})", field=f"settings.{name}")
+    for name in ("image_size", "down_dims", "horizon", "n_action_steps"):
+        if name not in raw:
+            raise InputError(path, "missing", field=f"settings.{name}")
+    dims = raw["down_dims"]
+    if not (isinstance(dims, list) and dims and all(isinstance(d, int) for d in dims)):
+        raise InputError(path, f"expected a list of integers, got {raw['down_dims']!r}", field="settings.down_dims")
+    try:
+        return PredictorSettings(**{**raw, "down_dims": tuple(raw["down_dims"])})
+    except (TypeError, ValueError) as exc:
+        raise InputError(path, str(exc), field="settings") from exc
+
+
 class GoalPolicy:
     """Inference wrapper: frames, proprioception and a goal keyframe in, an action chunk out."""
 
@@ -180,9 +206,9 @@ class GoalPolicy:
         for name in ("config.json", "model.safetensors", PREPROCESSOR, POSTPROCESSOR, SETTINGS_FILE):
             if not (directory / name).exists():
                 raise FileNotFoundError(f"{directory}: not a saved predictor (missing {name})")
-        raw = json.loads((directory / SETTINGS_FILE).read_text())["settings"]
-        settings = PredictorSettings(**{**raw, "down_dims": tuple(raw["down_dims"])})
-        policy = DiffusionPolicy.from_pretrained(str(directory), local_files_only=True)
+        settings = read_settings(directory / SETTINGS_FILE)
+        with reading(directory / "config.json", "lerobot DiffusionPolicy config + weights"):
+            policy = DiffusionPolicy.from_pretrained(str(directory), local_files_only=True)
         overrides = None
         if device and device != policy.config.device:
             policy.config.device = device
