@@ -4,6 +4,9 @@
     sweet annotations import-release FILE --dataset DIR --task lift --out FILE
                                                          authors' annotations -> sweet-annotations/1
     sweet plan --image frame.png --task lift [--arrow x1,y1,x2,y2] --out plan.png
+    sweet rollout --task lift --seed 900000 [--video out.mp4]
+    sweet lineage success_rates.lift.mix.generated       the chain of artifacts behind a number
+    sweet rebuild --stale [--dry-run]                    what is stale and why; rebuild exactly that
 """
 
 from __future__ import annotations
@@ -262,6 +265,29 @@ def _rollout(args: argparse.Namespace) -> int:
     return 0 if result.success else 1
 
 
+def _lineage(args: argparse.Namespace) -> int:
+    from sweet_pipeline.lineage import find_row, format_tree, lineage_tree, load_report
+
+    report, path = load_report(args.report, args.home)
+    row = find_row(report, args.field, path)
+    values = ", ".join(f"{k}={v}" for k, v in row.items() if k != "source" and not isinstance(v, dict | list))
+    print(f"{args.field} in {path} (report run {report.get('run_id')}, profile {report.get('profile')}):")
+    print(f"  {values}")
+    print("computed from:")
+    for line in format_tree(lineage_tree(report, row["source"], args.home, variant=row.get("variant"))):
+        print(f"  {line}")
+    return 0
+
+
+def _rebuild(args: argparse.Namespace) -> int:
+    # the one verb that needs the asset graph (Dagster's stale-status resolver); imported only here
+    from assets.stale import main as stale_main
+
+    if not args.stale:
+        raise InputError("sweet rebuild", "name what to rebuild: --stale (the only selection today)")
+    return stale_main([] if args.dry_run else ["--materialize"])
+
+
 RETRIEVAL_HELP = ("start each edit from the nearest same-prompt training keyframe of the LoRA's exemplar bank, "
                   "noised to this flow time (SDEdit); 0 = sample from pure noise; default: the strength stored "
                   "with the LoRA (the profile's planner_retrieval_strength)")
@@ -368,6 +394,28 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
                     help="where the predictor and planner run (default cpu)")
     ro.set_defaults(func=_rollout)
+
+    li = verbs.add_parser(
+        "lineage", help="the chain of artifacts behind a number of the report",
+        description="Print the chain behind one number of a report: the artifact holding it, then every input "
+        "down to the episodes, each with its data version, code version (+cfg-<hash> of the settings it read), "
+        "Dagster run id, creation time and artifact path; an artifact the store has since replaced is flagged.")
+    li.add_argument("field", help="<section>.<value>...: e.g. success_rates.lift.mix.generated, "
+                    "keyframe_metrics.can.kontext-tiny+arrow, latency.wan-tiny.lift")
+    li.add_argument("--report", default=None, help="report.json or its directory (default: "
+                    "$SWEET_HOME/reports/latest)")
+    li.add_argument("--home", default=None, help="SWEET_HOME whose store the chain is read from (default "
+                    "$SWEET_HOME or .sweet)")
+    li.set_defaults(func=_lineage)
+
+    rb = verbs.add_parser(
+        "rebuild", help="rebuild what is stale (the terminal's 'Materialize unsynced')",
+        description="List every stale asset partition and why (code version, configuration hash, an input's new "
+        "data version, or a stale upstream), then re-materialise exactly those and their downstream, in "
+        "dependency order, on $DAGSTER_HOME's instance (the one `dagster dev` and `make run` use).")
+    rb.add_argument("--stale", action="store_true", help="select the stale partitions (required)")
+    rb.add_argument("--dry-run", action="store_true", help="only list what is stale and why")
+    rb.set_defaults(func=_rebuild)
     return parser
 
 

@@ -254,3 +254,27 @@ def test_gpu_backends_run_through_the_whole_graph(gpu_backends_pipeline):
     assert {r["method"] for r in report["latency"]} == {"flux-kontext", "wan2.2-ti2v"}
     cost = " ".join(r["what"] for r in report["cost"])
     assert "flux-kontext LoRA training" in cost and "wan2.2-ti2v training" in cost
+
+
+def test_sweet_lineage_traces_a_table_2_number_down_to_the_episodes(pipeline, capsys):
+    from sweet_pipeline.cli import main as sweet
+
+    store, _ = pipeline
+    assert sweet(["lineage", "success_rates.lift.mix.generated", "--home", store.root]) == 0
+    out = capsys.readouterr().out
+    chain = ["closed_loop_eval[lift]", "trained_predictor[lift|mix]", "mixed_dataset[lift]", "filtered_edits[lift]",
+             "edited_targets[lift]", "planner_lora", "planner_base", "raw_episodes[lift]"]
+    for key in chain:
+        assert f"{key}  data {store.data_version(*_split(key))}" in out, key
+    assert "trained_predictor[lift|real]" not in out  # the row is Mix's: the other checkpoints are not its lineage
+    assert sweet(["lineage", "success_rates.lift", "--home", store.root]) == 2  # ambiguous: says so
+    assert "rows match" in capsys.readouterr().err
+    assert sweet(["lineage", "keyframe_metrics.can.kontext-tiny+arrow", "--home", store.root]) == 0
+    out = capsys.readouterr().out  # Table 1 rows come from the video-baseline evaluation, which scored both
+    assert "video_baseline[can]" in out and "planner_lora" in out and "raw_episodes[can]" in out
+
+
+def _split(key: str):
+    from sweet_pipeline.lineage import split_key
+
+    return split_key(key)
