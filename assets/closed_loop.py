@@ -19,7 +19,7 @@ from resources.artifacts import (
     planner_dirs,
     predictor_key,
 )
-from resources.metadata import version_of
+from resources.metadata import renderer_retry_policy, version_of
 from resources.partitions import task_partitions
 from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
 from sweet_pipeline.evaluation.stats import success_table
@@ -71,6 +71,7 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
 
 
 @asset(
+    retry_policy=renderer_retry_policy(),
     name=ASSET, partitions_def=task_partitions, deps=[PREDICTOR, LORA, BASE], code_version=CODE_VERSION,
     group_name="evaluation", kinds={"robosuite", "mujoco"},
     description="Closed-loop trials on held-out seeds: each predictor variant (Real/Gen/Mix-trained) tracks "

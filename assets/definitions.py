@@ -3,7 +3,19 @@ chosen by deployment (SWEET_PROFILE, SWEET_HOME)."""
 
 from __future__ import annotations
 
-from dagster import AssetSelection, Definitions, RunRequest, ScheduleEvaluationContext, define_asset_job, schedule
+import os
+
+from dagster import (
+    AssetSelection,
+    AutomationCondition,
+    AutomationConditionSensorDefinition,
+    DefaultSensorStatus,
+    Definitions,
+    RunRequest,
+    ScheduleEvaluationContext,
+    define_asset_job,
+    schedule,
+)
 
 from assets.annotations import keyframe_annotations
 from assets.arrow_frames import arrow_frames
@@ -56,7 +68,29 @@ report_job = define_asset_job(
 )
 
 
-@schedule(job=main_job, cron_schedule="0 3 * * 0", description="Weekly retraining: one run per task partition.")
+RETRAIN_CRON = "0 3 * * 0"  # Sundays 03:00 UTC
+AUTOMATION_SWITCH = "SWEET_AUTOMATION"  # "on": the automation sensor starts running (else it starts stopped)
+
+# Declarative automation: the episodes refresh on the retraining cron; everything downstream follows its
+# inputs (eager: when an input partition gets a new materialisation, or the asset is missing), so new
+# episodes -> annotations -> planner -> edits -> predictors -> evaluation -> a new report. Nothing runs
+# unless the automation sensor is on (SWEET_AUTOMATION=on, or switch it on in the UI).
+AUTOMATION = {"raw_episodes": AutomationCondition.on_cron(RETRAIN_CRON)}
+DOWNSTREAM_AUTOMATION = AutomationCondition.eager()
+
+
+def automation_sensor() -> AutomationConditionSensorDefinition:
+    running = os.environ.get(AUTOMATION_SWITCH, "").lower() in ("1", "on", "true", "yes")
+    return AutomationConditionSensorDefinition(
+        "sweet_automation", target=AssetSelection.all(), minimum_interval_seconds=60,
+        default_status=DefaultSensorStatus.RUNNING if running else DefaultSensorStatus.STOPPED,
+        description=f"Evaluates the assets' automation conditions (episodes on '{RETRAIN_CRON}', the rest eager "
+        f"downstream of new inputs). Stopped unless {AUTOMATION_SWITCH}=on.")
+
+
+@schedule(job=main_job, cron_schedule=RETRAIN_CRON, description="Weekly data refresh, one run per task partition "
+          "(with the automation sensor on, the episodes' on_cron condition does this and the retraining follows "
+          "eagerly; without it, `sweet rebuild --stale` rebuilds what the new data made stale).")
 def weekly_retraining(context: ScheduleEvaluationContext):
     for task in task_partitions.get_partition_keys():
         yield RunRequest(run_key=f"{task}-{context.scheduled_execution_time:%Y%m%d}", partition_key=task)
@@ -66,7 +100,22 @@ def with_configuration_versions(assets: list, config: SweetConfig) -> list:
     """Each asset's code version + a hash of exactly the settings it reads (resources.config.ASSET_SETTINGS):
     changing one profile value marks that asset stale (and its downstream once it is rebuilt), nothing else."""
     return [a.map_asset_specs(lambda spec: spec.replace_attributes(
-        code_version=f"{spec.code_version}+cfg-{config.settings_hash(spec.key.to_user_string())}")) for a in assets]
+        code_version=f"{spec.code_version}+cfg-{config.settings_hash(spec.key.to_user_string())}",
+        automation_condition=automation_condition(spec.key.to_user_string(), config)))
+        for a in assets]
+
+
+def automation_condition(asset: str, config: SweetConfig) -> AutomationCondition | None:
+    """The asset's automation condition. A profile that keeps the predictor stage to some tasks (the cpu
+    profile: Lift) leaves the predictor and closed-loop assets without one: a condition cannot pick
+    partitions by a setting, and eager would train Can/Square predictors the profile leaves out; there
+    `sweet rebuild --stale` or `make run` rebuilds them after the automated upstream."""
+    from resources.partitions import task_partitions as tasks
+
+    if asset in ("trained_predictor", "closed_loop_eval") and set(config.predictor_tasks) != set(
+            tasks.get_partition_keys()):
+        return None
+    return AUTOMATION.get(asset, DOWNSTREAM_AUTOMATION)
 
 
 def build_definitions(profile: str | None = None, home: str | None = None, assets: list | None = None,
@@ -78,6 +127,7 @@ def build_definitions(profile: str | None = None, home: str | None = None, asset
         asset_checks=ASSET_CHECKS if assets is None else None,
         jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job, report_job],
         schedules=[weekly_retraining],
+        sensors=[automation_sensor()],
         resources=resources,
     )
 

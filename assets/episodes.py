@@ -18,7 +18,7 @@ from dagster import (
 
 from resources import HELD_OUT_SEED_BASE, ArtifactStore, SweetConfig
 from resources.artifacts import DATASET_DIR, EPISODES
-from resources.metadata import preview_metadata, version_of
+from resources.metadata import preview_metadata, renderer_retry_policy, version_of
 from resources.partitions import task_partitions
 from sweet_pipeline.data.lerobot_io import read_episodes, update_sweet_meta, write_episodes
 from sweet_pipeline.keyframes.arrows import keyframe_strip
@@ -39,6 +39,7 @@ def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:
 
 
 @asset(
+    retry_policy=renderer_retry_policy(),
     name=ASSET,
     partitions_def=task_partitions,
     code_version=CODE_VERSION,

@@ -62,3 +62,12 @@ def training_result(context, store, name: str, partition: str | None, inputs: di
     if parameter_counts:
         metadata["parameters"], metadata["trainable_parameters"] = parameter_counts
     return MaterializeResult(data_version=DataVersion(store.data_version(name, partition)), metadata=metadata)
+
+
+def renderer_retry_policy():
+    """Retries for the stages that start an offscreen renderer (EGL/OSMesa start-up fails now and then on
+    a loaded machine): two more tries, 10 s then 20 s (+- jitter). A bad input fails the same way each
+    try and its named error stays in the run log."""
+    from dagster import Backoff, Jitter, RetryPolicy
+
+    return RetryPolicy(max_retries=2, delay=10, backoff=Backoff.EXPONENTIAL, jitter=Jitter.PLUS_MINUS)

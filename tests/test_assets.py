@@ -82,3 +82,23 @@ def test_failed_materialisation_keeps_the_last_good_artifact(materialised, monke
     result = job.execute_in_process(instance=instance, partition_key="lift", raise_on_error=False)
     assert not result.success
     assert store.data_version("arrow_frames", "lift") == before
+
+
+def test_automation_conditions_and_a_sensor_that_starts_stopped(monkeypatch):
+    """Declarative automation: episodes on the retraining cron, the rest eager downstream; the sensor that
+    evaluates them is off unless SWEET_AUTOMATION=on; the renderer stages retry."""
+    from dagster import DefaultSensorStatus
+
+    from assets.definitions import build_definitions
+
+    defs = build_definitions("tiny", "/tmp/unused-home")
+    graph = defs.resolve_asset_graph()
+    labels = {k.to_user_string(): (graph.get(k).automation_condition.get_label()
+                                   if graph.get(k).automation_condition else None) for k in graph.toposorted_asset_keys}
+    assert labels["raw_episodes"].startswith("on_cron(")
+    assert labels["planner_lora"] == labels["mixed_dataset"] == labels["evaluation_report"] == "eager"
+    assert defs.resolve_sensor_def("sweet_automation").default_status == DefaultSensorStatus.STOPPED
+    monkeypatch.setenv("SWEET_AUTOMATION", "on")
+    assert build_definitions("tiny", "/tmp/unused-home").resolve_sensor_def(
+        "sweet_automation").default_status == DefaultSensorStatus.RUNNING
+    assert defs.resolve_assets_def("raw_episodes").op.retry_policy.max_retries == 2

@@ -278,3 +278,22 @@ def _split(key: str):
     from sweet_pipeline.lineage import split_key
 
     return split_key(key)
+
+
+def test_new_episodes_trigger_their_downstream_through_automation(pipeline):
+    """Declarative automation on the materialised graph: once every condition has been evaluated, a new
+    materialisation of Lift's episodes makes the sensor request Lift's annotations, cues, probe and the
+    planner (eager downstream), and no Can or Square partition."""
+    from dagster import AssetKey, evaluate_automation_conditions
+
+    store, instance = pipeline
+    defs = build_definitions("tiny", store.root)
+    settled = evaluate_automation_conditions(defs=defs, instance=instance)
+    settled = evaluate_automation_conditions(defs=defs, instance=instance, cursor=settled.cursor)
+    assert run_pipeline(defs, instance, ["lift"], stages=["data"], force=True)
+    after = evaluate_automation_conditions(defs=defs, instance=instance, cursor=settled.cursor)
+    # the data stage re-ran as one run: its own assets are handled; what reads them is requested
+    assert after.get_num_requested(AssetKey("keyframe_annotations")) == 0
+    assert after.get_num_requested(AssetKey("planner_base")) == 1
+    assert set(after.get_requested_partitions(AssetKey("edited_targets"))) == {"lift"}
+    assert set(after.get_requested_partitions(AssetKey("filtered_edits"))) <= {"lift"}
