@@ -239,3 +239,27 @@ def test_retrieval_aware_batches_start_from_another_episodes_keyframe(text_encod
                       init=to_model_space(batch.init), init_mask=torch.from_numpy(batch.init_mask),
                       init_t=torch.from_numpy(batch.init_t).float())
     assert torch.isfinite(loss)
+
+
+def test_flow_matching_euler_recovers_the_prediction_and_sdedit_runs_part_of_the_schedule():
+    """With a model that always predicts the same x0, Euler integration lands on it, from pure noise or
+    from an SDEdit start; SDEdit at strength s runs round(n * s) steps."""
+    import torch
+
+    from sweet_pipeline.flow_matching import euler_sample, noised, training_times
+
+    x0 = torch.full((2, 3, 4, 4), 0.25)
+    calls = []
+
+    def model(x, t):
+        calls.append(float(t[0]))
+        return x0
+
+    out = euler_sample(model, torch.randn(2, 3, 4, 4, generator=torch.Generator().manual_seed(0)), 8)
+    assert torch.allclose(out, x0, atol=1e-5) and len(calls) == 8 and calls[0] == 1.0
+    calls.clear()
+    out = euler_sample(model, torch.randn(2, 3, 4, 4), 8, init=torch.zeros(2, 3, 4, 4), strength=0.5)
+    assert torch.allclose(out, x0, atol=1e-5) and len(calls) == 4 and abs(calls[0] - 0.5) < 1e-6
+    t = training_times(1000, torch.Generator().manual_seed(0))
+    assert 0 < float(t.min()) and float(t.max()) < 1 and abs(float(t.mean()) - 0.5) < 0.05
+    assert torch.equal(noised(x0, torch.ones_like(x0), torch.zeros(2)), x0)

@@ -13,12 +13,12 @@ frame, ``source + D(z) - D(z_source)`` (the decoder's own error cancels where no
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from diffusers import FlowMatchEulerDiscreteScheduler, FluxTransformer2DModel
+from diffusers import FluxTransformer2DModel
 
+from sweet_pipeline.flow_matching import euler_sample, noised, training_times
 from sweet_pipeline.planner.kontext_tiny.autoencoder_kontext_tiny import TinyAutoencoder
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
 
@@ -129,46 +129,30 @@ class KontextTiny(nn.Module):
         to correct the retrieved keyframe toward what the actual frame calls for."""
         target, condition, source = (self.to_latent(x) for x in (target, condition, source))
         b = target.shape[0]
-        # logit-normal timesteps (SD3/FLUX training practice): most weight on mid noise levels
-        t = torch.sigmoid(torch.randn(b, generator=generator))
+        t = training_times(b, generator)
         noise = torch.randn(target.shape, generator=generator)
         start = target
         if init is not None:
             mask = init_mask.view(b)
             t = torch.where(mask, init_t, t)
             start = torch.where(mask.view(b, 1, 1, 1), self.to_latent(init), target)
-        tt = t.view(b, 1, 1, 1)
-        x_t = (1 - tt) * start + tt * noise
-        x0 = self.predict_x0(x_t, t, condition, source, text_tokens, pooled)
+        x0 = self.predict_x0(noised(start, noise, t), t, condition, source, text_tokens, pooled)
         return F.mse_loss(x0, target)
 
     @torch.no_grad()
     def sample(self, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor, pooled: torch.Tensor,
                num_steps: int | None = None, seed: int = 0, init: torch.Tensor | None = None,
                strength: float = 1.0) -> torch.Tensor:
-        """Euler sampling with diffusers' flow-matching scheduler; returns images in [-1, 1].
-
-        ``init`` (images in [-1, 1]) with ``strength`` < 1 starts the flow from ``init`` noised to
-        t = strength (SDEdit) and runs only that part of the schedule, ``round(num_steps * strength)``
-        steps (at least one); strength 1 is sampling from pure noise."""
+        """Euler sampling (``sweet_pipeline.flow_matching``); returns images in [-1, 1]. ``init`` (images in
+        [-1, 1]) with ``strength`` < 1 starts the flow from ``init`` noised to t = strength (SDEdit);
+        strength 1 is sampling from pure noise."""
         if not 0.0 < strength <= 1.0:
             raise ValueError(f"strength must be in (0, 1], got {strength}")
-        num_steps = num_steps or self.config.num_inference_steps
-        scheduler = FlowMatchEulerDiscreteScheduler(num_train_timesteps=1000, shift=1.0)
         gen = torch.Generator().manual_seed(seed)
         source_image = source
         condition, source = self.to_latent(condition), self.to_latent(source)
-        x = torch.randn(condition.shape, generator=gen)
-        if init is not None and strength < 1.0:
-            steps = max(1, round(num_steps * strength))
-            scheduler.set_timesteps(sigmas=np.linspace(strength, strength / steps, steps).tolist())
-            x = (1 - strength) * self.to_latent(init) + strength * x
-        else:
-            scheduler.set_timesteps(num_steps)
-        for timestep in scheduler.timesteps:
-            sigma = timestep / 1000.0
-            t = torch.full((x.shape[0],), float(sigma))
-            x0 = self.predict_x0(x, t, condition, source, text_tokens, pooled)
-            velocity = (x - x0) / max(float(sigma), 1e-4)
-            x = scheduler.step(velocity, timestep, x, return_dict=False)[0]
+        x = euler_sample(lambda x_t, t: self.predict_x0(x_t, t, condition, source, text_tokens, pooled),
+                         torch.randn(condition.shape, generator=gen), num_steps or self.config.num_inference_steps,
+                         init=self.to_latent(init) if init is not None and strength < 1.0 else None,
+                         strength=strength)
         return self.to_image(x, source_image, source).clamp(-1, 1)

@@ -10,8 +10,9 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from diffusers import FlowMatchEulerDiscreteScheduler, WanTransformer3DModel
+from diffusers import WanTransformer3DModel
 
+from sweet_pipeline.flow_matching import euler_sample, noised, training_times
 from sweet_pipeline.planner.kontext_tiny.modeling_kontext_tiny import apply_change_head, make_change_head
 from sweet_pipeline.video_baseline.wan_tiny.configuration_wan_tiny import WanTinyConfig
 
@@ -63,25 +64,19 @@ class WanTiny(nn.Module):
         """``target`` (B, T-1, 3, S, S): the clip's frames after the condition. ``pooled`` is unused (Wan
         reads text through cross-attention only); it is accepted so the editor's loop trains this too."""
         b = target.shape[0]
-        t = torch.sigmoid(torch.randn(b, generator=generator))  # logit-normal, as for kontext-tiny
+        t = training_times(b, generator)
         noise = torch.randn(target.shape, generator=generator)
-        tt = t.view(b, 1, 1, 1, 1)
-        x0 = self.predict_x0((1 - tt) * target + tt * noise, t, condition, source, text_tokens)
+        x0 = self.predict_x0(noised(target, noise, t), t, condition, source, text_tokens)
         return F.mse_loss(x0, target)
 
     @torch.no_grad()
     def sample(self, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,
                num_steps: int | None = None, seed: int = 0) -> torch.Tensor:
-        """Euler sampling of the whole clip with diffusers' flow-matching scheduler; returns the
-        generated frames (B, T-1, 3, S, S) in [-1, 1]."""
-        scheduler = FlowMatchEulerDiscreteScheduler(num_train_timesteps=1000, shift=1.0)
-        scheduler.set_timesteps(num_steps or self.config.num_inference_steps)
+        """Euler sampling of the whole clip (``sweet_pipeline.flow_matching``); returns the generated
+        frames (B, T-1, 3, S, S) in [-1, 1]."""
         gen = torch.Generator().manual_seed(seed)
         b = condition.shape[0]
-        x = torch.randn((b, self.config.clip_frames - 1, *condition.shape[1:]), generator=gen)
-        for timestep in scheduler.timesteps:
-            sigma = timestep / 1000.0
-            x0 = self.predict_x0(x, torch.full((b,), float(sigma)), condition, source, text_tokens)
-            velocity = (x - x0) / max(float(sigma), 1e-4)
-            x = scheduler.step(velocity, timestep, x, return_dict=False)[0]
+        noise = torch.randn((b, self.config.clip_frames - 1, *condition.shape[1:]), generator=gen)
+        x = euler_sample(lambda x_t, t: self.predict_x0(x_t, t, condition, source, text_tokens), noise,
+                         num_steps or self.config.num_inference_steps)
         return x.clamp(-1, 1)
