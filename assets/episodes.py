@@ -22,8 +22,8 @@ from resources.metadata import preview_metadata, renderer_retry_policy, version_
 from resources.partitions import task_partitions
 from sweet_pipeline.data.lerobot_io import read_episodes, update_sweet_meta, write_episodes
 from sweet_pipeline.keyframes.arrows import keyframe_strip
+from sweet_pipeline.sim.collect import CollectionStats, Quota, collect_expert_episodes
 from sweet_pipeline.sim.env import make_env
-from sweet_pipeline.sim.rollout import render_episode, run_expert
 from sweet_pipeline.tasks import get_task_spec
 
 ASSET = EPISODES
@@ -55,50 +55,29 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     sweet_config = sweet_config.reads(EPISODES)
     spec = get_task_spec(task)
     sim = make_env(spec, sweet_config.image_size)
-    stats = {"attempts": 0, "kept": 0, "sim_s": 0.0, "render_s": 0.0, "lengths": [], "seeds": [], "split": []}
-    quotas = [("train", sweet_config.seed_base, sweet_config.episodes_for(task)),
-              ("heldout", HELD_OUT_SEED_BASE, sweet_config.heldout_per_task)]
-    total = sweet_config.episodes_for(task) + sweet_config.heldout_per_task
-
-    def successful_episodes():
-        for split, first_seed, wanted in quotas:
-            kept = 0
-            budget = max(wanted, int(wanted * sweet_config.max_attempts_factor))
-            for seed in range(first_seed, first_seed + budget):
-                if kept == wanted:
-                    break
-                t0 = time.perf_counter()
-                episode, ok = run_expert(sim, seed, noise_std=sweet_config.expert_noise)
-                stats["sim_s"] += time.perf_counter() - t0
-                stats["attempts"] += 1
-                if not ok:
-                    context.log.warning(f"{task}: seed {seed}: expert failed, episode discarded")
-                    continue
-                t0 = time.perf_counter()
-                render_episode(sim, episode)  # only kept episodes are rendered
-                stats["render_s"] += time.perf_counter() - t0
-                kept += 1
-                stats["kept"] += 1
-                stats["lengths"].append(len(episode))
-                stats["seeds"].append(seed)
-                stats["split"].append(split)
-                context.log.info(f"{task}: episode {stats['kept']}/{total} ({split}, seed {seed}, "
-                                 f"{len(episode)} steps)")
-                yield episode
+    stats = CollectionStats()
+    quotas = [Quota("train", sweet_config.seed_base, sweet_config.episodes_for(task)),
+              Quota("heldout", HELD_OUT_SEED_BASE, sweet_config.heldout_per_task)]
+    total = sum(q.episodes for q in quotas)
+    episodes_in = collect_expert_episodes(sim, quotas, stats, noise_std=sweet_config.expert_noise,
+                                          max_attempts_factor=sweet_config.max_attempts_factor, log=context.log.info)
 
     started = time.perf_counter()
     with store.write(ASSET, task, code_version=version_of(context)) as tmp:
-        write_episodes(successful_episodes(), tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
+        write_episodes(episodes_in, tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
                        extra_meta={"task": task, "camera_matrix": sim.camera_matrix(),
                                    "image_size": sweet_config.image_size, "camera": "agentview"})
-        if stats["kept"] < total:
-            raise Failure(f"{task}: only {stats['kept']} successful episodes in {stats['attempts']} attempts")
-        success_rate = stats["kept"] / stats["attempts"]
+        if stats.kept < total:
+            raise Failure(f"{task}: only {stats.kept} successful episodes in {stats.attempts} attempts")
+        success_rate = stats.kept / stats.attempts
         # held-out episodes (seeds from HELD_OUT_SEED_BASE) are never used for training
-        update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats["attempts"],
-                          seeds=stats["seeds"], splits=stats["split"])
+        update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats.attempts,
+                          seeds=stats.seeds, splits=stats.splits)
         episodes = read_episodes(tmp / DATASET_DIR, task)
-        passed, check_meta = episode_integrity(episodes, stats["lengths"])
+        passed, check_meta = episode_integrity(episodes, stats.lengths)
+        if not passed:  # blocking, and before the switch: the last good episodes stay in place
+            raise Failure(description=f"{task}: the written episodes fail their integrity check; the last good "
+                          "artifact is kept", metadata=check_meta)
         first = episodes[0]
         picks = np.linspace(0, len(first) - 1, 5).astype(int)
         preview = preview_metadata(keyframe_strip([first.images[i] for i in picks], [f"t={i}" for i in picks]),
@@ -110,16 +89,16 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     return MaterializeResult(
         data_version=DataVersion(version),
         metadata={
-            "episodes": stats["kept"],
-            "heldout_episodes": stats["split"].count("heldout"),
-            "attempts": stats["attempts"],
+            "episodes": stats.kept,
+            "heldout_episodes": stats.splits.count("heldout"),
+            "attempts": stats.attempts,
             "expert_success_rate": MetadataValue.float(round(success_rate, 4)),
-            "frames": int(sum(stats["lengths"])),
-            "mean_episode_steps": MetadataValue.float(float(np.mean(stats["lengths"]))),
+            "frames": int(sum(stats.lengths)),
+            "mean_episode_steps": MetadataValue.float(float(np.mean(stats.lengths))),
             "image_size": sweet_config.image_size,
-            "episodes_per_minute": MetadataValue.float(round(60 * stats["kept"] / max(elapsed, 1e-9), 2)),
-            "simulate_seconds": MetadataValue.float(round(stats["sim_s"], 1)),
-            "render_seconds": MetadataValue.float(round(stats["render_s"], 1)),
+            "episodes_per_minute": MetadataValue.float(round(60 * stats.kept / max(elapsed, 1e-9), 2)),
+            "simulate_seconds": MetadataValue.float(round(stats.sim_seconds, 1)),
+            "render_seconds": MetadataValue.float(round(stats.render_seconds, 1)),
             "size_mb": MetadataValue.float(round(size_mb, 2)),
             "path": MetadataValue.path(str(store.path(ASSET, task) / DATASET_DIR)),
             "data_version": version,
