@@ -194,6 +194,8 @@ def _plan(args: argparse.Namespace) -> int:
     if h != w:
         raise InputError(image, f"the planner edits square frames, got {w} x {h}", field="--image")
     arrows = [_parse_arrow(a, w) for a in args.arrow]
+    if args.text and any(not t.strip() for t in args.text):
+        raise InputError("--text", f"{args.text}: every subtask text must be non-empty")
     steps = from_user_points(spec, arrows, args.text)
     base = Path(args.planner) if args.planner else artifact_dir("planner_base")
     lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
