@@ -8,6 +8,7 @@ from tiny_components import tiny_flux_kontext_pipeline
 from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.data import EditBatch
 from sweet_pipeline.planner.flux_kontext import FluxKontextConfig, FluxKontextPlanner
+from sweet_pipeline.planner.training import TrainConfig
 
 
 def test_lora_train_save_reload_edit(tmp_path):
@@ -23,7 +24,8 @@ def test_lora_train_save_reload_edit(tmp_path):
         return EditBatch(frames[i], frames[i], frames[i + 1], ["lift the red cube step1: move down"] * b)
 
     before = {n: p.detach().clone() for n, p in planner.pipe.transformer.named_parameters() if p.requires_grad}
-    losses = planner.train(sample, steps=2)
+    summary = planner.train_steps(sample, TrainConfig(steps=2, batch_size=2, lr=cfg.lr, warmup=1), tmp_path / "ckpt")
+    losses = summary["losses"]
     assert len(losses) == 2 and all(np.isfinite(losses))
     changed = [n for n, p in planner.pipe.transformer.named_parameters() if p.requires_grad
                and not torch.equal(before[n], p.detach())]

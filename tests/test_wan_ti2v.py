@@ -7,6 +7,7 @@ from tiny_components import tiny_wan_ti2v_pipeline
 
 from sweet_pipeline.planner.base import ArrowCue
 from sweet_pipeline.planner.data import EditBatch
+from sweet_pipeline.planner.training import TrainConfig
 from sweet_pipeline.video_baseline.wan_ti2v import WanTI2VConfig, WanTI2VPlanner
 
 PROMPT = "lift the red cube step1: move down"
@@ -26,7 +27,8 @@ def test_wan_lora_train_save_reload_rollout(tmp_path):
         return EditBatch(frames[i], frames[i], np.stack([frames[j + 1:j + 5] for j in i]), [PROMPT] * b)
 
     before = {n: p.detach().clone() for n, p in planner.pipe.transformer.named_parameters() if p.requires_grad}
-    losses = planner.train(sample, steps=2)
+    summary = planner.train_steps(sample, TrainConfig(steps=2, batch_size=2, lr=cfg.lr, warmup=1), tmp_path / "ckpt")
+    losses = summary["losses"]
     assert len(losses) == 2 and all(np.isfinite(losses))
     assert any(not torch.equal(before[n], p.detach()) for n, p in planner.pipe.transformer.named_parameters()
                if p.requires_grad), "LoRA weights did not move"

@@ -4,6 +4,7 @@ differ in how a training batch becomes a loss (``training_loss``)."""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ def local_model_dir(model_path: str, what: str, download_hint: str) -> Path:
         raise WeightsMissing(f"{err}; download {download_hint} elsewhere and give its local path") from err
 
 
-class DiffusersLoraBackend:
+class DiffusersLoraBackend(ABC):
     """Needs ``self.pipe`` (a diffusers pipeline with a LoRA loader mixin), ``self.config`` (lora_rank,
     lora_targets, gradient_checkpointing, lr, batch_size, lora_weight_name), ``self.name`` and
     ``training_loss(condition, target, prompts, generator)``."""
@@ -66,28 +67,28 @@ class DiffusersLoraBackend:
     def load_lora(self, directory: Path) -> None:
         self.pipe.load_lora_weights(str(directory), weight_name=self.config.lora_weight_name)
 
+    @abstractmethod
     def training_loss(self, condition: np.ndarray, target: np.ndarray, prompts: list[str],
                       generator: torch.Generator | None = None) -> torch.Tensor:
-        raise NotImplementedError
+        """The pipeline's own training objective on one batch (each pipeline class defines it)."""
 
-    def train(self, sample_batch, steps: int, seed: int = 0, log=None) -> list[float]:
-        """AdamW on the LoRA weights; batch ``step`` from an RNG seeded by (seed, step)."""
-        params = [p for p in self.pipe.transformer.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=self.config.lr)
-        losses = []
-        self.pipe.transformer.train()
-        for step in range(steps):
-            batch = sample_batch(np.random.default_rng([seed, step]), self.config.batch_size)
-            loss = self.training_loss(batch.condition, batch.target, batch.prompts,
-                                      generator=torch.Generator().manual_seed(seed * 1_000_003 + step))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-            if log and (step + 1) % 100 == 0:
-                log(f"{self.name} LoRA step {step + 1}/{steps}: loss {np.mean(losses[-100:]):.4f}")
+    def train_steps(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
+        """Train the LoRA (``add_lora`` first) with the editor's resumable loop
+        (``sweet_pipeline.planner.training.train_editor``) on batches resized to the configured side;
+        returns its training summary."""
+        from sweet_pipeline.backends import resize_frames
+        from sweet_pipeline.planner.training import train_editor
+
+        size = self.config.image_size
+
+        def loss(batch, generator):
+            return self.training_loss(resize_frames(batch.condition, size), resize_frames(batch.target, size),
+                                      batch.prompts, generator=generator)
+
+        summary = train_editor(self.pipe.transformer, sample_batch, None, train_config, checkpoint_dir, log=log,
+                               loss_fn=loss, on_step=on_step)
         self.pipe.transformer.eval()
-        return losses
+        return summary
 
 
 class LocalDiffusersLora:
@@ -111,21 +112,11 @@ class LocalDiffusersLora:
         return cls.planner_class(cls.pipeline_loader(config.model_path, getattr(torch, config.dtype), device), config)
 
     def _train_lora(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
-        """LoRA on the DiT, trained by the editor's resumable loop on batches resized to the backend's side."""
-        from sweet_pipeline.backends import resize_frames
-        from sweet_pipeline.planner.training import train_editor
-
+        """LoRA on the DiT, trained by the editor's resumable loop (the pipeline's ``train_steps``)."""
         self.planner = self._planner(self.config, self.settings.device)
         self.planner.add_lora()
         self.module = self.planner.pipe.transformer
-        size = self.config.image_size
-
-        def loss(batch, generator):
-            return self.planner.training_loss(resize_frames(batch.condition, size), resize_frames(batch.target, size),
-                                              batch.prompts, generator=generator)
-
-        return train_editor(self.module, sample_batch, None, train_config, checkpoint_dir, log=log, loss_fn=loss,
-                            on_step=on_step)
+        return self.planner.train_steps(sample_batch, train_config, checkpoint_dir, log=log, on_step=on_step)
 
     def _weights_reference(self) -> dict:
         """Where the local weights are, the configuration they are used with, and their fingerprint."""
