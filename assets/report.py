@@ -1,7 +1,9 @@
 """Stage 9: the evaluation report: one HTML page a person reads in a browser, and report.json with the
-same numbers, at $SWEET_HOME/reports/<run id>/ (and reports/latest). Gathers whatever the run
-materialised: Table 1 from the video baseline (or the planner's edits), Table 2 from the closed-loop
-evaluation, cost, filter statistics, pictures, and the lineage of every number."""
+same numbers, at $SWEET_HOME/reports/<run id>/ (and reports/latest). Reads its declared inputs only
+(``declared_inputs``: every task's planner-stage artifacts, the profile's predictor tasks' predictors
+and closed-loop tables, the shared models) and refuses to run while any is missing: Table 1 from the
+video baseline, Table 2 from the closed-loop evaluation, cost, filter statistics, pictures, and the
+lineage of every number."""
 
 import json
 import time
@@ -13,6 +15,7 @@ from dagster import (
     AssetKey,
     AssetRecordsFilter,
     DataVersion,
+    Failure,
     MaterializeResult,
     MetadataValue,
     asset,
@@ -65,15 +68,14 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 from sweet_pipeline.tasks import TASK_NAMES
 
 ASSET = REPORT
-CODE_VERSION = "report-2"
+CODE_VERSION = "report-3"  # 3: reads its declared inputs only, refuses while one is missing
 PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, VIDEO, FILTER, MIXED, CLOSED_LOOP]
 SHARED = [BASE, LORA, VIDEO_MODEL]
 
 
 def _backend_name(store: ArtifactStore, name: str) -> str:
     """The backend that wrote a model artifact (its backend.json)."""
-    path = store.path(name, None) / BACKEND_FILE
-    return json.loads(path.read_text())["backend"] if path.exists() else name
+    return json.loads((store.path(name, None) / BACKEND_FILE).read_text())["backend"]
 
 
 def _key(name: str, partition: str | None) -> str:
@@ -84,15 +86,29 @@ def _materialised(store: ArtifactStore, name: str, partition: str | None) -> boo
     return (store.path(name, partition) / MANIFEST).exists()
 
 
-def _lineage(context: AssetExecutionContext, store: ArtifactStore) -> dict[str, dict]:
+def declared_inputs(predictor_tasks: list[str]) -> list[tuple[str, str | None]]:
+    """(asset, partition) of everything the report reads: the planner-stage artifacts of every task, the
+    shared models, and the predictors and closed-loop tables of the profile's predictor tasks."""
+    planner_stage = [n for n in PER_TASK if n != CLOSED_LOOP]
+    return ([(n, t) for n in planner_stage for t in TASK_NAMES] + [(n, None) for n in SHARED]
+            + [(PREDICTOR, predictor_key(t, v)) for t in predictor_tasks for v in VARIANTS]
+            + [(CLOSED_LOOP, t) for t in predictor_tasks])
+
+
+def _require_inputs(store: ArtifactStore, predictor_tasks: list[str]) -> None:
+    missing = [_key(n, p) for n, p in declared_inputs(predictor_tasks) if not _materialised(store, n, p)]
+    if missing:
+        raise Failure(description=f"the report reads {len(declared_inputs(predictor_tasks))} declared inputs and "
+                      f"{len(missing)} were never materialised: {', '.join(missing[:8])}"
+                      f"{' ...' if len(missing) > 8 else ''}; run `make run` (or python -m assets.main for the "
+                      "missing stages) first")
+
+
+def _lineage(context: AssetExecutionContext, store: ArtifactStore, predictor_tasks: list[str]) -> dict[str, dict]:
     """asset key -> data version, code version, inputs (from the store's manifests) and the Dagster run
-    that materialised it (from the instance's event log)."""
-    entries = [(n, t) for n in PER_TASK for t in TASK_NAMES] + [(n, None) for n in SHARED]
-    entries += [(PREDICTOR, predictor_key(t, v)) for t in TASK_NAMES for v in VARIANTS]
+    that materialised it (from the instance's event log), for every declared input."""
     lineage = {}
-    for name, partition in entries:
-        if not _materialised(store, name, partition):
-            continue
+    for name, partition in declared_inputs(predictor_tasks):
         manifest = store.manifest(name, partition)
         run_id = None
         try:
@@ -112,18 +128,14 @@ def _lineage(context: AssetExecutionContext, store: ArtifactStore) -> dict[str, 
 def _keyframe_rows(store: ArtifactStore) -> list[dict]:
     rows = []
     for task in TASK_NAMES:
-        # the video baseline's rows hold every method measured in one run; else the planner's own
-        for name in (VIDEO, EDITS):
-            path = store.path(name, task) / METRICS_FILE
-            if path.exists():
-                for r in json.loads(path.read_text()):
-                    rows.append({"dataset": f"robomimic-{task}", "split": r.get("split", "heldout"),
-                                 "method": r["method"], "mse": r["mse"], "psnr": r["psnr"], "ssim": r["ssim"],
-                                 "lpips": r.get("lpips"), "lpips_unavailable": r.get("lpips_unavailable"),
-                                 "task_state_error": r.get("task_state_error"),
-                                 "gripper_state_agreement": r.get("gripper_state_agreement"), "n": r.get("n"),
-                                 "source": _key(name, task)})
-                break
+        # the video baseline's rows hold every method measured in one run (the planner's included)
+        for r in json.loads((store.path(VIDEO, task) / METRICS_FILE).read_text()):
+            rows.append({"dataset": f"robomimic-{task}", "split": r.get("split", "heldout"),
+                         "method": r["method"], "mse": r["mse"], "psnr": r["psnr"], "ssim": r["ssim"],
+                         "lpips": r.get("lpips"), "lpips_unavailable": r.get("lpips_unavailable"),
+                         "task_state_error": r.get("task_state_error"),
+                         "gripper_state_agreement": r.get("gripper_state_agreement"), "n": r.get("n"),
+                         "source": _key(VIDEO, task)})
     return rows
 
 
@@ -157,8 +169,6 @@ def _plan_strips(store: ArtifactStore, task: str, max_episodes: int = 2) -> list
 
 def _rollout_figures(store: ArtifactStore, task: str) -> list[Figure]:
     trials_path = store.path(CLOSED_LOOP, task) / TRIALS_FILE
-    if not trials_path.exists():
-        return []
     figures, seen = [], set()
     for trial in json.loads(trials_path.read_text()):
         cell = (trial["variant"], trial["target"], trial["mode"])
@@ -173,33 +183,30 @@ def _rollout_figures(store: ArtifactStore, task: str) -> list[Figure]:
     return figures
 
 
-def _loss_curves(store: ArtifactStore) -> list[Figure]:
+def _loss_curves(store: ArtifactStore, predictor_tasks: list[str]) -> list[Figure]:
     figures = []
     editors = {}
     editor = _backend_name(store, BASE)
     video = _backend_name(store, VIDEO_MODEL)
     for name, label in ((BASE, f"{editor} base"), (LORA, f"{editor} LoRA"), (VIDEO_MODEL, video)):
-        path = store.path(name, None) / TRAINING_FILE
-        if path.exists() and json.loads(path.read_text())["losses"]:
-            editors[label] = json.loads(path.read_text())["losses"]
+        losses = json.loads((store.path(name, None) / TRAINING_FILE).read_text())["losses"]
+        if losses:  # a pretrained base (flux-kontext) has none
+            editors[label] = losses
     if editors:
         figures.append(Figure("editor and video-baseline training loss", line_plot(editors, "training loss (x0 MSE)",
                                                                                    "step", "loss"), section="plots"))
-    for task in TASK_NAMES:
-        curves = {}
-        for v in VARIANTS:
-            path = store.path(PREDICTOR, predictor_key(task, v)) / TRAINING_FILE
-            if path.exists():
-                curves[v] = json.loads(path.read_text())["losses"]
+    for task in predictor_tasks:
+        curves = {v: json.loads((store.path(PREDICTOR, predictor_key(task, v)) / TRAINING_FILE).read_text())["losses"]
+                  for v in VARIANTS}
         if curves:
             figures.append(Figure(f"{task}: predictor training loss", line_plot(curves, f"{task} predictor loss",
                                                                                 "step", "loss"), section="plots"))
     return figures
 
 
-def _success_figures(store: ArtifactStore, success_rows: list[dict]) -> list[Figure]:
+def _success_figures(store: ArtifactStore, success_rows: list[dict], predictor_tasks: list[str]) -> list[Figure]:
     figures = []
-    for task in TASK_NAMES:
+    for task in predictor_tasks:
         rows = [r for r in success_rows if r["task"] == task]
         if rows:
             figures.append(Figure(f"{task}: success rate (95% Wilson CI)", bar_plot(rows, f"{task} closed loop"),
@@ -215,28 +222,23 @@ def _success_figures(store: ArtifactStore, success_rows: list[dict]) -> list[Fig
     return figures
 
 
-def _cost_rows(store: ArtifactStore) -> list[dict]:
+def _cost_rows(store: ArtifactStore, predictor_tasks: list[str]) -> list[dict]:
     rows = []
     editor = _backend_name(store, BASE)
     for name, what in ((BASE, f"{editor} base training"), (LORA, f"{editor} LoRA training"),
                        (VIDEO_MODEL, f"{_backend_name(store, VIDEO_MODEL)} training")):
-        path = store.path(name, None) / TRAINING_FILE
-        if path.exists():
-            summary = json.loads(path.read_text())
-            rows.append({"what": f"{what} ({summary.get('steps_done', len(summary['losses']))} steps)",
-                         "value": float(summary.get("total_seconds", summary["seconds"])), "unit": "s",
-                         "source": name})
-    for task in TASK_NAMES:
+        summary = json.loads((store.path(name, None) / TRAINING_FILE).read_text())
+        rows.append({"what": f"{what} ({summary.get('steps_done', len(summary['losses']))} steps)",
+                     "value": float(summary.get("total_seconds", summary["seconds"])), "unit": "s",
+                     "source": name})
+    for task in predictor_tasks:
         for v in VARIANTS:
             key = predictor_key(task, v)
-            path = store.path(PREDICTOR, key) / TRAINING_FILE
-            if path.exists():
-                summary = json.loads(path.read_text())
-                rows.append({"what": f"{task} {v} predictor training ({len(summary['losses'])} steps)",
-                             "value": float(summary["seconds"]), "unit": "s", "source": _key(PREDICTOR, key)})
-        path = store.path(CLOSED_LOOP, task) / TRIALS_FILE
-        if path.exists():
-            trials = json.loads(path.read_text())
+            summary = json.loads((store.path(PREDICTOR, key) / TRAINING_FILE).read_text())
+            rows.append({"what": f"{task} {v} predictor training ({len(summary['losses'])} steps)",
+                         "value": float(summary["seconds"]), "unit": "s", "source": _key(PREDICTOR, key)})
+        trials = json.loads((store.path(CLOSED_LOOP, task) / TRIALS_FILE).read_text())
+        if trials:
             rows.append({"what": f"{task} closed-loop trial (mean of {len(trials)})",
                          "value": float(np.mean([t["seconds"] for t in trials])), "unit": "s per trial",
                          "source": _key(CLOSED_LOOP, task)})
@@ -244,7 +246,7 @@ def _cost_rows(store: ArtifactStore) -> list[dict]:
 
 
 @asset(
-    name=ASSET, deps=[EPISODES, ANNOTATIONS, BASE, LORA, EDITS, VIDEO, FILTER, PREDICTOR, CLOSED_LOOP, VIDEO_MODEL],
+    name=ASSET, deps=[*PER_TASK, *SHARED, PREDICTOR],  # what declared_inputs() reads, no more
     code_version=CODE_VERSION,
     group_name="evaluation", kinds={"html"},
     description="The evaluation report: Table 1 (keyframe metrics: video baseline, planner with/without cue, "
@@ -254,36 +256,35 @@ def _cost_rows(store: ArtifactStore) -> list[dict]:
 )
 def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     sweet_config = sweet_config.reads(ASSET)
+    predictor_tasks = list(sweet_config.predictor_tasks)
+    _require_inputs(store, predictor_tasks)
     keyframe_rows = _keyframe_rows(store)
     success_rows, latency_rows, filter_rows = [], [], []
+    for task in predictor_tasks:
+        success_rows += [{**r, "source": _key(CLOSED_LOOP, task)}
+                         for r in json.loads((store.path(CLOSED_LOOP, task) / SUCCESS_TABLE_FILE).read_text())]
     for task in TASK_NAMES:
-        path = store.path(CLOSED_LOOP, task) / SUCCESS_TABLE_FILE
-        if path.exists():
-            success_rows += [{**r, "source": _key(CLOSED_LOOP, task)} for r in json.loads(path.read_text())]
-        path = store.path(VIDEO, task) / LATENCY_FILE
-        if path.exists():
-            latency_rows += [{**r, "source": _key(VIDEO, task)} for r in json.loads(path.read_text())]
-        path = store.path(FILTER, task) / FILTER_FILE
-        if path.exists():
-            f = json.loads(path.read_text())
-            # one row per candidate source (single-step edits, plan keyframes) when the filter has them
-            for name, summary in (f.get("per_source") or {"": f["summary"]}).items():
-                filter_rows.append({"task": f"{task} {name.replace('_', '-')}".strip(), **summary,
-                                    "true_keyframes_passed": f["true_keyframes"]["passed"],
-                                    "thresholds": f["thresholds"], "source": _key(FILTER, task)})
+        latency_rows += [{**r, "source": _key(VIDEO, task)}
+                         for r in json.loads((store.path(VIDEO, task) / LATENCY_FILE).read_text())]
+        f = json.loads((store.path(FILTER, task) / FILTER_FILE).read_text())
+        # one row per candidate source (single-step edits, plan keyframes) when the filter has them
+        for name, summary in (f.get("per_source") or {"": f["summary"]}).items():
+            filter_rows.append({"task": f"{task} {name.replace('_', '-')}".strip(), **summary,
+                                "true_keyframes_passed": f["true_keyframes"]["passed"],
+                                "thresholds": f["thresholds"], "source": _key(FILTER, task)})
     figures = []
     for task in TASK_NAMES:
         figures += _plan_strips(store, task)
-    for task in TASK_NAMES:
+    for task in predictor_tasks:
         figures += _rollout_figures(store, task)
-    figures += _loss_curves(store) + _success_figures(store, success_rows)
+    figures += _loss_curves(store, predictor_tasks) + _success_figures(store, success_rows, predictor_tasks)
     notes = [f"Tasks without a closed-loop evaluation in this profile: "
              f"{', '.join(t for t in TASK_NAMES if t not in sweet_config.predictor_tasks) or 'none'}."]
     content = ReportContent(
         run_id=context.run_id, profile=sweet_config.profile,
         created=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), keyframe_metrics=keyframe_rows,
-        success_rates=success_rows, latency=latency_rows, filter_stats=filter_rows, lineage=_lineage(context, store),
-        cost=_cost_rows(store), notes=notes)
+        success_rates=success_rows, latency=latency_rows, filter_stats=filter_rows,
+        lineage=_lineage(context, store, predictor_tasks), cost=_cost_rows(store, predictor_tasks), notes=notes)
     report_dir = write_report(Path(store.root), content, figures)
     inputs = {k: v["data_version"] for k, v in content.lineage.items()}
     with store.write(ASSET, None, inputs=inputs, code_version=version_of(context)) as tmp:

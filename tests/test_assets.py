@@ -102,3 +102,26 @@ def test_automation_conditions_and_a_sensor_that_starts_stopped(monkeypatch):
     assert build_definitions("tiny", "/tmp/unused-home").resolve_sensor_def(
         "sweet_automation").default_status == DefaultSensorStatus.RUNNING
     assert defs.resolve_assets_def("raw_episodes").op.retry_policy.max_retries == 2
+
+
+def test_the_report_refuses_while_a_declared_input_is_missing(tmp_path):
+    """The report reads its declared inputs only; with one never materialised it names it instead of
+    writing a report with a hole."""
+    from dagster import Failure
+
+    from assets.report import _require_inputs, declared_inputs
+    from resources import ArtifactStore
+
+    store = ArtifactStore(root=str(tmp_path))
+    inputs = declared_inputs(["lift"])
+    assert ("closed_loop_eval", "lift") in inputs and ("closed_loop_eval", "can") not in inputs
+    assert ("trained_predictor", "lift|mix") in inputs and ("video_baseline", "square") in inputs
+    for name, partition in inputs:
+        if (name, partition) != ("filtered_edits", "can"):
+            with store.write(name, partition) as tmp:
+                (tmp / "x").write_text("1")
+    with pytest.raises(Failure, match=r"1 were never materialised: filtered_edits\[can\]"):
+        _require_inputs(store, ["lift"])
+    with store.write("filtered_edits", "can") as tmp:
+        (tmp / "x").write_text("1")
+    _require_inputs(store, ["lift"])

@@ -269,7 +269,10 @@ def test_sweet_lineage_traces_a_table_2_number_down_to_the_episodes(pipeline, ca
     assert "trained_predictor[lift|real]" not in out  # the row is Mix's: the other checkpoints are not its lineage
     assert sweet(["lineage", "success_rates.lift", "--home", store.root]) == 2  # ambiguous: says so
     assert "rows match" in capsys.readouterr().err
-    assert sweet(["lineage", "keyframe_metrics.can.kontext-tiny+arrow", "--home", store.root]) == 0
+    report = json.loads((Path(store.root) / "reports" / "latest" / "report.json").read_text())
+    editor = next(r["method"] for r in report["keyframe_metrics"]  # kontext-tiny, or flux-kontext after that test
+                  if r["dataset"] == "robomimic-can" and r["method"].endswith("+arrow"))
+    assert sweet(["lineage", f"keyframe_metrics.can.{editor}", "--home", store.root]) == 0
     out = capsys.readouterr().out  # Table 1 rows come from the video-baseline evaluation, which scored both
     assert "video_baseline[can]" in out and "planner_lora" in out and "raw_episodes[can]" in out
 
