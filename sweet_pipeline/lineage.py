@@ -65,6 +65,15 @@ def find_row(report: dict, field_path: str, report_path: Path) -> dict:
         values = [str(v) for v in row.values() if isinstance(v, str | int | float)]
         return any(v == part or v.endswith(f"-{part}") for v in values)
 
+    # values may hold dots themselves ("wan2.2-ti2v+arrow"): rejoin the longest run of parts that names one
+    known = {str(v) for r in rows for v in r.values() if isinstance(v, str | int | float)}
+    tokens, i = [], 0
+    while i < len(parts):
+        j = next((j for j in range(len(parts), i + 1, -1) if ".".join(parts[i:j]) in known), i + 1)
+        tokens.append(".".join(parts[i:j]))
+        i = j
+    parts = tokens
+
     hits = [r for r in rows if all(matches(r, p) for p in parts)]
     if len(hits) > 1 and section == "success_rates":
         hits = [r for r in hits if r.get("mode") == "one-shot"] or hits  # the headline mode unless named
