@@ -1,6 +1,9 @@
 """``sweet``: what a user does outside the Dagster UI.
 
     sweet import robomimic FILE --task lift --out DIR     robomimic HDF5 -> episode dataset
+    sweet import lerobot DIR --out DIR [--preset droid-openpi]    local LeRobotDataset -> episode dataset
+    sweet import mcap FILE_OR_DIR --image-topic T --gripper-topic T --out DIR    MCAP logs -> episode dataset
+    sweet annotate DATASET --task lift --out FILE         annotate keyframes and arrows in a local web page
     sweet annotations import-release FILE --dataset DIR --task lift --out FILE
                                                          authors' annotations -> sweet-annotations/1
     sweet plan --image frame.png --task lift [--arrow x1,y1,x2,y2] --out plan.png
@@ -92,12 +95,127 @@ def _import_robomimic(args: argparse.Namespace) -> int:
     return 0
 
 
+def _camera_matrix(path: str | None) -> list | None:
+    """A (3, 4) world -> pixel matrix (at the imported image size) from a JSON file, for projected arrows."""
+    from sweet_pipeline.data.sources import read_camera_matrix
+
+    return None if path is None else read_camera_matrix(path, "--camera-matrix")
+
+
+def _write_recorded(episodes, out: Path, repo_id: str, meta: dict, fps: int) -> int:
+    """Write recorded episodes to a new dataset at ``out`` through a hidden temp folder (never half-written)."""
+    import shutil
+
+    from sweet_pipeline.data.lerobot_io import write_episodes
+
+    tmp = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        count = write_episodes(episodes, tmp, repo_id=repo_id, task_text=meta.get("task_text") or "",
+                               extra_meta=meta, fps=fps, robot_type=meta.get("robot_type", "unknown"))
+        tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return count
+
+
+def _recorded_meta(args: argparse.Namespace, source: Path, source_kind: str) -> dict:
+    from sweet_pipeline.tasks import get_task_spec
+
+    spec = get_task_spec(args.task) if args.task else None
+    return {"task": args.task or "recorded", "task_text": spec.task_text if spec else None,
+            "camera_matrix": _camera_matrix(args.camera_matrix), "image_size": args.image_size,
+            "camera": None, "imported_from": str(source), "source_kind": source_kind,
+            **({"scene_default": args.scene} if getattr(args, "scene", None) else {})}
+
+
+def _import_lerobot(args: argparse.Namespace) -> int:
+    from itertools import islice
+
+    from sweet_pipeline.data.lerobot_source import PRESETS, read_lerobot
+
+    source, out = Path(args.dir), Path(args.out)
+    if out.exists():
+        raise InputError(out, "exists; choose a new --out directory", field="--out")
+    keys = PRESETS[args.preset].with_overrides(
+        image=args.image_key, state=tuple(args.state_keys) if args.state_keys else None, gripper=args.gripper_key,
+        action=tuple(args.action_keys) if args.action_keys else None, eef_pose=args.eef_pose_key,
+        eef_pose_format=args.eef_pose_format, gripper_open=args.gripper_open, gripper_closed=args.gripper_closed,
+        scene=args.scene_key)
+    summary, episodes = read_lerobot(source, keys, args.image_size, task=args.task or "recorded")
+    if args.max_episodes:
+        episodes = islice(episodes, args.max_episodes)
+    meta = _recorded_meta(args, source, "lerobot") | {"camera": summary.keys["image"], "keys": summary.keys,
+                                                      "source_fps": summary.fps, "preset": args.preset}
+    count = _write_recorded(episodes, out, args.repo_id or f"sweet/{source.name}", meta, summary.fps)
+    print(f"wrote {count} recorded episodes ({summary.frames} frames in the source) from {source} to {out}")
+    return 0
+
+
+def _import_mcap(args: argparse.Namespace) -> int:
+    from sweet_pipeline.data.mcap_source import McapTopics, mcap_files, read_mcap
+
+    source, out = Path(args.path), Path(args.out)
+    if out.exists():
+        raise InputError(out, "exists; choose a new --out directory", field="--out")
+    try:
+        ranges = {k: v for k, v in (("gripper_open", args.gripper_open), ("gripper_closed", args.gripper_closed))
+                  if v is not None}
+        topics = McapTopics(image=args.image_topic, pose=args.state_topic, gripper=args.gripper_topic,
+                            joints=args.joint_topic, action=args.action_topic, pose_field=args.pose_field,
+                            gripper_field=args.gripper_field, tolerance_s=args.tolerance, **ranges)
+    except ValueError as exc:
+        raise InputError(source, str(exc), field="--gripper-topic / --tolerance") from exc
+    files = mcap_files(source)
+    dropped: dict[str, int] = {}
+    fps: list[float] = []
+
+    def episodes():
+        for episode, stats in read_mcap(source, topics, args.image_size, task=args.task or "recorded"):
+            for role, n in stats.dropped_no_state.items():
+                dropped[role] = dropped.get(role, 0) + n
+            fps.append(episode.meta["fps"])
+            if args.scene:
+                episode.meta["scene"] = args.scene
+            yield episode
+
+    meta = _recorded_meta(args, source, "mcap") | {"camera": args.image_topic, "topics": {
+        "image": args.image_topic, "pose": args.state_topic, "gripper": args.gripper_topic,
+        "joints": args.joint_topic, "action": args.action_topic}, "tolerance_s": args.tolerance,
+        "source_fps": args.fps}
+    count = _write_recorded(episodes(), out, args.repo_id or f"sweet/{source.stem}", meta, args.fps)
+    if dropped:
+        print(f"note: dropped frames without a state message within {args.tolerance} s: "
+              + ", ".join(f"{k} {v}" for k, v in dropped.items()), file=sys.stderr)
+    print(f"wrote {count} recorded episodes from {len(files)} MCAP file(s) to {out}")
+    return 0
+
+
+def _annotate(args: argparse.Namespace) -> int:
+    from sweet_pipeline.keyframes.annotation_app import AnnotationSession, serve
+    from sweet_pipeline.tasks import get_task_spec
+
+    out = Path(args.out)
+    if out.is_dir():
+        raise InputError(out, "is a directory; --out names the annotation file to write", field="--out")
+    session = AnnotationSession(Path(args.dataset), get_task_spec(args.task), out)
+    print(f"annotating {len(session.episodes)} episodes of {args.dataset} ({len(session.saved)} already in {out}): "
+          f"open http://{args.host}:{args.port}/ ; Ctrl-C to stop")
+    serve(session, args.host, args.port)
+    return 0
+
+
 def _import_release_annotations(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
+    from sweet_pipeline.data.lerobot_io import camera_matrix_of, read_episodes, read_sweet_meta
     from sweet_pipeline.keyframes.annotate import EpisodeAnnotation, build_transitions, gripper_image_points
-    from sweet_pipeline.keyframes.annotation_io import AnnotationError, load_release_annotations, save_annotations
+    from sweet_pipeline.keyframes.annotation_io import (
+        AnnotationError,
+        load_release_annotations,
+        load_release_layout,
+        save_annotations,
+    )
     from sweet_pipeline.tasks import get_task_spec
 
     spec = get_task_spec(args.task)
@@ -106,13 +224,19 @@ def _import_release_annotations(args: argparse.Namespace) -> int:
         raise InputError(out, "is a directory; --out names the annotation file to write", field="--out")
     with reading(dataset, "episode dataset"):
         meta = read_sweet_meta(dataset)
-    if meta.get("task") != spec.name:
+    if meta.get("task") not in (spec.name, "recorded"):
         raise InputError(dataset, f"dataset of task {meta.get('task')!r}, but --task {spec.name!r}: its prompts "
                          "would not describe its frames", field="meta/sweet.json task")
     with reading(dataset, "episode dataset"):
         episodes = {e.meta["episode_index"]: e for e in read_episodes(dataset, spec.name, with_images=False)}
-    spans = load_release_annotations(source, {i: len(e) for i, e in episodes.items()})
-    camera = np.asarray(meta["camera_matrix"])
+    lengths = {i: len(e) for i, e in episodes.items()}
+    if args.meta_dir:  # the release layout: prompt list + one meta file per step, arrow points where given
+        spans = load_release_layout(source, Path(args.meta_dir), lengths)
+    else:
+        spans = {ep: [(*row, None, None) for row in rows]
+                 for ep, rows in load_release_annotations(source, lengths).items()}
+    camera = camera_matrix_of(meta)
+    size = float(args.arrow_image_size or meta["image_size"])
     annotations = []
     for ep, rows in sorted(spans.items()):
         if ep not in episodes:
@@ -121,9 +245,21 @@ def _import_release_annotations(args: argparse.Namespace) -> int:
             raise AnnotationError(source, ep, "transitions", f"{len(rows)} transitions; task {spec.name!r} has "
                                   f"{spec.editing_horizon} subtasks ({', '.join(k.text for k in spec.keyframes)})")
         episode = episodes[ep]
-        keyframes = [rows[0][0]] + [end for _, end, _ in rows]  # the chain (load_release_annotations checked it)
-        points = gripper_image_points(episode, camera, meta["image_size"])
-        transitions = build_transitions(spec, episode, keyframes, points, texts=[p for _, _, p in rows])
+        keyframes = [rows[0][0]] + [row[1] for row in rows]  # the chain (the readers checked it)
+        if all(row[3] is not None and row[4] is not None for row in rows):  # the annotator's own arrows
+            points = np.zeros((len(episode), 2))
+            points[keyframes[0]] = np.asarray(rows[0][3]) / size
+            for row in rows:
+                points[row[1]] = np.asarray(row[4]) / size
+            if (points[keyframes] > 1).any():
+                raise AnnotationError(source, ep, "A.point / B.point", f"arrow points outside a {size:.0f} px image "
+                                      "(give --arrow-image-size: the side of the frames the annotator saw)")
+        elif camera is not None and episode.eef_pos is not None:  # the projected gripper track
+            points = gripper_image_points(episode, camera, meta["image_size"])
+        else:
+            raise AnnotationError(source, ep, "A.point / B.point", "no arrow end points in the file, and the "
+                                  "dataset has no camera calibration and end-effector pose to project them from")
+        transitions = build_transitions(spec, episode, keyframes, points, texts=[row[2] for row in rows])
         annotations.append(EpisodeAnnotation(task=spec.name, episode_index=ep, seed=episode.seed,
                                              num_frames=len(episode), transitions=transitions, source=str(source)))
     previous = _describe_existing_annotations(out)
@@ -320,6 +456,81 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default sweet/<task>-robomimic)")
     rm.set_defaults(func=_import_robomimic)
 
+    def recorded_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--out", required=True, help="output dataset directory (must not exist)")
+        p.add_argument("--task", default=None, choices=TASK_NAMES, help="task spec the recording performs (its "
+                       "subtask texts and keyframe count); default: none, texts come from annotation files")
+        p.add_argument("--image-size", type=IMAGE_SIZE, default=128,
+                       help="side of the stored square frames, 32-1024 (centre crop, then resize; default 128)")
+        p.add_argument("--camera-matrix", default=None, help="JSON 3 x 4 world -> pixel matrix at --image-size; "
+                       "with it, arrows come from the projected gripper track")
+        p.add_argument("--gripper-open", type=float, default=None, help="recorded gripper value when open "
+                       "(mapped to -1)")
+        p.add_argument("--gripper-closed", type=float, default=None, help="recorded gripper value when closed "
+                       "(mapped to +1)")
+        p.add_argument("--repo-id", default=None, help="LeRobot repo id written into the metadata")
+
+    lr = imp_kinds.add_parser(
+        "lerobot", help="local LeRobotDataset directory (e.g. DROID) -> sweet episode dataset",
+        description="Read a local LeRobotDataset (v3.0) with lerobot's loader, never downloading: every file "
+        "its metadata names must be present. Column names come from a preset, each overridable.",
+    )
+    lr.add_argument("dir", help="LeRobotDataset directory (meta/info.json, data/, videos/)")
+    lr.add_argument("--preset", choices=["droid-lerobot", "droid-openpi"], default="droid-lerobot",
+                    help="column naming: lerobot's DROID port (observation.images.exterior_1_left, "
+                    "observation.state.cartesian_position, ...) or openpi's (exterior_image_1_left, "
+                    "joint_position, gripper_position, actions); default droid-lerobot")
+    lr.add_argument("--image-key", default=None, help="camera column the planner edits (overrides the preset)")
+    lr.add_argument("--state-keys", nargs="+", default=None, help="proprioception columns, concatenated")
+    lr.add_argument("--gripper-key", default=None, help="gripper position column")
+    lr.add_argument("--action-keys", nargs="+", default=None, help="action columns or patterns (action.*)")
+    lr.add_argument("--eef-pose-key", default=None, help="end-effector pose column (xyz + orientation)")
+    lr.add_argument("--eef-pose-format", choices=["xyz_rpy", "xyz_quat"], default=None,
+                    help="layout of the pose column (default: the preset's, xyz_rpy)")
+    lr.add_argument("--scene-key", default=None, help="column holding a scene id (for seen/unseen splits)")
+    lr.add_argument("--max-episodes", type=bounded_int(0), default=0,
+                    help="import only the first N episodes (default 0: all)")
+    recorded_options(lr)
+    lr.set_defaults(func=_import_lerobot)
+
+    mc = imp_kinds.add_parser(
+        "mcap", help="MCAP logs (one file per episode) -> sweet episode dataset",
+        description="Read MCAP logs with CRCs validated: images (foxglove CompressedImage, JSON or protobuf, or "
+        "ROS 2 sensor_msgs/CompressedImage) aligned to the latest state message at or before each frame within "
+        "--tolerance; frames without one are dropped and counted; a damaged file is refused whole.",
+    )
+    mc.add_argument("path", help="an .mcap file or a folder of them")
+    mc.add_argument("--image-topic", required=True, help="camera topic (CompressedImage)")
+    mc.add_argument("--state-topic", default=None, help="end-effector pose topic (PoseInFrame / PoseStamped / "
+                    "JSON with pose.position and pose.orientation)")
+    mc.add_argument("--gripper-topic", required=True, help="gripper topic (a number at --gripper-field)")
+    mc.add_argument("--joint-topic", default=None, help="joint state topic (position list), added to the state")
+    mc.add_argument("--action-topic", default=None, help="action topic (numbers at field 'data'); default: "
+                    "actions derived from the pose (displacement to the next frame) and the gripper")
+    mc.add_argument("--pose-field", default="pose", help="path to the pose inside a state message (default pose)")
+    mc.add_argument("--gripper-field", default="position[0]",
+                    help="path to the gripper number inside its message (default position[0]; Float64: data)")
+    mc.add_argument("--tolerance", type=bounded_float(1e-4, 10.0), default=0.05,
+                    help="seconds a state message may precede a frame (default 0.05)")
+    mc.add_argument("--fps", type=bounded_int(1, 1000), default=15, help="frame rate written into the dataset "
+                    "(default 15; the measured rate is kept per episode)")
+    mc.add_argument("--scene", default=None, help="scene id given to every episode of this import")
+    recorded_options(mc)
+    mc.set_defaults(func=_import_mcap)
+
+    an = verbs.add_parser(
+        "annotate", help="annotate episodes by hand in a local web page",
+        description="Serve a page on loopback that shows an episode's frames; set each keyframe, edit the subtask "
+        "texts and click the gripper at each keyframe (the arrow's end points); Save writes the file "
+        "(sweet-annotations/1) atomically. Proposed keyframes are filled in where the gripper signal allows.",
+    )
+    an.add_argument("dataset", help="episode dataset (a raw_episodes dataset or a `sweet import` output)")
+    an.add_argument("--task", required=True, choices=TASK_NAMES, help="task spec: subtask count and default texts")
+    an.add_argument("--out", required=True, help="annotation file to write (an existing one is continued)")
+    an.add_argument("--host", default="127.0.0.1", help="interface to serve on (default loopback)")
+    an.add_argument("--port", type=bounded_int(1, 65535), default=8765, help="port (default 8765)")
+    an.set_defaults(func=_annotate)
+
     ann = verbs.add_parser("annotations", help="keyframe annotation files")
     ann_kinds = ann.add_subparsers(dest="kind", required=True)
     rel = ann_kinds.add_parser(
@@ -327,7 +538,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Read per-transition (start frame, end frame, prompt) annotations, validate them against "
         "the episodes, add gripper classes and arrow/circle cues computed from the episode data, and write our schema.",
     )
-    rel.add_argument("file", help="release-style JSON annotation file")
+    rel.add_argument("file", help="release-style JSON annotation file, or with --meta-dir the release layout's "
+                     "prompt list (step_name, task, demo_name, step_idx, prompt)")
+    rel.add_argument("--meta-dir", default=None, help="folder of per-step meta files <step_name>.json (video_id, "
+                     "step_name, A.frame_index, B.frame_index, arrow points in pixels where given)")
+    rel.add_argument("--arrow-image-size", type=IMAGE_SIZE, default=None, help="side of the frames the "
+                     "annotator's pixel points refer to (default: the dataset's image size)")
     rel.add_argument("--dataset", required=True, help="episode dataset the annotations refer to")
     rel.add_argument("--task", required=True, choices=TASK_NAMES, help="task of the dataset")
     rel.add_argument("--out", required=True, help="output sweet-annotations/1 JSON file "

@@ -223,3 +223,76 @@ def load_release_annotations(
                      "chain of keyframes, so each subtask must start where the previous one ended")
         out[ep], names[ep] = spans, name
     return out
+
+
+def _point(record: dict, path, episode, where: str) -> tuple[float, float] | None:
+    """An arrow end point in image pixels: ``x``/``y``, or ``point``/``pixel`` as [x, y]; None when absent."""
+    if "x" in record or "y" in record:
+        value = [record.get("x"), record.get("y")]
+    else:
+        value = record.get("point", record.get("pixel"))
+    if value is None:
+        return None
+    _require(isinstance(value, list) and len(value) == 2 and all(_is_number(v) and v >= 0 for v in value),
+             path, episode, where, f"expected pixel coordinates [x, y] >= 0, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+def load_release_layout(prompts_path: Path, meta_dir: Path, num_frames: dict[int, int] | None = None) -> dict:
+    """The authors' release layout: a prompt list (records with ``step_name``, ``task``, ``demo_name``,
+    ``step_idx``, ``prompt``) and, per step, a meta file ``<meta_dir>/<step_name>.json`` with ``video_id``,
+    ``step_name``, ``A.frame_index`` (start) and ``B.frame_index`` (end), and arrow end points in image
+    pixels where the annotator gave them (``A.x``/``A.y`` or ``A.point``).
+
+    Returns {episode: [(start, end, prompt, start_px | None, end_px | None), ...]} in step order, each
+    episode's steps numbered 1..M without gaps and chained (each starting where the previous ended)."""
+    prompts_path, meta_dir = Path(prompts_path), Path(meta_dir)
+    with reading(prompts_path, "JSON prompt list"):
+        payload = json.loads(prompts_path.read_text(), object_pairs_hook=_no_duplicate_keys)
+    _require(isinstance(payload, list) and payload, prompts_path, "-", "<file>", "expected a non-empty JSON list of "
+             "step records (step_name, task, demo_name, step_idx, prompt)")
+    steps: dict[int, dict[int, tuple]] = {}
+    for i, rec in enumerate(payload):
+        _require(isinstance(rec, dict), prompts_path, f"#{i}", "record", "expected an object")
+        for key in ("step_name", "demo_name", "step_idx", "prompt"):
+            _require(key in rec, prompts_path, rec.get("demo_name", f"#{i}"), key, "missing")
+        try:
+            ep = _episode_number(rec["demo_name"])
+        except ValueError as exc:
+            raise AnnotationError(prompts_path, rec["demo_name"], "demo_name", "not an episode name (demo_N, "
+                                  "episode_N or an integer)") from exc
+        step = rec["step_idx"]
+        _require(_is_int(step) and step >= 1, prompts_path, ep, "step_idx", f"expected an integer >= 1, got {step!r}")
+        _require(step not in steps.get(ep, {}), prompts_path, ep, "step_idx", f"step {step} listed twice")
+        meta_path = meta_dir / f"{rec['step_name']}.json"
+        _require(meta_path.exists(), meta_path, ep, "step_name", f"no meta file for step {rec['step_name']!r}")
+        with reading(meta_path, "JSON step meta file", episode=ep):
+            meta = json.loads(meta_path.read_text(), object_pairs_hook=_no_duplicate_keys)
+        _require(isinstance(meta, dict), meta_path, ep, "<file>", "expected a JSON object")
+        _require(meta.get("step_name", rec["step_name"]) == rec["step_name"], meta_path, ep, "step_name",
+                 f"{meta.get('step_name')!r} does not match the prompt list's {rec['step_name']!r}")
+        if "video_id" in meta:
+            try:
+                same = _episode_number(meta["video_id"]) == ep
+            except ValueError:
+                same = False
+            _require(same, meta_path, ep, "video_id", f"{meta['video_id']!r} is not episode {rec['demo_name']!r}")
+        ends = []
+        for key in ("A", "B"):
+            _require(isinstance(meta.get(key), dict) and "frame_index" in meta[key], meta_path, ep,
+                     f"{key}.frame_index", "missing")
+            ends.append((meta[key]["frame_index"], _point(meta[key], meta_path, ep, f"{key}.point")))
+        steps.setdefault(ep, {})[step] = (ends[0][0], ends[1][0], rec["prompt"], ends[0][1], ends[1][1])
+    out = {}
+    for ep, by_step in sorted(steps.items()):
+        numbers = sorted(by_step)
+        _require(numbers == list(range(1, len(numbers) + 1)), prompts_path, ep, "step_idx",
+                 f"steps {numbers}: expected 1..{len(numbers)} without gaps")
+        rows = [by_step[k] for k in numbers]
+        validate_transitions(meta_dir, ep, [r[:3] for r in rows], (num_frames or {}).get(ep))
+        for j in range(1, len(rows)):
+            _require(rows[j][0] == rows[j - 1][1], meta_dir, ep, f"step {j + 1} A.frame_index",
+                     f"starts at {rows[j][0]}, step {j} ends at {rows[j - 1][1]}: each subtask must start where "
+                     "the previous one ended")
+        out[ep] = rows
+    return out
