@@ -1,4 +1,6 @@
-"""Stage 2: keyframe annotations, from the privileged phases, or from a human annotation file."""
+"""Stage 2: keyframe annotations: from a human annotation file where one is given, else from the phase
+labels (simulated episodes) or the keyframe proposer (recorded episodes: gripper transitions and
+end-effector speed, arrows from the projected gripper track)."""
 
 
 from collections import Counter
@@ -20,13 +22,15 @@ from resources import ArtifactStore, SweetConfig
 from resources.artifacts import ANNOTATIONS, ANNOTATIONS_FILE, DATASET_DIR, EPISODES
 from resources.metadata import version_of
 from resources.partitions import task_partitions
-from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta
+from sweet_pipeline.data.lerobot_io import FPS, read_episodes, read_sweet_meta
+from sweet_pipeline.errors import InputError
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
 from sweet_pipeline.keyframes.annotation_io import AnnotationError, load_annotations, save_annotations
+from sweet_pipeline.keyframes.proposer import annotate_from_proposal
 from sweet_pipeline.tasks import get_task_spec
 
 ASSET = ANNOTATIONS
-CODE_VERSION = "annotations-2"
+CODE_VERSION = "annotations-3"  # 3: proposed keyframes for recorded episodes
 
 
 @asset(
@@ -55,10 +59,17 @@ def keyframe_annotations(context: AssetExecutionContext, sweet_config: SweetConf
         _, annotations = load_annotations(human, {e.meta["episode_index"]: len(e) for e in episodes})
         source = str(human)
     else:
-        camera = np.asarray(meta["camera_matrix"])
-        annotations = [annotate_from_phases(spec, e, e.meta["episode_index"], camera, meta["image_size"])
-                       for e in episodes]
-        source = "phases"
+        camera = None if meta.get("camera_matrix") is None else np.asarray(meta["camera_matrix"])
+        fps = float(meta.get("source_fps") or FPS)
+        try:
+            # simulated episodes carry phase labels; recorded ones get proposed keyframes (gripper + speed)
+            annotations = [annotate_from_phases(spec, e, e.meta["episode_index"], camera, meta["image_size"])
+                           if e.phases is not None else
+                           annotate_from_proposal(spec, e, e.meta["episode_index"], camera, meta["image_size"], fps)
+                           for e in episodes]
+        except InputError as exc:
+            raise Failure(description=f"{task}: {exc}") from exc
+        source = "phases" if all(e.phases is not None for e in episodes) else "proposer"
     context.log.info(f"{task}: annotated {len(annotations)} episodes from {source}")
     with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_annotations(tmp / ANNOTATIONS_FILE, task, annotations)

@@ -1,4 +1,6 @@
-"""Stage 1: raw episodes, scripted-expert demonstrations in robosuite, as a LeRobotDataset."""
+"""Stage 1: raw episodes for one task, as a LeRobotDataset: scripted-expert demonstrations in robosuite
+(the default), or the task's configured source (robomimic HDF5, a LeRobot directory, MCAP logs, a
+`sweet import` output; sweet_pipeline.data.sources)."""
 
 
 import time
@@ -16,18 +18,19 @@ from dagster import (
     asset,
 )
 
-from resources import HELD_OUT_SEED_BASE, ArtifactStore, SweetConfig
+from resources import HELD_OUT_SEED_BASE, UNSEEN_SEED_BASE, ArtifactStore, SweetConfig
 from resources.artifacts import DATASET_DIR, EPISODES
 from resources.metadata import preview_metadata, renderer_retry_policy, version_of
 from resources.partitions import task_partitions
 from sweet_pipeline.data.lerobot_io import read_episodes, update_sweet_meta, write_episodes
+from sweet_pipeline.data.sources import iter_in_order, read_source
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.sim.collect import CollectionStats, Quota, collect_expert_episodes
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.tasks import get_task_spec
 
 ASSET = EPISODES
-CODE_VERSION = "episodes-6"  # 6: object models (Lift cube size) drawn from a fixed seed, not the process RNG
+CODE_VERSION = "episodes-7"  # 7: configured sources (robomimic, lerobot, mcap, dataset); unseen-scene split
 
 
 def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:
@@ -36,6 +39,21 @@ def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:
     min_std = min(float(e.images.reshape(len(e), -1).std(axis=1).min()) for e in episodes)
     blank_ok = min_std > 3.0
     return counts_ok and blank_ok, {"frame_counts_match": counts_ok, "min_frame_std": round(min_std, 2)}
+
+
+def _check_written(tmp, task: str, lengths: list[int]) -> tuple[bool, dict, dict]:
+    """Re-read what was written; refuse it (blocking, before the switch: the last good episodes stay in
+    place) when it fails the integrity check; else the check's metadata and a preview strip."""
+    episodes = read_episodes(tmp / DATASET_DIR, task)
+    passed, check_meta = episode_integrity(episodes, lengths)
+    if not passed:
+        raise Failure(description=f"{task}: the written episodes fail their integrity check; the last good "
+                      "artifact is kept", metadata=check_meta)
+    first = episodes[0]
+    picks = np.linspace(0, len(first) - 1, 5).astype(int)
+    preview = preview_metadata(keyframe_strip([first.images[i] for i in picks], [f"t={i}" for i in picks]),
+                               tmp / "preview.png")
+    return passed, check_meta, preview
 
 
 @asset(
@@ -53,11 +71,16 @@ def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:
 def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
     sweet_config = sweet_config.reads(EPISODES)
+    source = sweet_config.source_for(task)
+    if source.kind != "scripted":
+        return _from_source(context, sweet_config, store, source)
     spec = get_task_spec(task)
     sim = make_env(spec, sweet_config.image_size)
     stats = CollectionStats()
     quotas = [Quota("train", sweet_config.seed_base, sweet_config.episodes_for(task)),
-              Quota("heldout", HELD_OUT_SEED_BASE, sweet_config.heldout_per_task)]
+              Quota("heldout", HELD_OUT_SEED_BASE, sweet_config.heldout_per_task),
+              Quota("unseen", UNSEEN_SEED_BASE, sweet_config.unseen_per_task, scene=sweet_config.unseen_scene)]
+    quotas = [q for q in quotas if q.episodes]
     total = sum(q.episodes for q in quotas)
     episodes_in = collect_expert_episodes(sim, quotas, stats, noise_std=sweet_config.expert_noise,
                                           max_attempts_factor=sweet_config.max_attempts_factor, log=context.log.info)
@@ -72,16 +95,8 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
         success_rate = stats.kept / stats.attempts
         # held-out episodes (seeds from HELD_OUT_SEED_BASE) are never used for training
         update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats.attempts,
-                          seeds=stats.seeds, splits=stats.splits)
-        episodes = read_episodes(tmp / DATASET_DIR, task)
-        passed, check_meta = episode_integrity(episodes, stats.lengths)
-        if not passed:  # blocking, and before the switch: the last good episodes stay in place
-            raise Failure(description=f"{task}: the written episodes fail their integrity check; the last good "
-                          "artifact is kept", metadata=check_meta)
-        first = episodes[0]
-        picks = np.linspace(0, len(first) - 1, 5).astype(int)
-        preview = preview_metadata(keyframe_strip([first.images[i] for i in picks], [f"t={i}" for i in picks]),
-                                   tmp / "preview.png")
+                          seeds=stats.seeds, splits=stats.splits, scenes=stats.scenes)
+        passed, check_meta, preview = _check_written(tmp, task, stats.lengths)
     sim.close()
     elapsed = time.perf_counter() - started
     version = store.data_version(ASSET, task)
@@ -91,6 +106,8 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
         metadata={
             "episodes": stats.kept,
             "heldout_episodes": stats.splits.count("heldout"),
+            "unseen_episodes": stats.splits.count("unseen"),
+            "unseen_scene": sweet_config.unseen_scene if sweet_config.unseen_per_task else "none",
             "attempts": stats.attempts,
             "expert_success_rate": MetadataValue.float(round(success_rate, 4)),
             "frames": int(sum(stats.lengths)),
@@ -108,4 +125,47 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
             AssetCheckResult(check_name="episode_integrity", passed=passed, metadata=check_meta,
                              severity=AssetCheckSeverity.ERROR)
         ],
+    )
+
+
+def _from_source(context: AssetExecutionContext, sweet_config, store: ArtifactStore, source) -> MaterializeResult:
+    """Episodes of a configured source, split (train / heldout / unseen) and written like the experts'."""
+    task = context.partition_key
+    spec = get_task_spec(task)
+    started = time.perf_counter()
+    try:
+        read = read_source(source, spec, sweet_config.image_size, sweet_config.heldout_per_task, log=context.log.info)
+    except ValueError as exc:  # InputError included: the run log shows the named error, not a traceback
+        raise Failure(description=f"{task}: {source.kind} source {source.path}: {exc}") from exc
+    lengths = [len(e) for e in iter_in_order(read)]
+    with store.write(ASSET, task, code_version=version_of(context)) as tmp:
+        write_episodes(iter_in_order(read), tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
+                       extra_meta={"task": task, "image_size": sweet_config.image_size, "camera_matrix": None,
+                                   **read.meta})
+        update_sweet_meta(tmp / DATASET_DIR, splits=[e.meta["split"] for e in iter_in_order(read)],
+                          seeds=[e.seed for e in iter_in_order(read)])
+        passed, check_meta, preview = _check_written(tmp, task, lengths)
+    version = store.data_version(ASSET, task)
+    counts = read.meta["split_counts"]
+    return MaterializeResult(
+        data_version=DataVersion(version),
+        metadata={
+            "source": source.kind,
+            "source_path": MetadataValue.path(str(source.path)),
+            "source_files": MetadataValue.json(read.meta["source_files"]),
+            "simulated": read.meta["simulated"],
+            "episodes": counts["train"],
+            "heldout_episodes": counts["heldout"],
+            "unseen_episodes": counts["unseen"],
+            "frames": int(sum(lengths)),
+            "mean_episode_steps": MetadataValue.float(float(np.mean(lengths))),
+            "image_size": sweet_config.image_size,
+            "camera_calibrated": read.meta.get("camera_matrix") is not None,
+            "read_seconds": MetadataValue.float(round(time.perf_counter() - started, 1)),
+            "path": MetadataValue.path(str(store.path(ASSET, task) / DATASET_DIR)),
+            "data_version": version,
+            **preview,
+        },
+        check_results=[AssetCheckResult(check_name="episode_integrity", passed=passed, metadata=check_meta,
+                                        severity=AssetCheckSeverity.ERROR)],
     )

@@ -40,10 +40,10 @@ from sweet_pipeline.evaluation.edit_filter import (
     filter_summary,
     score_edits,
 )
-from sweet_pipeline.evaluation.probe import load_probe, transition_truth
+from sweet_pipeline.evaluation.probe import load_probe, probe_unavailable_reason, transition_truth
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 
-CODE_VERSION = "filter-2"
+CODE_VERSION = "filter-3"  # 3: not applicable (nothing kept) for recorded tasks
 SOURCES = EDITED_GOAL_SOURCES
 
 
@@ -70,9 +70,11 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
     edits, edits_index = load_edits(store, task)
     plan_episodes = plan_episode_order(edits_index)
     train = [k for k, i in enumerate(infos) if i.split == "train"]  # held-out edits never become training data
-    end_pts, start_pts, closed = _truth(store, task, infos)
     probe = load_probe(store.path(PROBE, task))
     th = sweet_config.filter_thresholds()
+    if probe is None:  # recorded episodes: every test measures against simulated truth; none can run
+        return _not_applicable(context, store, task, inputs, th, probe_unavailable_reason(store.path(PROBE, task)))
+    end_pts, start_pts, closed = _truth(store, task, infos)
     candidates = {src: candidate_edits(edits, plan_episodes, infos, train, src) for src in SOURCES}
     scores, failures, per_source = {}, {}, {}
     for src, images in candidates.items():
@@ -120,14 +122,29 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
     )
 
 
+def _not_applicable(context, store: ArtifactStore, task: str, inputs: dict, th, reason: str) -> MaterializeResult:
+    """A recorded task: no edit is kept (Gen and Mix for it have no edited goals), and the artifact says why."""
+    empty = filter_summary([])
+    context.log.warning(f"{task}: edit filter not applicable, no edits kept ({reason})")
+    with store.write(FILTERED, task, inputs=inputs, code_version=version_of(context)) as tmp:
+        (tmp / FILTER_FILE).write_text(json.dumps({"thresholds": th.__dict__, "summary": empty, "per_source": {},
+                                                   "passed_per_step": {}, "not_applicable": reason,
+                                                   "true_keyframes": {**empty, "pass_rate": None}, "edits": []},
+                                                  indent=1))
+    return MaterializeResult(data_version=DataVersion(store.data_version(FILTERED, task)),
+                             metadata={"edits": 0, "passed": 0, "not_applicable": reason,
+                                       "inputs": MetadataValue.json(inputs)})
+
+
 @asset_check(asset=FILTERED, description="The filter keeps most true keyframes (else its thresholds reject the "
              "truth, and Gen/Mix would train on whatever slips through by chance).")
 def filter_keeps_true_keyframes(context, store: ArtifactStore) -> AssetCheckResult:
     rates = {}
     for task in task_partitions.get_partition_keys():
         path = store.path(FILTERED, task) / FILTER_FILE
-        if path.exists():
-            rates[task] = json.loads(path.read_text())["true_keyframes"]["pass_rate"]
+        rate = json.loads(path.read_text())["true_keyframes"]["pass_rate"] if path.exists() else None
+        if rate is not None:  # None: a recorded task, where the filter does not apply
+            rates[task] = rate
     worst = min(rates.values()) if rates else 0.0
     return AssetCheckResult(passed=bool(rates) and worst >= 0.5, severity=AssetCheckSeverity.WARN,
                             metadata={"true_keyframe_pass_rate": MetadataValue.json(rates)})

@@ -30,14 +30,16 @@ from resources.artifacts import (
     planner_dirs,
     run_key,
 )
-from resources.metadata import preview_metadata, training_result, version_of
+from resources.metadata import metric_cell, preview_metadata, training_result, version_of
 from resources.partitions import task_partitions
 from sweet_pipeline.backends import load_planner, make_backend
+from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
 from sweet_pipeline.evaluation.metrics import LpipsScorer
 from sweet_pipeline.evaluation.probe import (
     ProbeConfig,
     load_probe,
+    mark_probe_unavailable,
     probe_labels,
     save_probe,
     task_state_error,
@@ -53,10 +55,10 @@ from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 # code versions: bump when the code changes what an asset writes; configuration is versioned apart
 # (resources.config.ASSET_SETTINGS, folded in by assets.definitions)
-PROBE_CODE_VERSION = "probe-3"
+PROBE_CODE_VERSION = "probe-4"  # 4: marked unavailable for recorded tasks
 BASE_CODE_VERSION = "base-2"
 LORA_CODE_VERSION = "lora-4"
-EDITS_CODE_VERSION = "edits-4"
+EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable for recorded tasks
 
 
 @asset(
@@ -71,8 +73,16 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
     torch.set_num_threads(sweet_config.torch_threads)
     inputs = store.input_versions([EPISODES], task)
     meta = load_dataset_meta(store, task)
-    camera, size = np.asarray(meta["camera_matrix"]), meta["image_size"]
+    camera, size = camera_matrix_of(meta), meta["image_size"]
     episodes = load_episodes(store, task)
+    if camera is None or not all(e.simulated for e in episodes):
+        reason = (f"{task}: recorded episodes ({meta.get('source_kind', 'recorded')} source) carry no object "
+                  "positions to train the probe on; task-state metrics for this task are unavailable")
+        context.log.warning(reason)
+        with store.write(PROBE, task, inputs=inputs, code_version=version_of(context)) as tmp:
+            mark_probe_unavailable(tmp, reason)
+        return MaterializeResult(data_version=DataVersion(store.data_version(PROBE, task)),
+                                 metadata={"available": False, "reason": reason, "inputs": MetadataValue.json(inputs)})
     split = {s: [e for e in episodes if e.meta["split"] == s] for s in ("train", "heldout")}
 
     def stack(eps):
@@ -117,7 +127,7 @@ def planner_base(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     samplers = []
     for task in TASK_NAMES:
         episodes, annotations, meta = load_task_data(store, task)
-        samplers.append(FramePairSampler(episodes, annotations, np.asarray(meta["camera_matrix"]),
+        samplers.append(FramePairSampler(episodes, annotations, camera_matrix_of(meta),
                                          arrow_dropout=sweet_config.arrow_dropout))
     cfg = _train_config(sweet_config.planner_base_steps, sweet_config.planner_batch_size, sweet_config.planner_lr,
                         sweet_config.planner_seed)
@@ -219,17 +229,20 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
 
     # held-out metrics: truth from the episodes (camera projection, finger width) at the end frames
     probe = load_probe(store.path(PROBE, task))
-    held_out = HeldOutSet(arrays, infos, episodes, np.asarray(meta["camera_matrix"]), size)
-    held = held_out.indices
     rows = []
-    if held:
+    held = []
+    for split in ("heldout", "unseen"):  # seen-scene held-out episodes, then the unseen-scene ones
+        held_out = HeldOutSet(arrays, infos, episodes, camera_matrix_of(meta), size, split=split)
+        if not len(held_out):
+            continue
+        held = held or held_out.indices
         # the single-step rows are the batch edits above (one noise draw for every transition)
-        predictions = {f"{planner.name}+arrow": with_arrow[held],
-                       f"{planner.name} (language only)": language_only[held],
+        predictions = {f"{planner.name}+arrow": with_arrow[held_out.indices],
+                       f"{planner.name} (language only)": language_only[held_out.indices],
                        **held_out.baselines()}
         if planner.retrieval_strength:  # the ablation: the same editor sampling from pure noise (the paper's)
             predictions[f"{planner.name}+arrow (from noise)"] = held_out.edits(planner.without_retrieval(), seed)
-        rows = held_out.score(predictions, probe, LpipsScorer(sweet_config.lpips_weights), task=task)
+        rows += held_out.score(predictions, probe, LpipsScorer(sweet_config.lpips_weights), task=task)
     with store.write(EDITS, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_file({k: np.ascontiguousarray(v) for k, v in {
             "single_step_with_arrow": with_arrow, "single_step_language_only": language_only,
@@ -251,9 +264,10 @@ def edited_targets(context: AssetExecutionContext, sweet_config: SweetConfig, st
         strip = np.concatenate([keyframe_strip(gt, [f"gt k{j}" for j in range(len(gt))]),
                                 keyframe_strip(ep_plan, [f"plan k{j}" for j in range(len(ep_plan))])], 0)
         preview = preview_metadata(strip, tmp / "preview.png")
-    table = "| method | MSE | PSNR | SSIM | task-state px | gripper agree |\n|---|---|---|---|---|---|\n" + "".join(
-        f"| {r['method']} | {r['mse']:.4f} | {r['psnr']:.2f} | {r['ssim']:.3f} | {r['task_state_error']:.2f} | "
-        f"{r['gripper_state_agreement']:.2f} |\n" for r in rows)
+    table = "| split | method | MSE | PSNR | SSIM | task-state px | gripper agree |\n|---|---|---|---|---|---|---|\n" \
+        + "".join(f"| {r['split']} | {r['method']} | {r['mse']:.4f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
+        f"{metric_cell(r.get('task_state_error'))} | "
+        f"{metric_cell(r.get('gripper_state_agreement'))} |\n" for r in rows)
     return MaterializeResult(
         data_version=DataVersion(store.data_version(EDITS, task)),
         metadata={"single_step_edits": 2 * len(infos), "plans": len(plans), "horizon": spec.editing_horizon,

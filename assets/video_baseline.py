@@ -33,9 +33,10 @@ from resources.artifacts import (
     planner_dirs,
     run_key,
 )
-from resources.metadata import preview_metadata, training_result, version_of
+from resources.metadata import metric_cell, preview_metadata, training_result, version_of
 from resources.partitions import task_partitions
 from sweet_pipeline.backends import load_planner, load_video_planner, make_backend
+from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
 from sweet_pipeline.evaluation.metrics import LpipsScorer
 from sweet_pipeline.evaluation.probe import load_probe
@@ -46,7 +47,7 @@ from sweet_pipeline.planner.data import ClipSampler, MixedSampler
 from sweet_pipeline.planner.training import TrainConfig
 from sweet_pipeline.tasks import TASK_NAMES
 
-MODEL_CODE_VERSION, CODE_VERSION = "video-model-2", "video-eval-3"
+MODEL_CODE_VERSION, CODE_VERSION = "video-model-2", "video-eval-4"  # eval 4: unseen-scene rows
 
 
 def planner_training_seconds(store: ArtifactStore) -> float:
@@ -85,7 +86,7 @@ def video_baseline_model(context: AssetExecutionContext, sweet_config: SweetConf
     samplers = []
     for task in TASK_NAMES:
         episodes, annotations, meta = load_task_data(store, task)
-        samplers.append(ClipSampler(episodes, annotations, np.asarray(meta["camera_matrix"]),
+        samplers.append(ClipSampler(episodes, annotations, camera_matrix_of(meta),
                                     sweet_config.video_clip_frames, arrow_dropout=sweet_config.arrow_dropout))
     cfg = TrainConfig(steps=sweet_config.video_max_steps, batch_size=sweet_config.video_batch_size,
                       lr=sweet_config.planner_lr, seed=sweet_config.planner_seed, max_seconds=budget,
@@ -131,7 +132,8 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
     arrays, infos = load_task_triplets(store, task)
     episodes, annotations, meta = load_task_data(store, task)
     size, seed = meta["image_size"], sweet_config.planner_seed
-    held_out = HeldOutSet(arrays, infos, episodes, np.asarray(meta["camera_matrix"]), size)
+    held_out = HeldOutSet(arrays, infos, episodes, camera_matrix_of(meta), size)
+    unseen = HeldOutSet(arrays, infos, episodes, camera_matrix_of(meta), size, split="unseen")
     if not len(held_out):
         raise Failure(f"{task}: {store.path(ARROWS, task)} has no held-out transitions (heldout_per_task = 0)")
     held, sources, targets = held_out.indices, held_out.sources, held_out.targets
@@ -144,7 +146,15 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
     predictions = {f"{video.name}+arrow": clips[:, -1], f"{video.name} (language only)": video_language_only,
                    **held_out.planner_predictions(editor, seed), **held_out.baselines()}
     probe = load_probe(store.path(PROBE, task))
-    rows = held_out.score(predictions, probe, LpipsScorer(sweet_config.lpips_weights), task=task)
+    lpips = LpipsScorer(sweet_config.lpips_weights)
+    rows = held_out.score(predictions, probe, lpips, task=task)
+    if len(unseen):  # the same methods on the unseen-scene episodes: how far each drops off its training scenes
+        unseen_clips = video.rollout_batch(unseen.sources, unseen.prompts, unseen.cues, seed=seed)
+        rows += unseen.score({f"{video.name}+arrow": unseen_clips[:, -1],
+                              f"{video.name} (language only)": video.edit_batch(
+                                  unseen.sources, unseen.prompts, [None] * len(unseen), seed=seed),
+                              **unseen.planner_predictions(editor, seed), **unseen.baselines()},
+                             probe, lpips, task=task)
 
     # seconds per full successive plan, both methods, same held-out first frames, same machine, one run
     by_index = {e.meta["episode_index"]: e for e in episodes}
@@ -187,7 +197,8 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
                            ["source"] + [""] * (clips.shape[1] - 2) + [editor.name, "ground truth"])], 0)
         preview = preview_metadata(strip, tmp / "preview.png")
     table = "| method | MSE | PSNR | SSIM | task-state px |\n|---|---|---|---|---|\n" + "".join(
-        f"| {r['method']} | {r['mse']:.4f} | {r['psnr']:.2f} | {r['ssim']:.3f} | {r['task_state_error']:.2f} |\n"
+        f"| {r['method']} | {r['mse']:.4f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
+        f"{metric_cell(r.get('task_state_error'))} |\n"
         for r in rows)
     return MaterializeResult(
         data_version=DataVersion(store.data_version(VIDEO, task)),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from resources.artifact_store import ArtifactStore
-from resources.config import HELD_OUT_SEED_BASE, SweetConfig, load_profile
+from resources.config import HELD_OUT_SEED_BASE, UNSEEN_SEED_BASE, SweetConfig, load_profile
 
 
 def resources_for_deployment(profile: str | None = None, home: str | None = None,
@@ -14,4 +14,5 @@ def resources_for_deployment(profile: str | None = None, home: str | None = None
     return {"sweet_config": load_profile(profile, overrides), "store": store}
 
 
-__all__ = ["ArtifactStore", "HELD_OUT_SEED_BASE", "SweetConfig", "load_profile", "resources_for_deployment"]
+__all__ = ["ArtifactStore", "HELD_OUT_SEED_BASE", "UNSEEN_SEED_BASE", "SweetConfig", "load_profile",
+           "resources_for_deployment"]

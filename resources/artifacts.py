@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from resources.artifact_store import ArtifactStore
+from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.tasks import TASK_NAMES
 
 # asset names
@@ -127,7 +128,7 @@ def load_held_out(store: ArtifactStore, task: str, with_images: bool = False):
     arrays, infos = load_task_triplets(store, task)
     meta = load_dataset_meta(store, task)
     episodes = load_episodes(store, task, with_images=with_images)
-    held_out = HeldOutSet(arrays, infos, episodes, np.asarray(meta["camera_matrix"]), meta["image_size"])
+    held_out = HeldOutSet(arrays, infos, episodes, camera_matrix_of(meta), meta["image_size"])
     return held_out, load_probe(store.path(PROBE, task))
 
 

@@ -17,6 +17,8 @@ DEFAULT_PROFILE = "cpu"
 # Reset seeds: training episodes start at seed_base; evaluation draws from HELD_OUT_SEED_BASE on,
 # a range no profile's training seeds reach, so held-out trials never reuse a training scene.
 HELD_OUT_SEED_BASE = 900_000
+# unseen-scene test episodes (rendered in a scene variant never trained on) start here
+UNSEEN_SEED_BASE = HELD_OUT_SEED_BASE + 5_000
 
 
 class SweetConfig(ConfigurableResource):
@@ -132,9 +134,24 @@ class SweetConfig(ConfigurableResource):
     video_batch_size: int = Field(ge=1, default=16, description="wan-tiny training batch size (clips)")
     video_latency_plans: int = Field(ge=1, default=4,
                                      description="held-out plans timed per method for seconds per plan")
+    unseen_per_task: int = Field(ge=0, le=10_000, default=0, description="extra test episodes per task from "
+                                 "seeds of their own, rendered in unseen_scene (never trained on): Table 1's "
+                                 "unseen-scene rows")
+    unseen_scene: str = Field(default="unseen-tinted", description="scene variant of the unseen-scene episodes "
+                              "(sweet_pipeline.sim.env.SCENES: material tints and light scale)")
+    episode_sources: dict[str, dict[str, Any]] = Field(
+        default={}, description="per-task episode source (sweet_pipeline.data.sources): kind scripted (default), "
+        "robomimic, lerobot, mcap or dataset (a `sweet import` output), with its path, heldout count, "
+        "unseen_scenes and the kind's own keys")
     annotations_dir: str | None = Field(
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")
+
+    def source_for(self, task: str):
+        """The task's validated episode source (scripted when the profile names none)."""
+        from sweet_pipeline.data.sources import SourceSpec
+
+        return SourceSpec.from_config(task, self.episode_sources.get(task))
 
     def episodes_for(self, task: str) -> int:
         """Training demonstrations kept for ``task``."""
@@ -194,7 +211,7 @@ OPERATIONAL = ("profile", "torch_threads", "eval_workers")
 PLANNER_MODEL = ("device", "planner_backend", "planner_options", "planner_image_size", "planner_inference_steps")
 ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "raw_episodes": ("episodes_per_task", "task_episodes", "heldout_per_task", "image_size", "seed_base",
-                     "max_attempts_factor", "expert_noise"),
+                     "max_attempts_factor", "expert_noise", "episode_sources", "unseen_per_task", "unseen_scene"),
     "keyframe_annotations": ("annotations_dir",),
     "arrow_frames": (),
     "task_state_probe": ("probe_steps",),
@@ -275,10 +292,31 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
     if unknown:
         raise ValueError(f"profile {name!r}: unknown setting(s) {unknown} (see resources/config.py SweetConfig)")
     try:
-        return SweetConfig(profile=name, **values)
+        config = SweetConfig(profile=name, **values)
     except ValidationError as err:
         where = f"profile {name!r}" + (f" with SWEET_CONFIG={os.environ['SWEET_CONFIG']}"
                                        if os.environ.get("SWEET_CONFIG") else "")
         problems = "; ".join(f"setting {'.'.join(str(x) for x in e['loc'])} = {e.get('input')!r}: {e['msg']}"
                              for e in err.errors())
         raise ValueError(f"{where}: {problems}") from None
+    check_sources(config, name)
+    from sweet_pipeline.sim.env import SCENES
+
+    if config.unseen_scene not in SCENES:
+        raise ValueError(f"profile {name!r}: setting unseen_scene = {config.unseen_scene!r}: choose one of "
+                         f"{', '.join(SCENES)}")
+    return config
+
+
+def check_sources(config: SweetConfig, profile: str) -> None:
+    """Every configured episode source names a task and is a valid source (checked at load, not mid-run)."""
+    from sweet_pipeline.errors import InputError
+    from sweet_pipeline.tasks import TASK_NAMES
+
+    for task in config.episode_sources:
+        if task not in TASK_NAMES:
+            raise ValueError(f"profile {profile!r}: episode_sources.{task}: not a task ({', '.join(TASK_NAMES)})")
+        try:
+            config.source_for(task)
+        except InputError as err:
+            raise ValueError(f"profile {profile!r}: {err}") from None

@@ -71,3 +71,8 @@ def renderer_retry_policy():
     from dagster import Backoff, Jitter, RetryPolicy
 
     return RetryPolicy(max_retries=2, delay=10, backoff=Backoff.EXPONENTIAL, jitter=Jitter.PLUS_MINUS)
+
+
+def metric_cell(value: float | None) -> str:
+    """A metric table cell: two decimals, or "n/a" where the metric is unavailable (recorded episodes)."""
+    return "n/a" if value is None else f"{value:.2f}"

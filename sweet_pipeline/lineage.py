@@ -77,6 +77,8 @@ def find_row(report: dict, field_path: str, report_path: Path) -> dict:
     hits = [r for r in rows if all(matches(r, p) for p in parts)]
     if len(hits) > 1 and section == "success_rates":
         hits = [r for r in hits if r.get("mode") == "one-shot"] or hits  # the headline mode unless named
+    if len(hits) > 1 and section == "keyframe_metrics":
+        hits = [r for r in hits if r.get("split") == "heldout"] or hits  # seen-scene rows unless unseen is named
     if not hits:
         raise InputError(report_path, f"no {section} row matches {parts}", field=field_path)
     if len(hits) > 1:

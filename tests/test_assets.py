@@ -27,7 +27,8 @@ def test_graph_materialises_with_checks_metadata_and_versions(materialised):
     events = {e.asset_key.to_user_string(): e.materialization for e in result.get_asset_materialization_events()}
     assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames", "task_state_probe"}
     meta = events["raw_episodes"].metadata
-    assert meta["episodes"].value == 3 and meta["heldout_episodes"].value == 1
+    assert meta["episodes"].value == 4 and meta["heldout_episodes"].value == 1 and meta["unseen_episodes"].value == 1
+    assert meta["unseen_scene"].value == "unseen-tinted"
     assert 0 < meta["expert_success_rate"].value <= 1
     assert "preview" in meta and meta["episodes_per_minute"].value > 0
     store = ArtifactStore(root=str(home))

@@ -50,8 +50,9 @@ def test_edited_targets_hold_edits_plans_and_heldout_metrics(pipeline, task, hor
     assert methods == {"kontext-tiny+arrow", "kontext-tiny (language only)", "identity", "nearest training keyframe",
                        "kontext-tiny+arrow (from noise)"}  # the profile's planner starts from retrieved keyframes
     assert all(r["retrieval_strength"] == 0.3 for r in records["single_step"])
+    assert {r["split"] for r in rows} == {"heldout", "unseen"}  # seen-scene and unseen-scene held-out rows
     for r in rows:
-        assert r["n"] == horizon and r["split"] == "heldout"  # one held-out episode in the tiny profile
+        assert r["n"] == horizon  # one held-out and one unseen-scene episode in the tiny profile
         assert r["lpips"] is None and r["lpips_unavailable"]
         assert 0 <= r["ssim"] <= 1 and r["task_state_error"] >= 0
 
@@ -109,6 +110,8 @@ def test_video_baseline_metrics_and_latency(pipeline):
         methods = {r["method"] for r in rows}
         assert {"wan-tiny+arrow", "wan-tiny (language only)", "kontext-tiny+arrow", "identity"} <= methods
         assert all(0 <= r["ssim"] <= 1 and r["lpips"] is None and r["lpips_unavailable"] for r in rows)
+        assert {r["split"] for r in rows} == {"heldout", "unseen"}
+        assert {r["method"] for r in rows if r["split"] == "unseen"} == methods  # every method on both splits
         latency_rows = json.loads((store.path("video_baseline", task) / "latency.json").read_text())
         latency = {r["method"]: r for r in latency_rows}
         assert latency["wan-tiny"]["seconds_per_plan"] > 0 and latency["kontext-tiny"]["seconds_per_plan"] > 0
@@ -136,6 +139,10 @@ def test_report_json_has_every_table_and_lineage(pipeline):
                                                          for m in ("wan-tiny+arrow", "kontext-tiny+arrow",
                                                                    "kontext-tiny (language only)", "identity")}
     assert all(set(r) >= {"dataset", "split", "method", "mse", "psnr", "ssim", "lpips", "task_state_error"} for r in kf)
+    drops = {(d["dataset"], d["method"]): d for d in report["scene_drops"]}
+    assert ("robomimic-lift", "identity") in drops
+    seen = next(r for r in kf if (r["dataset"], r["method"], r["split"]) == ("robomimic-lift", "identity", "heldout"))
+    assert drops[("robomimic-lift", "identity")]["ssim_seen"] == seen["ssim"]
     sr = report["success_rates"]
     assert {(r["variant"], r["target"]) for r in sr if r["mode"] == "one-shot"} == {
         (v, t) for v in ("real", "gen", "mix") for t in ("generated", "real")}
@@ -275,6 +282,7 @@ def test_sweet_lineage_traces_a_table_2_number_down_to_the_episodes(pipeline, ca
     assert sweet(["lineage", f"keyframe_metrics.can.{editor}", "--home", store.root]) == 0
     out = capsys.readouterr().out  # Table 1 rows come from the video-baseline evaluation, which scored both
     assert "video_baseline[can]" in out and "planner_lora" in out and "raw_episodes[can]" in out
+    assert sweet(["lineage", f"keyframe_metrics.can.unseen.{editor}", "--home", store.root]) == 0
 
 
 def _split(key: str):

@@ -83,3 +83,27 @@ def test_cli_import_writes_a_dataset(rm_file, tmp_path, capsys):
     assert len(episodes) == 1 and episodes[0].source.endswith("#demo_0")
     assert sweet(["import", "robomimic", str(rm_file), "--task", "lift", "--out", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_a_robomimic_source_feeds_the_episodes_asset(rm_file, tmp_path):
+    """``episode_sources.lift = {kind = "robomimic"}``: the demos are replayed by the asset itself, the last
+    one held out, and the phase-derived keyframes follow."""
+    from dagster import AssetKey, DagsterInstance
+
+    from assets.definitions import build_definitions
+    from resources import ArtifactStore
+
+    defs = build_definitions("tiny", str(tmp_path / "home"), overrides={
+        "episode_sources": {"lift": {"kind": "robomimic", "path": str(rm_file), "heldout": 1}}})
+    job = defs.resolve_job_def("sweet_main").get_subset(
+        asset_selection={AssetKey("raw_episodes"), AssetKey("keyframe_annotations")})
+    result = job.execute_in_process(instance=DagsterInstance.ephemeral(), partition_key="lift")
+    assert result.success
+    meta = {e.asset_key.to_user_string(): e.materialization.metadata for e in result.get_asset_materialization_events()}
+    assert meta["raw_episodes"]["source"].value == "robomimic" and meta["raw_episodes"]["simulated"].value is True
+    assert meta["raw_episodes"]["episodes"].value == 1 and meta["raw_episodes"]["heldout_episodes"].value == 1
+    assert meta["keyframe_annotations"]["source"].value == "phases"
+    store = ArtifactStore(root=str(tmp_path / "home"))
+    episodes = read_episodes(store.path("raw_episodes", "lift") / "dataset", "lift", with_images=False)
+    assert [e.meta["split"] for e in episodes] == ["train", "heldout"]
+    assert [e.source.rsplit("#", 1)[1] for e in episodes] == ["demo_0", "demo_1"]

@@ -24,27 +24,32 @@ def nearest_training_keyframe(sources: np.ndarray, steps: list[int], train_sourc
 
 
 def metric_rows(predictions: dict[str, np.ndarray], targets: np.ndarray, true_points: np.ndarray,
-                true_closed: np.ndarray, probe: TaskStateProbe, image_size: int,
+                true_closed: np.ndarray | None, probe: TaskStateProbe | None, image_size: int,
                 lpips: LpipsScorer | None = None, **labels) -> list[dict]:
     rows = []
     for method, pred in predictions.items():
         row = {**labels, "method": method, **keyframe_metrics(pred, targets, lpips)}
-        row.update(task_state_error(probe, pred, true_points, true_closed, image_size))
+        if probe is None or true_points is None:
+            row["task_state"] = "unavailable: recorded episodes have no simulated object and gripper truth"
+        else:
+            row.update(task_state_error(probe, pred, true_points, true_closed, image_size))
         rows.append(row)
     return rows
 
 
 class HeldOutSet:
-    """The held-out transitions of one task, with everything a planner is scored against: source frames,
-    true end keyframes, prompts, cues, the true task state at the end frame and the retrieval baseline
-    (nearest training keyframe). One definition for the assets and the benchmarks."""
+    """The held-out transitions of one task and one split (seen-scene ``heldout`` or ``unseen``), with
+    everything a planner is scored against: source frames, true end keyframes, prompts, cues, the true
+    task state at the end frame and the retrieval baseline (nearest training keyframe). One definition
+    for the assets and the benchmarks."""
 
-    def __init__(self, arrays: dict[str, np.ndarray], infos: list, episodes: list, camera_matrix: np.ndarray,
-                 image_size: int) -> None:
+    def __init__(self, arrays: dict[str, np.ndarray], infos: list, episodes: list, camera_matrix: np.ndarray | None,
+                 image_size: int, split: str = "heldout") -> None:
         from sweet_pipeline.evaluation.probe import transition_truth
         from sweet_pipeline.planner.base import ArrowCue
 
-        self.indices = [k for k, i in enumerate(infos) if i.split == "heldout"]
+        self.split = split  # "heldout" (seen scenes) or "unseen" (a scene variant never trained on)
+        self.indices = [k for k, i in enumerate(infos) if i.split == split]
         self.train_indices = [k for k, i in enumerate(infos) if i.split == "train"]
         held = self.indices
         self.infos = [infos[k] for k in held]
@@ -57,8 +62,11 @@ class HeldOutSet:
         if not held:
             self.true_points = self.true_closed = self.nearest = None
             return
-        truth = transition_truth(episodes, self.infos, camera_matrix, image_size)
-        self.true_points, self.true_closed = truth["end_points"], truth["end_closed"]
+        if camera_matrix is not None and all(e.simulated for e in episodes):
+            truth = transition_truth(episodes, self.infos, camera_matrix, image_size)
+            self.true_points, self.true_closed = truth["end_points"], truth["end_closed"]
+        else:  # recorded episodes: no object truth; task-state metrics are reported unavailable
+            self.true_points = self.true_closed = None
         train = self.train_indices
         self.nearest = nearest_training_keyframe(self.sources, [i.step for i in self.infos],
                                                  arrays["source_frames"][train], arrays["target_frames"][train],
@@ -83,7 +91,7 @@ class HeldOutSet:
             rows[f"{planner.name}+arrow (from noise)"] = self.edits(planner.without_retrieval(), seed)
         return rows
 
-    def score(self, predictions: dict[str, np.ndarray], probe: TaskStateProbe, lpips: LpipsScorer | None = None,
+    def score(self, predictions: dict[str, np.ndarray], probe: TaskStateProbe | None, lpips: LpipsScorer | None = None,
               **labels) -> list[dict]:
         return metric_rows(predictions, self.targets, self.true_points, self.true_closed, probe, self.image_size,
-                           lpips, split="heldout", **labels)
+                           lpips, split=self.split, **labels)

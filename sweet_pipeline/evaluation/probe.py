@@ -67,7 +67,7 @@ class TaskStateProbe(nn.Module):
 def probe_labels(episode: Episode, camera_matrix: np.ndarray, image_size: int) -> dict[str, np.ndarray]:
     """Per-frame labels: gripper and object image points (normalised), gripper closed (0/1)."""
     grip = project_points(episode.eef_pos, camera_matrix, image_size) / image_size
-    obj = project_points(episode.object_pos, camera_matrix, image_size) / image_size
+    obj = project_points(episode.require("object_pos", "the task-state probe"), camera_matrix, image_size) / image_size
     width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
     return {"points": np.stack([grip, obj], axis=1).astype(np.float32),
             "closed": (width < CLOSED_WIDTH).astype(np.float32)}
@@ -150,10 +150,32 @@ def save_probe(model: TaskStateProbe, directory: Path) -> None:
     (Path(directory) / "probe_config.json").write_text(json.dumps(asdict(model.cfg)))
 
 
-def load_probe(directory: Path) -> TaskStateProbe:
+UNAVAILABLE_FILE = "probe_unavailable.json"
+
+
+def mark_probe_unavailable(directory: Path, reason: str) -> None:
+    """Record that no probe could be trained (recorded episodes have no object positions to learn from)."""
+    import json
+
+    (Path(directory) / UNAVAILABLE_FILE).write_text(json.dumps({"reason": reason}))
+
+
+def probe_unavailable_reason(directory: Path) -> str | None:
+    import json
+
+    path = Path(directory) / UNAVAILABLE_FILE
+    return json.loads(path.read_text())["reason"] if path.exists() else None
+
+
+def load_probe(directory: Path) -> TaskStateProbe | None:
+    """The trained probe, or None where the task's probe is unavailable (then task-state metrics are
+    reported as unavailable, never estimated some other way)."""
     import json
 
     from safetensors.torch import load_file
+
+    if probe_unavailable_reason(directory) is not None:
+        return None
 
     cfg = ProbeConfig(**json.loads((Path(directory) / "probe_config.json").read_text()))
     model = TaskStateProbe(cfg)

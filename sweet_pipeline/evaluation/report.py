@@ -61,8 +61,9 @@ class ReportContent:
 
     def to_json(self) -> dict:
         return {"schema": REPORT_SCHEMA, "run_id": self.run_id, "profile": self.profile, "created": self.created,
-                "keyframe_metrics": self.keyframe_metrics, "success_rates": self.success_rates,
-                "latency": self.latency, "cost": self.cost, "filter_stats": self.filter_stats,
+                "keyframe_metrics": self.keyframe_metrics, "scene_drops": scene_drops(self.keyframe_metrics),
+                "success_rates": self.success_rates, "latency": self.latency, "cost": self.cost,
+                "filter_stats": self.filter_stats,
                 "lineage": self.lineage, "notes": self.notes,
                 "paper": {"table1": PAPER_TABLE1, "latency": PAPER_LATENCY,
                           "table2": [{"task": t, "target": g, "real": r[0], "gen": r[1], "mix": r[2]}
@@ -213,6 +214,21 @@ figcaption { font-size: .8em; color: #555; max-width: 560px; }
 """
 
 
+def scene_drops(keyframe_rows: list[dict]) -> list[dict]:
+    """Per (dataset, method) with both a seen-scene (``heldout``) and an ``unseen`` row: SSIM and task-state
+    error on each, and the SSIM drop (seen minus unseen)."""
+    by_key = {(r["dataset"], r["method"], r["split"]): r for r in keyframe_rows}
+    out = []
+    for (dataset, method, split), seen in by_key.items():
+        unseen = by_key.get((dataset, method, "unseen"))
+        if split != "heldout" or unseen is None:
+            continue
+        out.append({"dataset": dataset, "method": method, "ssim_seen": seen["ssim"], "ssim_unseen": unseen["ssim"],
+                    "ssim_drop": seen["ssim"] - unseen["ssim"], "task_state_seen": seen.get("task_state_error"),
+                    "task_state_unseen": unseen.get("task_state_error")})
+    return out
+
+
 def render_html(content: ReportContent, figures: list[Figure]) -> str:
     c = content
     parts = [f"<h1>SWEET pipeline evaluation report</h1><p class='note'>Run <code>{html.escape(c.run_id)}</code>, "
@@ -231,6 +247,16 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
     table = _table(["dataset", "split", "method", "MSE", "PSNR", "SSIM", "LPIPS", "task-state err (px)", "n",
                     "from"], rows, "keyframe-metrics")
     parts.append(table.replace("<tr><td>RoboMimic (paper)", "<tr class='paper'><td>RoboMimic (paper)"))
+    drops = scene_drops(c.keyframe_metrics)
+    if drops:
+        parts.append("<p class='note'>split <code>heldout</code>: held-out episodes in the training scenes; "
+                     "<code>unseen</code>: episodes rendered in a scene variant never trained on (material tints, "
+                     "dimmer light). The drop from one to the other, per method:</p>")
+        parts.append(_table(["dataset", "method", "SSIM seen", "SSIM unseen", "SSIM drop", "task-state seen (px)",
+                             "task-state unseen (px)"],
+                            [[_fmt(d["dataset"]), _fmt(d["method"]), _fmt(d["ssim_seen"]), _fmt(d["ssim_unseen"]),
+                              _fmt(d["ssim_drop"]), _fmt(d["task_state_seen"], 2), _fmt(d["task_state_unseen"], 2)]
+                             for d in drops], "scene-drop"))
     lpips_reasons = sorted({r["lpips_unavailable"] for r in c.keyframe_metrics if r.get("lpips_unavailable")})
     for reason in lpips_reasons:
         parts.append(f"<p class='note'>LPIPS n/a: {html.escape(reason)}</p>")

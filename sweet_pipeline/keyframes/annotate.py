@@ -117,7 +117,8 @@ def annotate_from_phases(
     circle_threshold: float = CIRCLE_THRESHOLD,
 ) -> EpisodeAnnotation:
     """Annotation from the privileged phase labels (scripted or phase-derived episodes)."""
-    keyframes = keyframes_from_phases(spec, episode.phases, episode.source, episode_index)
+    keyframes = keyframes_from_phases(spec, episode.require("phases", "phase-derived keyframes"), episode.source,
+                                      episode_index)
     points = gripper_image_points(episode, camera_matrix, image_size)
     return EpisodeAnnotation(
         task=spec.name,

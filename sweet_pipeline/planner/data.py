@@ -23,7 +23,7 @@ from sweet_pipeline.keyframes.annotate import (
     gripper_image_points,
     gripper_transition,
 )
-from sweet_pipeline.keyframes.arrows import draw_cue
+from sweet_pipeline.keyframes.arrows import draw_cue, draw_transition
 from sweet_pipeline.keyframes.triplets import TripletInfo
 from sweet_pipeline.planner.exemplars import ExemplarBank
 
@@ -82,7 +82,10 @@ class FramePairSampler:
         if not self.episodes:
             raise ValueError("no training episodes for the frame-pair sampler")
         self.annotations = [by_index[e.meta["episode_index"]] for e in self.episodes]
-        self.points = [gripper_image_points(e, camera_matrix, e.images.shape[1]) for e in self.episodes]
+        # the gripper's image track, where the camera is calibrated and the pose recorded; without it only the
+        # annotated keyframe pairs carry a cue (the annotation's own points), other pairs train cue-free
+        self.points = [gripper_image_points(e, camera_matrix, e.images.shape[1])
+                       if camera_matrix is not None and e.eef_pos is not None else None for e in self.episodes]
         self.arrow_dropout = arrow_dropout
         self.keyframe_bias = keyframe_bias
 
@@ -114,6 +117,9 @@ class FramePairSampler:
         source = episode.images[a]
         if rng.random() < self.arrow_dropout:
             return source
+        if pts is None:
+            annotated = [t for t in self.annotations[e].transitions if (t.start_frame, t.end_frame) == (a, b)]
+            return draw_transition(source, annotated[0]) if annotated else source
         cmd = episode.gripper_command
         moved = float(np.linalg.norm(pts[b] - pts[a]))
         return draw_cue(source, tuple(pts[a]), tuple(pts[b]),

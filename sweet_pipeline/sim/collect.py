@@ -8,15 +8,16 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 from sweet_pipeline.data.schema import Episode
-from sweet_pipeline.sim.env import SimEnv
+from sweet_pipeline.sim.env import SimEnv, scene_variant
 from sweet_pipeline.sim.rollout import render_episode, run_expert
 
 
 @dataclass(frozen=True)
 class Quota:
-    split: str  # "train" or "heldout"
+    split: str  # "train", "heldout" or "unseen"
     first_seed: int
     episodes: int
+    scene: str = "default"  # the scene variant its kept episodes are rendered in (sweet_pipeline.sim.env.SCENES)
 
 
 @dataclass
@@ -28,6 +29,7 @@ class CollectionStats:
     lengths: list[int] = field(default_factory=list)
     seeds: list[int] = field(default_factory=list)
     splits: list[str] = field(default_factory=list)
+    scenes: list[str] = field(default_factory=list)
 
 
 def collect_expert_episodes(sim: SimEnv, quotas: list[Quota], stats: CollectionStats, noise_std: float = 0.08,
@@ -52,13 +54,15 @@ def collect_expert_episodes(sim: SimEnv, quotas: list[Quota], stats: CollectionS
                     log(f"{sim.spec.name}: seed {seed}: expert failed, episode discarded")
                 continue
             t0 = time.perf_counter()
-            render_episode(sim, episode)  # only kept episodes are rendered
+            with sim.scene(scene_variant(quota.scene)):
+                render_episode(sim, episode)  # only kept episodes are rendered
             stats.render_seconds += time.perf_counter() - t0
             kept += 1
             stats.kept += 1
             stats.lengths.append(len(episode))
             stats.seeds.append(seed)
             stats.splits.append(quota.split)
+            stats.scenes.append(quota.scene)
             if log:
                 log(f"{sim.spec.name}: episode {stats.kept}/{total} ({quota.split}, seed {seed}, {len(episode)} steps)")
             yield episode

@@ -8,7 +8,9 @@ only for the simulator states that are kept.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,6 +30,33 @@ def _robosuite():
     # Observations come out upright (OpenCV convention); our explicit renders are flipped below.
     macros.IMAGE_CONVENTION = "opencv"
     return robosuite
+
+
+@dataclass(frozen=True)
+class SceneVariant:
+    """A scene change for held-out evaluation: material colour multipliers (each applied where the task's
+    model has that material) and a light intensity scale. Geometry, physics and the task objects'
+    colours (the prompts name them) stay as they are."""
+
+    name: str
+    material_tint: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    light_scale: float = 1.0
+
+
+SCENES: dict[str, SceneVariant] = {
+    "default": SceneVariant("default"),
+    # never in training: cool dark floor and walls, warm table / bins, 60 % light
+    "unseen-tinted": SceneVariant("unseen-tinted", {
+        "floorplane": (0.45, 0.55, 0.85), "walls_mat": (0.55, 0.65, 0.95), "table_ceramic": (1.0, 0.78, 0.55),
+        "table_mat": (1.0, 0.78, 0.55), "light-wood": (0.75, 0.55, 0.4), "dark-wood": (0.65, 0.45, 0.35)},
+        light_scale=0.6),
+}
+
+
+def scene_variant(name: str) -> SceneVariant:
+    if name not in SCENES:
+        raise ValueError(f"scene {name!r}: choose one of {', '.join(SCENES)}")
+    return SCENES[name]
 
 
 @dataclass
@@ -63,6 +92,24 @@ class SimEnv:
         return bool(self.env._check_success())
 
     # ---- rendering -----------------------------------------------------------------------
+    @contextmanager
+    def scene(self, variant: SceneVariant) -> Iterator[None]:
+        """Render under ``variant`` inside the block (materials tinted, lights scaled), restored after."""
+        import mujoco
+
+        model = self.env.sim.model._model
+        saved = model.mat_rgba.copy(), model.light_diffuse.copy(), model.light_specular.copy()
+        try:
+            for name, tint in variant.material_tint.items():
+                mat = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
+                if mat >= 0:
+                    model.mat_rgba[mat, :3] *= np.asarray(tint)
+            model.light_diffuse[:] *= variant.light_scale
+            model.light_specular[:] *= variant.light_scale
+            yield
+        finally:
+            model.mat_rgba[:], model.light_diffuse[:], model.light_specular[:] = saved
+
     def render(self, size: int | None = None) -> np.ndarray:
         """Agentview RGB (H, W, 3) uint8, upright."""
         s = size or self.image_size

@@ -1,0 +1,67 @@
+"""A recorded task in the graph: MCAP logs imported with `sweet import mcap` (with a camera calibration) and
+configured as the Can partition's source flow through episodes, proposed keyframes, arrow frames, the planner
+(trained on every task), its edits and the held-out metrics, where task-state metrics say unavailable."""
+
+import json
+
+import pytest
+from dagster import DagsterInstance
+from recordings import CAMERA_64, make_mcap
+
+from assets.definitions import build_definitions
+from resources import ArtifactStore
+from sweet_pipeline.cli import main
+from sweet_pipeline.keyframes.annotation_io import load_annotations
+
+
+@pytest.fixture(scope="module")
+def recorded_can(tmp_path_factory):
+    base = tmp_path_factory.mktemp("recorded")
+    logs = base / "logs"
+    logs.mkdir()
+    for i in range(3):
+        make_mcap(logs / f"can_{i}.mcap", frames=14, open_at=10, pauses=True)
+    calib = base / "calib.json"
+    calib.write_text(json.dumps(CAMERA_64))
+    dataset = base / "can_dataset"
+    assert main(["import", "mcap", str(logs), "--image-topic", "/camera", "--state-topic", "/ee_pose",
+                 "--gripper-topic", "/gripper", "--gripper-open", "0.04", "--gripper-closed", "0", "--task", "can",
+                 "--image-size", "64", "--camera-matrix", str(calib), "--out", str(dataset)]) == 0
+    home = base / "home"
+    defs = build_definitions("tiny", str(home), overrides={
+        "episode_sources": {"can": {"kind": "dataset", "path": str(dataset), "heldout": 1}}})
+    instance = DagsterInstance.ephemeral()
+    results = {}
+    for task in ("lift", "square", "can"):
+        results[f"data[{task}]"] = defs.resolve_job_def("sweet_main").execute_in_process(
+            instance=instance, partition_key=task)
+    results["planner"] = defs.resolve_job_def("sweet_planner").execute_in_process(instance=instance)
+    results["edits[can]"] = defs.resolve_job_def("sweet_edits").execute_in_process(instance=instance,
+                                                                                  partition_key="can")
+    return ArtifactStore(root=str(home)), results
+
+
+def test_recorded_partition_flows_to_the_planner_and_its_metrics(recorded_can):
+    store, results = recorded_can
+    assert all(r.success for r in results.values()), [k for k, r in results.items() if not r.success]
+    events = {e.asset_key.to_user_string(): e.materialization.metadata
+              for e in results["data[can]"].get_asset_materialization_events()}
+    episodes = events["raw_episodes"]
+    assert episodes["source"].value == "dataset" and episodes["simulated"].value is False
+    assert episodes["episodes"].value == 2 and episodes["heldout_episodes"].value == 1
+    assert episodes["camera_calibrated"].value is True
+    assert events["keyframe_annotations"]["source"].value == "proposer"
+    assert events["task_state_probe"]["available"].value is False
+    _, annotations = load_annotations(store.path("keyframe_annotations", "can") / "annotations.json")
+    assert [t.gripper_transition for t in annotations[0].transitions] == ["open->closed", "closed->closed",
+                                                                          "closed->open"]
+    assert {"arrow" if t.cue == "arrow" else "circle" for a in annotations for t in a.transitions} <= {"arrow",
+                                                                                                   "circle"}
+    # the planner trained on the recorded task beside the simulated ones
+    lora = store.manifest("planner_lora", None)
+    assert lora["inputs"]["arrow_frames[can]"] == store.data_version("arrow_frames", "can")
+    rows = json.loads((store.path("edited_targets", "can") / "metrics.json").read_text())
+    assert rows and all("task_state_error" not in r and r["task_state"].startswith("unavailable") for r in rows)
+    assert all(0 <= r["ssim"] <= 1 for r in rows)
+    verdicts = json.loads((store.path("filtered_edits", "can") / "filter.json").read_text())
+    assert verdicts["not_applicable"] and verdicts["edits"] == []
