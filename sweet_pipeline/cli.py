@@ -137,11 +137,14 @@ def _import_lerobot(args: argparse.Namespace) -> int:
     source, out = Path(args.dir), Path(args.out)
     if out.exists():
         raise InputError(out, "exists; choose a new --out directory", field="--out")
-    keys = PRESETS[args.preset].with_overrides(
-        image=args.image_key, state=tuple(args.state_keys) if args.state_keys else None, gripper=args.gripper_key,
-        action=tuple(args.action_keys) if args.action_keys else None, eef_pose=args.eef_pose_key,
-        eef_pose_format=args.eef_pose_format, gripper_open=args.gripper_open, gripper_closed=args.gripper_closed,
-        scene=args.scene_key)
+    try:
+        keys = PRESETS[args.preset].with_overrides(
+            image=args.image_key, state=tuple(args.state_keys) if args.state_keys else None,
+            gripper=args.gripper_key, action=tuple(args.action_keys) if args.action_keys else None,
+            eef_pose=args.eef_pose_key, eef_pose_format=args.eef_pose_format, gripper_open=args.gripper_open,
+            gripper_closed=args.gripper_closed, scene=args.scene_key)
+    except ValueError as exc:
+        raise InputError(source, str(exc), field="--gripper-open / --gripper-closed") from exc
     summary, episodes = read_lerobot(source, keys, args.image_size, task=args.task or "recorded")
     if args.max_episodes:
         episodes = islice(episodes, args.max_episodes)

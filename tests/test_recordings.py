@@ -269,3 +269,10 @@ def test_release_layout_with_arrow_points_on_a_recorded_dataset(openpi, tmp_path
     assert main(["annotations", "import-release", str(prompts), "--meta-dir", str(meta_dir), "--dataset",
                  str(dataset), "--task", "lift", "--out", str(tmp_path / "y.json")]) == 2
     assert "starts at 7, step 1 ends at 6" in capsys.readouterr().err
+
+
+def test_a_gripper_range_of_zero_width_is_refused(good_mcap, tmp_path, capsys):
+    args = ["import", "mcap", str(good_mcap), "--image-topic", "/camera", "--gripper-topic", "/gripper",
+            "--gripper-open", "0.5", "--gripper-closed", "0.5", "--out", str(tmp_path / "x")]
+    assert main(args) == 2
+    assert "gripper_open and gripper_closed are both 0.5" in capsys.readouterr().err

@@ -75,6 +75,17 @@ def test_wrong_shape_and_wrong_task(tmp_path, lift_sim, lift_episodes):
         list(import_robomimic(path, get_task_spec("can"), 64))
 
 
+def test_a_demo_whose_object_never_moves_is_refused_by_name(tmp_path, lift_sim, lift_episodes):
+    ep = lift_episodes[0]
+    addr = lift_sim.env.sim.model.get_joint_qpos_addr("cube_joint0")  # (start, end) of the cube's free joint
+    states = ep.sim_states.copy()
+    states[:, 1 + addr[0]:1 + addr[1]] = states[0, 1 + addr[0]:1 + addr[1]]  # [time, qpos..., qvel...]
+    path = tmp_path / "still.hdf5"
+    write_robomimic(path, lift_sim, [type(ep)(**{**ep.__dict__, "sim_states": states})])
+    with pytest.raises(EpisodeFormatError, match=r"still.hdf5: episode demo_0: field 'object_pos': object never rises"):
+        list(import_robomimic(path, get_task_spec("lift"), 64, sim=lift_sim))
+
+
 def test_cli_import_writes_a_dataset(rm_file, tmp_path, capsys):
     out = tmp_path / "imported"
     assert sweet(["import", "robomimic", str(rm_file), "--task", "lift", "--out", str(out),

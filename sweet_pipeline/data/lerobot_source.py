@@ -50,6 +50,13 @@ class LeRobotKeys:
     scene: str | None = None  # a column holding a scene id per frame (constant per episode), if any
     fps: int | None = None  # expected fps; None: whatever the dataset says
 
+    def __post_init__(self) -> None:
+        if self.gripper_open == self.gripper_closed:
+            raise ValueError(f"gripper_open and gripper_closed are both {self.gripper_open}: the gripper signal "
+                             "is mapped between them")
+        if self.eef_pose_format not in ("xyz_rpy", "xyz_quat"):
+            raise ValueError(f"eef_pose_format {self.eef_pose_format!r}: choose xyz_rpy or xyz_quat")
+
     def with_overrides(self, **values) -> LeRobotKeys:
         return replace(self, **{k: v for k, v in values.items() if v is not None})
 

@@ -54,6 +54,9 @@ class McapTopics:
     def __post_init__(self) -> None:
         if self.gripper is None:
             raise ValueError("the mcap source needs a gripper topic (keyframes follow gripper transitions)")
+        if self.gripper_open == self.gripper_closed:
+            raise ValueError(f"gripper_open and gripper_closed are both {self.gripper_open}: the gripper signal "
+                             "is mapped between them")
         if not (0.0 < self.tolerance_s <= 10.0):
             raise ValueError(f"tolerance_s {self.tolerance_s}: choose a value in (0, 10] seconds")
 

@@ -163,8 +163,11 @@ def _lerobot(spec: SourceSpec, task: TaskSpec, image_size: int, log: Callable[[s
                          field="preset")
     mapping = {"image_key": "image", "state_keys": "state", "gripper_key": "gripper", "action_keys": "action",
                "eef_pose_key": "eef_pose", "scene_key": "scene"}
-    keys = PRESETS[preset].with_overrides(**{mapping.get(k, k): tuple(v) if isinstance(v, list) else v
-                                             for k, v in opts.items()})
+    try:
+        keys = PRESETS[preset].with_overrides(**{mapping.get(k, k): tuple(v) if isinstance(v, list) else v
+                                                 for k, v in opts.items()})
+    except ValueError as exc:
+        raise InputError(f"episode_sources.{task.name}", str(exc), field="gripper_open") from exc
     summary, episodes = read_lerobot(Path(spec.path), keys, image_size, task=task.name)
     episodes = list(episodes)
     log(f"{task.name}: read {len(episodes)} episodes ({summary.frames} frames) from {spec.path}")
