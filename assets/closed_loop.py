@@ -4,18 +4,21 @@ target type), plus the feedback-replanning mode, on held-out seeds."""
 import json
 import time
 
-from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
+from dagster import AssetExecutionContext, DataVersion, Failure, MaterializeResult, MetadataValue, asset
 
 from resources import ArtifactStore, SweetConfig
 from resources.artifacts import (
     BASE,
     CLOSED_LOOP,
+    DATASET_DIR,
+    EPISODES,
     LORA,
     PREDICTOR,
     SNAPSHOTS_DIR,
     SUCCESS_CURVE_FILE,
     SUCCESS_TABLE_FILE,
     TRIALS_FILE,
+    load_episodes,
     planner_dirs,
     predictor_key,
 )
@@ -26,7 +29,7 @@ from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 
 ASSET = CLOSED_LOOP
-CODE_VERSION = "closed-loop-4"  # 4: every worker builds the same scene (make_env model seed)
+CODE_VERSION = "closed-loop-5"  # 5: robomimic sources start trials from held-out demos (authors' protocol)
 
 
 def trial_plan(sweet_config: SweetConfig, seed_index: int) -> list[TrialSpec]:
@@ -72,7 +75,7 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
 
 @asset(
     retry_policy=renderer_retry_policy(),
-    name=ASSET, partitions_def=task_partitions, deps=[PREDICTOR, LORA, BASE], code_version=CODE_VERSION,
+    name=ASSET, partitions_def=task_partitions, deps=[PREDICTOR, LORA, BASE, EPISODES], code_version=CODE_VERSION,
     group_name="evaluation", kinds={"robosuite", "mujoco"},
     description="Closed-loop trials on held-out seeds: each predictor variant (Real/Gen/Mix-trained) tracks "
     "generated (one-shot plan from the first frame) or real (expert keyframes of the same initial state) "
@@ -84,8 +87,21 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
     sweet_config = sweet_config.reads(ASSET)
     keys = {v: predictor_key(task, v) for v in VARIANTS}
     inputs = {f"{PREDICTOR}[{k}]": store.data_version(PREDICTOR, k) for k in keys.values()}
-    inputs.update({BASE: store.data_version(BASE, None), LORA: store.data_version(LORA, None)})
-    seeds = [sweet_config.eval_seed_base + i for i in range(sweet_config.eval_trials)]
+    inputs.update({BASE: store.data_version(BASE, None), LORA: store.data_version(LORA, None),
+                   **store.input_versions([EPISODES], task)})  # robomimic sources start trials from its demos
+    demo_dataset = None
+    if sweet_config.source_for(task).kind == "robomimic":
+        # the authors' protocol: each trial starts from a held-out demo's first state (never trained on)
+        demo_dataset = store.path(EPISODES, task) / DATASET_DIR
+        held = [e.meta["episode_index"] for e in load_episodes(store, task, with_images=False)
+                if e.meta["split"] == "heldout"]
+        seeds = held[: sweet_config.eval_trials]
+        if not seeds:
+            raise Failure(f"{task}: the robomimic source has no held-out demos to start trials from (heldout)")
+        protocol = f"robomimic demos: reset, first state of {len(seeds)} held-out demos, 10 zero-action steps"
+    else:
+        seeds = [sweet_config.eval_seed_base + i for i in range(sweet_config.eval_trials)]
+        protocol = f"held-out seeds {seeds[0]}-{seeds[-1]}" if seeds else "no trials"
     index_of = {s: i for i, s in enumerate(seeds)}
     trials = trial_plan(sweet_config, 0)
     context.log.info(f"{task}: {len(seeds)} seeds x {len(trials)} trials, {sweet_config.eval_workers} workers")
@@ -96,7 +112,8 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
             lambda s: trial_plan(sweet_config, index_of[s]),
             planner_dirs=tuple(str(d) for d in planner_dirs(store)), device=sweet_config.device,
             planner_steps=None, workers=sweet_config.eval_workers,
-            video_dir=tmp / "videos", expert_noise=sweet_config.expert_noise, log=context.log.info)
+            video_dir=tmp / "videos", expert_noise=sweet_config.expert_noise, log=context.log.info,
+            demo_dataset=demo_dataset)
         for r in results:  # videos move with the artifact: store them relative to it
             if r.get("video"):
                 r["video"] = str(r["video"]).replace(str(tmp) + "/", "")
@@ -117,7 +134,7 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
                 for r in table}
     return MaterializeResult(
         data_version=DataVersion(store.data_version(ASSET, task)),
-        metadata={"seeds": len(seeds), "trials": sum(r["trials"] for r in table),
+        metadata={"seeds": len(seeds), "protocol": protocol, "trials": sum(r["trials"] for r in table),
                   "excluded_seeds": sum("excluded" in r for r in results),
                   "seconds": MetadataValue.float(round(seconds, 1)),
                   "seconds_per_trial": MetadataValue.float(round(sum(r.get("seconds", 0) for r in results)

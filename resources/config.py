@@ -234,7 +234,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
                           "predictor_batch_size", "predictor_lr", "predictor_seed", "predictor_ema_power",
                           "predictor_snapshot_steps", "predictor_snapshot_variants"),
     "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_videos",
-                         "eval_feedback", "eval_curve_trials", "predictor_steps"),
+                         "eval_feedback", "eval_curve_trials", "predictor_steps", "episode_sources"),
     "evaluation_report": ("predictor_tasks",),
 }
 

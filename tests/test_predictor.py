@@ -211,6 +211,42 @@ def test_one_closed_loop_trial(dataset, lift_sim, tmp_path):
     assert ok and frame.shape == (64, 128, 3)  # camera | target keyframe
 
 
+def test_a_trial_from_a_recorded_demo_the_authors_protocol(dataset, lift_sim, lift_episodes):
+    """Reset, restore the demo's first state, warm up: the trial starts where the demo did (up to the
+    zero-action warm-up) and is scored against the demo's own keyframes."""
+    from sweet_pipeline.evaluation.closed_loop import demo_reference, run_trial
+    from sweet_pipeline.sim.rollout import warm_up
+
+    demo = lift_episodes[1]
+    reference = demo_reference(lift_sim, demo, 7)
+    assert reference.seed == 7 and len(reference.keyframes) == 3
+    np.testing.assert_array_equal(reference.keyframe_eef[0], demo.eef_pos[0])
+    obs = warm_up(lift_sim, 123, demo.sim_states[0])  # any reset seed: the demo's state replaces it
+    cube = np.asarray(obs["cube_pos"])
+    assert np.linalg.norm(cube[:2] - demo.object_pos[0][:2]) < 1e-3
+    torch.manual_seed(0)
+    policy = GoalPolicy(*build_policy(TINY, dataset.stats()), TINY)
+    result = run_trial(lift_sim, policy, seed=7, target="real", reference=reference,
+                       initial_state=demo.sim_states[0])
+    assert result.seed == 7 and len(result.endpoint_sq_errors) == 1 and result.expert_success
+
+
+def test_evaluate_starts_trials_from_a_datasets_held_out_demos(dataset, lift_episodes, tmp_path):
+    """What closed_loop_eval runs for a robomimic source: the "seeds" are held-out demo indices."""
+    from sweet_pipeline.data.lerobot_io import update_sweet_meta, write_episodes
+    from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
+
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(TINY, dataset.stats())
+    save_predictor(tmp_path / "p", policy, pre, post, TINY)
+    demos = tmp_path / "demos"
+    write_episodes(lift_episodes, demos, repo_id="t/demos", task_text="Lift the red cube.", progress=False)
+    update_sweet_meta(demos, splits=["train", "heldout"])
+    results = evaluate("lift", 64, {"mix": str(tmp_path / "p")}, [1], lambda s: [TrialSpec("mix", "real")],
+                       workers=1, demo_dataset=demos)
+    assert [(r["seed"], r["target"]) for r in results] == [(1, "real")] and "excluded" not in results[0]
+
+
 def test_wilson_interval_and_table():
     lo, hi = wilson_interval(46, 50)
     assert lo == pytest.approx(0.8114, abs=1e-3) and hi == pytest.approx(0.9683, abs=1e-3)

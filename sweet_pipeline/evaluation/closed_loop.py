@@ -1,6 +1,7 @@
 """Closed-loop execution in robosuite: plan keyframes, then track each with action chunks.
 
-Protocol (paper + release, our seeds): reset to the initial state of ``seed``, 10 zero-action
+Protocol (paper + release, our seeds): reset to the initial state of ``seed`` (or, for a robomimic
+source, the authors' protocol: reset, restore a held-out demo's first state), 10 zero-action
 warm-up steps, then the subgoals in order, each with the task spec's step budget; the predictor
 sees the current frame, proprioception and the current target keyframe and returns a chunk whose
 first ``n_action_steps`` actions are executed before it is asked again (receding horizon).
@@ -41,6 +42,16 @@ class Reference:
     annotation: EpisodeAnnotation
     keyframes: np.ndarray  # (M+1, H, W, 3) rendered real keyframes k_0..k_M
     keyframe_eef: np.ndarray  # (M+1, 3)
+
+
+def demo_reference(sim: SimEnv, episode, index: int) -> Reference:
+    """A held-out recorded demo as the ground truth (the authors' protocol): its phase keyframes, their
+    frames re-rendered from the demo's states, and their eef positions; ``seed`` is the demo's index."""
+    camera = sim.camera_matrix()
+    annotation = annotate_from_phases(sim.spec, episode, index, camera, sim.image_size)
+    idx = annotation.keyframe_indices
+    return Reference(index, True, annotation, sim.render_states(episode.require("sim_states", "the closed loop")[idx]),
+                     episode.eef_pos[idx])
 
 
 def expert_reference(sim: SimEnv, seed: int, noise_std: float = 0.08) -> Reference:
@@ -133,7 +144,7 @@ def _replan_step(planner, sim: SimEnv, frame: np.ndarray, eef: np.ndarray, step:
 def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner=None, mode: str = "one-shot",
               reference: Reference | None = None, video: Path | None = None, sample_seed: int = 0,
               expert_noise: float = 0.08, plan: list[np.ndarray] | None = None,
-              plan_seconds: float = 0.0, cues: str = "expert") -> TrialResult:
+              plan_seconds: float = 0.0, cues: str = "expert", initial_state: np.ndarray | None = None) -> TrialResult:
     """One closed-loop trial. ``policy`` is a :class:`GoalPolicy`; ``planner`` is needed for generated
     targets (unless the one-shot ``plan`` k_1..k_M of this seed is given) and for the feedback mode."""
     if target not in TARGET_TYPES or mode not in MODES:
@@ -143,7 +154,7 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
     spec = sim.spec
     t_start = time.perf_counter()
     reference = reference or expert_reference(sim, seed, expert_noise)
-    obs = warm_up(sim, seed)
+    obs = warm_up(sim, seed, initial_state)
     frame = sim.render()
     steps_plan = cue_steps(sim, obs, reference, cues)
     if target == "real":
@@ -213,7 +224,8 @@ class TrialSpec:
 
 def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner_dirs: tuple[str, str] | None,
                  planner_steps: int | None, expert_noise: float, sampler: tuple[str, int] | None,
-                 retrieval_strength: float | None = None, device: str = "cpu") -> None:
+                 retrieval_strength: float | None = None, device: str = "cpu",
+                 demo_dataset: str | None = None) -> None:
     from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
@@ -231,27 +243,42 @@ def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner
         _WORKER["planner"] = load_planner(Path(planner_dirs[0]), Path(planner_dirs[1]), device=device,
                                           num_steps=planner_steps, retrieval_strength=retrieval_strength)
     _WORKER["expert_noise"] = expert_noise
+    _WORKER["demos"] = None
+    if demo_dataset:  # the authors' protocol: trials start from held-out demos' first states
+        from sweet_pipeline.data.lerobot_io import read_episodes
+
+        _WORKER["demos"] = {e.meta["episode_index"]: e for e in read_episodes(Path(demo_dataset), task,
+                                                                             with_images=False)}
 
 
 def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list[dict]:
     """Every trial of one seed, sharing its expert reference and its one-shot plan."""
-    sim, planner = _WORKER["sim"], _WORKER["planner"]
+    sim, planner, demos = _WORKER["sim"], _WORKER["planner"], _WORKER["demos"]
+    initial_state = None
     try:
-        reference = expert_reference(sim, seed, _WORKER["expert_noise"])
+        if demos is not None:  # ``seed`` is a held-out demo's episode index
+            reference = demo_reference(sim, demos[seed], seed)
+            initial_state = demos[seed].sim_states[0]
+        else:
+            reference = expert_reference(sim, seed, _WORKER["expert_noise"])
     except ValueError as err:  # the expert's run lacks a phase: no ground truth for this seed
-        return [{"seed": seed, "excluded": f"no expert reference: {err}"}]
+        return [{"seed": seed, "excluded": f"no reference: {err}"}]
     one_shot, plan_seconds = None, 0.0
     if any(t.target == "generated" for t in trials):
         t0 = time.perf_counter()
-        # the first observation after warm-up is the expert run's frame 0: same seed, same state
-        one_shot = plan_targets(planner, reference.keyframes[0], reference, seed=0)
+        if demos is None:  # the first observation after warm-up is the expert run's frame 0: same seed, same state
+            first = reference.keyframes[0]
+        else:  # a demo's frame 0 precedes the warm-up: plan from the frame the trial starts from
+            warm_up(sim, seed, initial_state)
+            first = sim.render()
+        one_shot = plan_targets(planner, first, reference, seed=0)
         plan_seconds = time.perf_counter() - t0
     out = []
     for t in trials:
         video = Path(video_dir) / f"{sim.spec.name}-{t.variant}-{t.target}-{t.mode}-{seed}.mp4" \
             if (t.video and video_dir) else None
         result = run_trial(sim, _WORKER["policies"][t.variant], seed, t.target, planner, t.mode, reference, video,
-                           plan=one_shot, plan_seconds=plan_seconds)
+                           plan=one_shot, plan_seconds=plan_seconds, initial_state=initial_state)
         out.append({**result.to_json(), "variant": t.variant})
     return out
 
@@ -260,20 +287,22 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
              trials_for_seed, planner_dirs: tuple[str, str] | None = None, planner_steps: int | None = None,
              workers: int = 2, video_dir: Path | None = None, expert_noise: float = 0.08,
              sampler: tuple[str, int] | None = None, log=None,
-             retrieval_strength: float | None = None, device: str = "cpu") -> list[dict]:
+             retrieval_strength: float | None = None, device: str = "cpu",
+             demo_dataset: Path | None = None) -> list[dict]:
     """Run ``trials_for_seed(seed) -> [TrialSpec]`` for every seed in ``workers`` processes (spawned,
     one GL context and one torch thread each). Every random draw is seeded per seed (reset, expert
     noise, plan, diffusion noise), whatever the worker count; the runs are still not bit-reproducible
     (two identical runs ended the same seed's subgoal 1.9 vs 1.5 cm from the truth, docs/BENCHMARKS.md),
     so seeds near the success threshold can flip between runs. ``retrieval_strength`` overrides the one
-    stored with the planner's LoRA (0 = plans sampled from pure noise)."""
+    stored with the planner's LoRA (0 = plans sampled from pure noise). With ``demo_dataset`` the "seeds"
+    are episode indices of that dataset's held-out demos, each trial starting from the demo's first state."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     from tqdm import tqdm
 
     init = (task, image_size, predictors, planner_dirs, planner_steps, expert_noise, sampler, retrieval_strength,
-            device)
+            device, str(demo_dataset) if demo_dataset else None)
     results: list[dict] = []
     if workers <= 1:
         _init_worker(*init)

@@ -23,8 +23,13 @@ def observation_arrays(sim: SimEnv, obs: dict) -> dict[str, np.ndarray]:
     }
 
 
-def warm_up(sim: SimEnv, seed: int) -> dict:
+def warm_up(sim: SimEnv, seed: int, initial_state: np.ndarray | None = None) -> dict:
+    """Reset to ``seed``'s initial state (or, the authors' protocol for recorded demos, reset and then
+    restore ``initial_state``, a demo's first flattened state), then the zero-action warm-up steps."""
     obs = sim.reset(seed)
+    if initial_state is not None:
+        sim.set_flat_state(initial_state)
+        obs = sim.observation()
     for _ in range(WARMUP_STEPS):
         obs = sim.step(np.zeros(7))
     return obs
