@@ -21,7 +21,8 @@ def frame_image(t: int, height: int = 48, width: int = 64) -> np.ndarray:
     return img
 
 
-def make_openpi_dataset(root: Path, episodes: int = 2, frames: int = FRAMES) -> Path:
+def make_openpi_dataset(root: Path, episodes: int = 2, frames: int = FRAMES, scenes: list[int] | None = None) -> Path:
+    """openpi's DROID naming, videos; with ``scenes``, a ``scene_id`` column (one id per episode)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
@@ -31,6 +32,8 @@ def make_openpi_dataset(root: Path, episodes: int = 2, frames: int = FRAMES) -> 
         "gripper_position": {"dtype": "float32", "shape": (1,), "names": None},
         "actions": {"dtype": "float32", "shape": (8,), "names": None},
     }
+    if scenes is not None:
+        features["scene_id"] = {"dtype": "int64", "shape": (1,), "names": None}
     ds = LeRobotDataset.create(repo_id="test/droid-openpi", fps=15, features=features, root=root,
                                robot_type="franka", use_videos=True)
     rng = np.random.default_rng(0)
@@ -40,7 +43,8 @@ def make_openpi_dataset(root: Path, episodes: int = 2, frames: int = FRAMES) -> 
             ds.add_frame({"exterior_image_1_left": img, "wrist_image_left": img[::-1].copy(),
                           "joint_position": rng.normal(size=7).astype(np.float32),
                           "gripper_position": np.array([1.0 if t >= CLOSE_AT else 0.0], np.float32),
-                          "actions": rng.normal(size=8).astype(np.float32), "task": f"put the cup in bowl {e}"})
+                          "actions": rng.normal(size=8).astype(np.float32), "task": f"put the cup in bowl {e}",
+                          **({"scene_id": np.array([scenes[e]], np.int64)} if scenes is not None else {})})
         ds.save_episode()
     ds.finalize()
     return root

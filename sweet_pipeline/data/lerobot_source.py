@@ -257,7 +257,8 @@ def read_lerobot(root: Path, keys: LeRobotKeys, image_size: int, task: str = "re
             extra = {"episode_index": ep, "task_text": task_text.get(int(chunk.column("task_index")[0].as_py()), ""),
                      "fps": int(info["fps"])}
             if scene_key:
-                extra["scene"] = str(chunk.column(scene_key)[0].as_py())
+                scene = chunk.column(scene_key)[0].as_py()
+                extra["scene"] = str(scene[0] if isinstance(scene, list) and len(scene) == 1 else scene)
             episode = Episode(
                 task=task, seed=-1, images=frames_of(ep, start, stop),
                 actions=np.concatenate([column(chunk, k, ep) for k in action_keys], axis=1),
