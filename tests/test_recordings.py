@@ -276,3 +276,20 @@ def test_a_gripper_range_of_zero_width_is_refused(good_mcap, tmp_path, capsys):
             "--gripper-open", "0.5", "--gripper-closed", "0.5", "--out", str(tmp_path / "x")]
     assert main(args) == 2
     assert "gripper_open and gripper_closed are both 0.5" in capsys.readouterr().err
+
+
+def test_a_message_that_does_not_decode_is_named(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "garbled.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        schema = writer.register_schema("object", "jsonschema", b"{}")
+        gripper = writer.register_channel("/gripper", "json", schema)
+        camera = writer.register_channel("/camera", "json", schema)
+        writer.add_message(gripper, log_time=5, publish_time=5, data=b"{not json")
+        writer.add_message(camera, log_time=6, publish_time=6, data=b"{}")
+        writer.finish()
+    with pytest.raises(InputError, match=r"garbled.mcap: field '/gripper': message at log time 5 ns does not decode"):
+        read_mcap_episode(path, McapTopics(image="/camera", gripper="/gripper"), 32)

@@ -179,7 +179,13 @@ def _iter_decoded(path: Path, reader, factories: list, seen: set[str], wanted: l
                 raise InputError(path, f"no decoder for encoding {channel.message_encoding!r} "
                                  f"(schema {schema.name if schema else None!r})", field=channel.topic)
             decoders[channel.id] = decoder
-        yield schema, channel, message, decoder(message.data)
+        try:
+            decoded = decoder(message.data)
+        except Exception as exc:  # protobuf, ROS 2 CDR and JSON decoders each raise their own types
+            raise InputError(path, f"message at log time {message.log_time} ns does not decode as "
+                             f"{schema.name if schema else channel.message_encoding} ({type(exc).__name__}: {exc})",
+                             field=channel.topic) from exc
+        yield schema, channel, message, decoded
 
 
 def _latest_at_or_before(times: np.ndarray, t: int, tolerance_ns: int) -> int | None:
