@@ -25,14 +25,15 @@ from assets.filtered_edits import filter_keeps_true_keyframes, filtered_edits
 from assets.mixed_dataset import mixed_dataset
 from assets.planner import edited_targets, planner_base, planner_lora, task_state_probe
 from assets.predictor import predictor_partitions, trained_predictor
+from assets.recordings import imported_recordings, recordings_sensor
 from assets.report import evaluation_report
 from assets.video_baseline import video_baseline, video_baseline_model
 from resources import SweetConfig, resources_for_deployment
 from resources.partitions import task_partitions
 
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
-ALL_ASSETS = [*DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets, video_baseline,
-              filtered_edits, mixed_dataset, trained_predictor, closed_loop_eval, evaluation_report]
+ALL_ASSETS = [imported_recordings, *DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets,
+              video_baseline, filtered_edits, mixed_dataset, trained_predictor, closed_loop_eval, evaluation_report]
 ASSET_CHECKS = [filter_keeps_true_keyframes]
 
 # Per-task stages run per partition; the planner learns from every task at once, so it is one
@@ -75,12 +76,21 @@ AUTOMATION_SWITCH = "SWEET_AUTOMATION"  # "on": the automation sensor starts run
 # inputs (eager: when an input partition gets a new materialisation, or the asset is missing), so new
 # episodes -> annotations -> planner -> edits -> predictors -> evaluation -> a new report. Nothing runs
 # unless the automation sensor is on (SWEET_AUTOMATION=on, or switch it on in the UI).
-AUTOMATION = {"raw_episodes": AutomationCondition.on_cron(RETRAIN_CRON)}
+# The episodes also follow a new imported recording (the drop-folder sensor's runs); recordings themselves are
+# imported by that sensor, not by a condition.
+AUTOMATION = {"raw_episodes": (AutomationCondition.on_cron(RETRAIN_CRON) | (
+    AutomationCondition.any_deps_updated() & ~AutomationCondition.in_progress()).since_last_handled()).with_label(
+    f"on_cron({RETRAIN_CRON}) or a new imported recording")}
+NOT_AUTOMATED = ("imported_recordings",)
 DOWNSTREAM_AUTOMATION = AutomationCondition.eager()
 
 
+def automation_switched_on() -> bool:
+    return os.environ.get(AUTOMATION_SWITCH, "").lower() in ("1", "on", "true", "yes")
+
+
 def automation_sensor() -> AutomationConditionSensorDefinition:
-    running = os.environ.get(AUTOMATION_SWITCH, "").lower() in ("1", "on", "true", "yes")
+    running = automation_switched_on()
     return AutomationConditionSensorDefinition(
         "sweet_automation", target=AssetSelection.all(), minimum_interval_seconds=60,
         default_status=DefaultSensorStatus.RUNNING if running else DefaultSensorStatus.STOPPED,
@@ -112,6 +122,8 @@ def automation_condition(asset: str, config: SweetConfig) -> AutomationCondition
     `sweet rebuild --stale` or `make run` rebuilds them after the automated upstream."""
     from resources.partitions import task_partitions as tasks
 
+    if asset in NOT_AUTOMATED:
+        return None
     if asset in ("trained_predictor", "closed_loop_eval") and set(config.predictor_tasks) != set(
             tasks.get_partition_keys()):
         return None
@@ -127,7 +139,7 @@ def build_definitions(profile: str | None = None, home: str | None = None, asset
         asset_checks=ASSET_CHECKS if assets is None else None,
         jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job, report_job],
         schedules=[weekly_retraining],
-        sensors=[automation_sensor()],
+        sensors=[automation_sensor(), recordings_sensor(resources["sweet_config"], automation_switched_on())],
         resources=resources,
     )
 

@@ -7,9 +7,11 @@ import time
 
 import numpy as np
 from dagster import (
+    AllPartitionMapping,
     AssetCheckResult,
     AssetCheckSeverity,
     AssetCheckSpec,
+    AssetDep,
     AssetExecutionContext,
     DataVersion,
     Failure,
@@ -19,10 +21,10 @@ from dagster import (
 )
 
 from resources import HELD_OUT_SEED_BASE, UNSEEN_SEED_BASE, ArtifactStore, SweetConfig
-from resources.artifacts import DATASET_DIR, EPISODES
+from resources.artifacts import DATASET_DIR, EPISODES, RECORDINGS
 from resources.metadata import preview_metadata, renderer_retry_policy, version_of
 from resources.partitions import task_partitions
-from sweet_pipeline.data.lerobot_io import read_episodes, update_sweet_meta, write_episodes
+from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta, update_sweet_meta, write_episodes
 from sweet_pipeline.data.sources import iter_in_order, read_source
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.sim.collect import CollectionStats, Quota, collect_expert_episodes
@@ -63,6 +65,8 @@ def _check_written(tmp, task: str, lengths: list[int]) -> tuple[bool, dict, dict
     code_version=CODE_VERSION,
     group_name="data",
     kinds={"robosuite", "lerobot"},
+    # every imported recording (any partition) may feed a task whose source is `recordings`
+    deps=[AssetDep(RECORDINGS, partition_mapping=AllPartitionMapping())],
     check_specs=[AssetCheckSpec("episode_integrity", asset=ASSET, blocking=True,
                                 description="frame counts match the recorded steps; no blank frames")],
     description="Successful scripted-expert demonstrations (agentview RGB, proprio, actions, sim states, "
@@ -133,8 +137,13 @@ def _from_source(context: AssetExecutionContext, sweet_config, store: ArtifactSt
     task = context.partition_key
     spec = get_task_spec(task)
     started = time.perf_counter()
+    datasets = None
+    if source.kind == "recordings":  # every imported recording of this task, in name order
+        datasets = [store.path(RECORDINGS, name) / DATASET_DIR for name in store.partitions(RECORDINGS)]
+        datasets = [d for d in datasets if read_sweet_meta(d).get("task") == task]
     try:
-        read = read_source(source, spec, sweet_config.image_size, sweet_config.heldout_per_task, log=context.log.info)
+        read = read_source(source, spec, sweet_config.image_size, sweet_config.heldout_per_task, log=context.log.info,
+                           datasets=datasets)
     except ValueError as exc:  # InputError included: the run log shows the named error, not a traceback
         raise Failure(description=f"{task}: {source.kind} source {source.path}: {exc}") from exc
     lengths = [len(e) for e in iter_in_order(read)]

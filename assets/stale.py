@@ -15,6 +15,8 @@ from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, Temp
 from dagster._core.definitions.data_version import CachingStaleStatusResolver, StaleStatus
 from dagster._time import get_current_datetime
 
+from resources.artifacts import RECORDINGS  # every recording feeds the episodes of a task that reads them
+
 
 def _resolver(defs: Definitions, instance: DagsterInstance) -> CachingStaleStatusResolver:
     graph = defs.resolve_asset_graph()
@@ -61,12 +63,14 @@ def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple
     stale: dict[tuple[AssetKey, str | None], list[str]] = {}
     for key in graph.toposorted_asset_keys:
         node = graph.get(key)
-        partitions = node.partitions_def.get_partition_keys() if node.partitions_def else [None]
+        # dynamic partitions (imported recordings) are listed from the instance
+        partitions = node.partitions_def.get_partition_keys(dynamic_partitions_store=instance) \
+            if node.partitions_def else [None]
         for partition in partitions:
             # same partition, or any partition of a partitioned parent for an unpartitioned child,
             # or the single partition of an unpartitioned parent
             upstream = [f"upstream {pk.to_user_string()}[{pp}] is stale" for (pk, pp) in stale
-                        if pk in node.parent_keys and _related(pp, partition)]
+                        if pk in node.parent_keys and (_related(pp, partition) or pk.to_user_string() == RECORDINGS)]
             status = resolver.get_status(key, partition)
             if status == StaleStatus.STALE:
                 root_causes = resolver.get_stale_root_causes(key, partition)

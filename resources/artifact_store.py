@@ -136,6 +136,14 @@ class ArtifactStore(ConfigurableResource):
     def data_version(self, asset: str, partition: str | None = None) -> str:
         return self.manifest(asset, partition)["data_version"]
 
+    def partitions(self, asset: str) -> list[str]:
+        """The partitions of a (single-dimension) partitioned asset that have a materialised artifact."""
+        folder = artifact_dir(asset, "x", self.root).parent
+        if not folder.is_dir():
+            return []
+        return sorted(p.name for p in folder.iterdir() if not p.name.startswith(".") and (self.path(asset, p.name)
+                                                                                           / MANIFEST).exists())
+
     def input_versions(self, inputs: list[str], partition: str | None) -> dict[str, str]:
         return {name: self.data_version(name, partition) for name in inputs}
 

@@ -19,6 +19,7 @@ from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.tasks import TASK_NAMES
 
 # asset names
+RECORDINGS = "imported_recordings"
 EPISODES = "raw_episodes"
 ANNOTATIONS = "keyframe_annotations"
 ARROWS = "arrow_frames"

@@ -143,6 +143,13 @@ class SweetConfig(ConfigurableResource):
         default={}, description="per-task episode source (sweet_pipeline.data.sources): kind scripted (default), "
         "robomimic, lerobot, mcap or dataset (a `sweet import` output), with its path, heldout count, "
         "unseen_scenes and the kind's own keys")
+    drop_folder: str | None = Field(default=None, description="folder watched by the recordings sensor: each new "
+                                    "or changed robomimic HDF5, LeRobot directory or MCAP log becomes a partition "
+                                    "of imported_recordings")
+    drop_interval_seconds: int = Field(ge=5, le=86_400, default=60, description="the sensor's minimum interval")
+    drop_import: dict[str, Any] = Field(default={}, description="how dropped LeRobot / MCAP recordings are read: "
+                                        "task (required for them) and the source keys of their kind (preset, "
+                                        "image_topic, gripper_topic, ...); robomimic files name their task")
     annotations_dir: str | None = Field(
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")
@@ -213,6 +220,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "raw_episodes": ("episodes_per_task", "task_episodes", "heldout_per_task", "image_size", "seed_base",
                      "max_attempts_factor", "expert_noise", "episode_sources", "unseen_per_task", "unseen_scene"),
     "keyframe_annotations": ("annotations_dir",),
+    "imported_recordings": ("image_size", "drop_folder", "drop_import"),
     "arrow_frames": (),
     "task_state_probe": ("probe_steps",),
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",

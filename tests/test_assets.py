@@ -103,6 +103,8 @@ def test_automation_conditions_and_a_sensor_that_starts_stopped(monkeypatch):
     assert build_definitions("tiny", "/tmp/unused-home").resolve_sensor_def(
         "sweet_automation").default_status == DefaultSensorStatus.RUNNING
     assert defs.resolve_assets_def("raw_episodes").op.retry_policy.max_retries == 2
+    assert labels["imported_recordings"] is None  # imported by the drop-folder sensor, not by a condition
+    assert defs.resolve_sensor_def("sweet_recordings").default_status == DefaultSensorStatus.STOPPED
 
 
 def test_the_report_refuses_while_a_declared_input_is_missing(tmp_path):

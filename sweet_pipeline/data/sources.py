@@ -34,12 +34,13 @@ from sweet_pipeline.data.schema import Episode
 from sweet_pipeline.errors import InputError, reading
 from sweet_pipeline.tasks import TaskSpec
 
-SOURCE_KINDS = ("scripted", "robomimic", "lerobot", "mcap", "dataset")
+SOURCE_KINDS = ("scripted", "robomimic", "lerobot", "mcap", "dataset", "recordings")
 _COMMON = {"kind", "path", "heldout", "unseen_scenes", "camera_matrix", "scene"}
 _OPTIONS = {
     "scripted": set(),
     "robomimic": {"max_demos"},
     "dataset": set(),
+    "recordings": set(),  # every recording of this task the drop-folder sensor imported (no path)
     "lerobot": {"preset", "image_key", "state_keys", "gripper_key", "action_keys", "eef_pose_key", "eef_pose_format",
                 "gripper_open", "gripper_closed", "scene_key"},
     "mcap": {"image_topic", "state_topic", "gripper_topic", "joint_topic", "action_topic", "pose_field",
@@ -70,7 +71,7 @@ class SourceSpec:
         if unknown:
             raise InputError(where, f"unknown key(s) {sorted(unknown)} for a {kind} source; it takes "
                              f"{sorted((_COMMON | _OPTIONS[kind]) - {'kind'})}", field=sorted(unknown)[0])
-        if kind != "scripted" and not raw.get("path"):
+        if kind not in ("scripted", "recordings") and not raw.get("path"):
             raise InputError(where, f"a {kind} source needs a path", field="path")
         heldout = raw.get("heldout")
         if heldout is not None and (not isinstance(heldout, int) or heldout < 0):
@@ -218,20 +219,39 @@ def assign_splits(episodes: list[Episode], heldout: int, unseen_scenes: tuple[st
 
 
 def read_source(spec: SourceSpec, task: TaskSpec, image_size: int, heldout_default: int,
-                log: Callable[[str], None] = print) -> SourceRead:
-    """Episodes of a non-scripted source with splits assigned and the facts the episodes asset records."""
+                log: Callable[[str], None] = print, datasets: list[Path] | None = None) -> SourceRead:
+    """Episodes of a non-scripted source with splits assigned and the facts the episodes asset records.
+    ``datasets``: for the ``recordings`` kind, the imported recordings' dataset directories."""
     if spec.kind == "scripted":
         raise ValueError("scripted episodes are collected by sweet_pipeline.sim.collect")
-    read = READERS[spec.kind](spec, task, image_size, log)
+    if spec.kind == "recordings":
+        reads = [_dataset(SourceSpec(kind="dataset", path=str(d)), task, image_size, log) for d in datasets or []]
+        if not reads:
+            raise InputError("episode_sources", f"no imported recordings of task {task.name!r} yet (drop them into "
+                             "drop_folder; the sensor imports them)", field=task.name)
+        episodes = [e for r in reads for e in r.episodes]
+        for i, e in enumerate(episodes):  # one index space across the recordings
+            e.meta["episode_index"] = i
+        read = SourceRead(episodes, {"recordings": [str(d) for d in datasets], "camera_matrix": _one_camera(reads),
+                                     "source_fps": reads[0].meta.get("source_fps")})
+    else:
+        read = READERS[spec.kind](spec, task, image_size, log)
     if not read.episodes:
         raise InputError(spec.path, "the source holds no episodes", field=f"episode_sources.{task.name}")
     counts = assign_splits(read.episodes, heldout_default if spec.heldout is None else spec.heldout,
                            spec.unseen_scenes, spec.scene)
     if spec.camera_matrix is not None:
         read.meta["camera_matrix"] = read_camera_matrix(spec.camera_matrix)
-    read.meta.update({"source_kind": spec.kind, "source_path": str(spec.path), "source_files": spec.fingerprint(),
+    read.meta.update({"source_kind": spec.kind, "source_path": str(spec.path),
+                      "source_files": spec.fingerprint() if spec.path else {"recordings": len(datasets or [])},
                       "split_counts": counts, "simulated": all(e.simulated for e in read.episodes)})
     return read
+
+
+def _one_camera(reads: list[SourceRead]) -> list | None:
+    """The recordings' shared calibration; None unless every recording has the same one."""
+    cameras = [r.meta.get("camera_matrix") for r in reads]
+    return cameras[0] if all(c == cameras[0] for c in cameras) else None
 
 
 def iter_in_order(read: SourceRead) -> Iterator[Episode]:
