@@ -202,3 +202,23 @@ def make_json_image_mcap(path: Path, frames: int = 4) -> Path:
 
 # world (x, z) of the /ee_pose track -> pixels at 64 px: u = 200 x - 90, v = 60 - 200 z
 CAMERA_64 = [[200.0, 0.0, 0.0, -90.0], [0.0, 0.0, -200.0, 60.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+def import_can_logs(base: Path, logs: int, calibrated: bool = False) -> Path:
+    """``logs`` Can-like MCAP logs (grasp at CLOSE_AT, release at 10, rests around both) imported with
+    ``sweet import mcap`` at 64 px, with the CAMERA_64 calibration if ``calibrated``; returns the dataset."""
+    from sweet_pipeline.cli import main
+
+    folder = base / "logs"
+    folder.mkdir()
+    for i in range(logs):
+        make_mcap(folder / f"can_{i}.mcap", frames=14, open_at=10, pauses=True)
+    extra = []
+    if calibrated:
+        (base / "calib.json").write_text(json.dumps(CAMERA_64))
+        extra = ["--camera-matrix", str(base / "calib.json")]
+    dataset = base / "can_dataset"
+    assert main(["import", "mcap", str(folder), "--image-topic", "/camera", "--state-topic", "/ee_pose",
+                 "--gripper-topic", "/gripper", "--gripper-open", "0.04", "--gripper-closed", "0", "--task", "can",
+                 "--image-size", "64", *extra, "--out", str(dataset)]) == 0
+    return dataset

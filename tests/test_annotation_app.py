@@ -7,9 +7,8 @@ import threading
 import time
 
 import pytest
-from recordings import make_mcap
+from recordings import import_can_logs
 
-from sweet_pipeline.cli import main
 from sweet_pipeline.keyframes.annotation_app import AnnotationSession, make_app
 from sweet_pipeline.keyframes.annotation_io import AnnotationError, load_annotations
 from sweet_pipeline.tasks import get_task_spec
@@ -17,16 +16,7 @@ from sweet_pipeline.tasks import get_task_spec
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    base = tmp_path_factory.mktemp("annotate")
-    logs = base / "logs"
-    logs.mkdir()
-    for i in range(2):
-        make_mcap(logs / f"can_{i}.mcap", frames=14, open_at=10, pauses=True)
-    out = base / "can_dataset"
-    assert main(["import", "mcap", str(logs), "--image-topic", "/camera", "--state-topic", "/ee_pose",
-                 "--gripper-topic", "/gripper", "--gripper-open", "0.04", "--gripper-closed", "0", "--task", "can",
-                 "--image-size", "64", "--out", str(out)]) == 0
-    return out
+    return import_can_logs(tmp_path_factory.mktemp("annotate"), logs=2)
 
 
 def test_a_save_is_validated_and_written_atomically(dataset, tmp_path):

@@ -8,7 +8,7 @@ import json
 
 import pytest
 from dagster import DagsterInstance
-from recordings import CAMERA_64, make_mcap, make_openpi_dataset
+from recordings import import_can_logs, make_openpi_dataset
 
 from assets.definitions import build_definitions
 from resources import ArtifactStore
@@ -19,16 +19,7 @@ from sweet_pipeline.keyframes.annotation_io import load_annotations
 @pytest.fixture(scope="module")
 def recorded_can(tmp_path_factory):
     base = tmp_path_factory.mktemp("recorded")
-    logs = base / "logs"
-    logs.mkdir()
-    for i in range(3):
-        make_mcap(logs / f"can_{i}.mcap", frames=14, open_at=10, pauses=True)
-    calib = base / "calib.json"
-    calib.write_text(json.dumps(CAMERA_64))
-    dataset = base / "can_dataset"
-    assert main(["import", "mcap", str(logs), "--image-topic", "/camera", "--state-topic", "/ee_pose",
-                 "--gripper-topic", "/gripper", "--gripper-open", "0.04", "--gripper-closed", "0", "--task", "can",
-                 "--image-size", "64", "--camera-matrix", str(calib), "--out", str(dataset)]) == 0
+    dataset = import_can_logs(base, logs=3, calibrated=True)
     lerobot = make_openpi_dataset(base / "droid_openpi", episodes=4, scenes=[0, 0, 0, 1])
     lift_dataset = base / "lift_dataset"
     assert main(["import", "lerobot", str(lerobot), "--preset", "droid-openpi", "--scene-key", "scene_id",
