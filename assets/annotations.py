@@ -22,7 +22,7 @@ from resources import ArtifactStore, SweetConfig
 from resources.artifacts import ANNOTATIONS, ANNOTATIONS_FILE, DATASET_DIR, EPISODES
 from resources.metadata import version_of
 from resources.partitions import task_partitions
-from sweet_pipeline.data.lerobot_io import FPS, read_episodes, read_sweet_meta
+from sweet_pipeline.data.lerobot_io import FPS, camera_matrix_of, read_episodes, read_sweet_meta
 from sweet_pipeline.errors import InputError
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
 from sweet_pipeline.keyframes.annotation_io import AnnotationError, load_annotations, save_annotations
@@ -59,7 +59,7 @@ def keyframe_annotations(context: AssetExecutionContext, sweet_config: SweetConf
         _, annotations = load_annotations(human, {e.meta["episode_index"]: len(e) for e in episodes})
         source = str(human)
     else:
-        camera = None if meta.get("camera_matrix") is None else np.asarray(meta["camera_matrix"])
+        camera = camera_matrix_of(meta)
         fps = float(meta.get("source_fps") or FPS)
         try:
             # simulated episodes carry phase labels; recorded ones get proposed keyframes (gripper + speed)

@@ -25,7 +25,7 @@ from resources.artifacts import DATASET_DIR, EPISODES, RECORDINGS
 from resources.metadata import preview_metadata, renderer_retry_policy, version_of
 from resources.partitions import task_partitions
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta, update_sweet_meta, write_episodes
-from sweet_pipeline.data.sources import iter_in_order, read_source
+from sweet_pipeline.data.sources import in_split_order, read_source
 from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.sim.collect import CollectionStats, Quota, collect_expert_episodes
 from sweet_pipeline.sim.env import make_env
@@ -146,13 +146,13 @@ def _from_source(context: AssetExecutionContext, sweet_config, store: ArtifactSt
                            datasets=datasets)
     except ValueError as exc:  # InputError included: the run log shows the named error, not a traceback
         raise Failure(description=f"{task}: {source.kind} source {source.path}: {exc}") from exc
-    lengths = [len(e) for e in iter_in_order(read)]
+    episodes = in_split_order(read)
+    lengths = [len(e) for e in episodes]
     with store.write(ASSET, task, code_version=version_of(context)) as tmp:
-        write_episodes(iter_in_order(read), tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
+        # write_episodes records each episode's split (and scene) in meta/sweet.json beside its source
+        write_episodes(episodes, tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
                        extra_meta={"task": task, "image_size": sweet_config.image_size, "camera_matrix": None,
                                    **read.meta})
-        update_sweet_meta(tmp / DATASET_DIR, splits=[e.meta["split"] for e in iter_in_order(read)],
-                          seeds=[e.seed for e in iter_in_order(read)])
         passed, check_meta, preview = _check_written(tmp, task, lengths)
     version = store.data_version(ASSET, task)
     counts = read.meta["split_counts"]

@@ -4,7 +4,6 @@ the keyframe of each training episode's successive plan (what the predictor sees
 
 import json
 
-import numpy as np
 from dagster import (
     AssetCheckResult,
     AssetCheckSeverity,
@@ -32,6 +31,7 @@ from resources.artifacts import (
 )
 from resources.metadata import preview_metadata, version_of
 from resources.partitions import task_partitions
+from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.evaluation.edit_filter import (
     EDITED_GOAL_SOURCES,
     TESTS,
@@ -49,7 +49,7 @@ SOURCES = EDITED_GOAL_SOURCES
 
 def _truth(store: ArtifactStore, task: str, infos):
     meta = load_dataset_meta(store, task)
-    truth = transition_truth(load_episodes(store, task, with_images=False), infos, np.asarray(meta["camera_matrix"]),
+    truth = transition_truth(load_episodes(store, task, with_images=False), infos, camera_matrix_of(meta),
                              meta["image_size"])
     return truth["end_points"], truth["start_points"], truth["end_closed"]
 

@@ -104,6 +104,17 @@ def video_baseline_model(context: AssetExecutionContext, sweet_config: SweetConf
                                round(budget, 1))})
 
 
+def _table1_predictions(video, editor, split_set: HeldOutSet, seed: int) -> tuple:
+    """One split's Table 1 predictions: the video baseline's rollouts (with the cue) and language-only
+    keyframes, the editor's rows recomputed here (one run on one machine) and the baselines.
+    Returns (clips, video language-only keyframes, predictions by method)."""
+    clips = video.rollout_batch(split_set.sources, split_set.prompts, split_set.cues, seed=seed)
+    language_only = video.edit_batch(split_set.sources, split_set.prompts, [None] * len(split_set), seed=seed)
+    predictions = {f"{video.name}+arrow": clips[:, -1], f"{video.name} (language only)": language_only,
+                   **split_set.planner_predictions(editor, seed), **split_set.baselines()}
+    return clips, language_only, predictions
+
+
 def _time_plans(planner, firsts: list[np.ndarray], steps: list, seed: int) -> tuple[list[list[np.ndarray]], float]:
     """Plans one at a time (a user's call), seconds per plan averaged."""
     plans, t0 = [], time.perf_counter()
@@ -136,25 +147,16 @@ def video_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, st
     unseen = HeldOutSet(arrays, infos, episodes, camera_matrix_of(meta), size, split="unseen")
     if not len(held_out):
         raise Failure(f"{task}: {store.path(ARROWS, task)} has no held-out transitions (heldout_per_task = 0)")
-    held, sources, targets = held_out.indices, held_out.sources, held_out.targets
-    prompts, cues = held_out.prompts, held_out.cues
-    t0 = time.perf_counter()
-    clips = video.rollout_batch(sources, prompts, cues, seed=seed)
-    video_language_only = video.edit_batch(sources, prompts, [None] * len(held), seed=seed)
-    context.log.info(f"{task}: {2 * len(held)} {video.name} rollouts in {time.perf_counter() - t0:.1f} s")
-    # the editor's rows are recomputed here so Table 1 comes from one run on one machine
-    predictions = {f"{video.name}+arrow": clips[:, -1], f"{video.name} (language only)": video_language_only,
-                   **held_out.planner_predictions(editor, seed), **held_out.baselines()}
+    held, sources, targets, prompts = held_out.indices, held_out.sources, held_out.targets, held_out.prompts
     probe = load_probe(store.path(PROBE, task))
     lpips = LpipsScorer(sweet_config.lpips_weights)
+    t0 = time.perf_counter()
+    clips, video_language_only, predictions = _table1_predictions(video, editor, held_out, seed)
+    context.log.info(f"{task}: {2 * len(held)} {video.name} rollouts and the editor's rows for {len(held)} held-out "
+                     f"transitions in {time.perf_counter() - t0:.1f} s")
     rows = held_out.score(predictions, probe, lpips, task=task)
     if len(unseen):  # the same methods on the unseen-scene episodes: how far each drops off its training scenes
-        unseen_clips = video.rollout_batch(unseen.sources, unseen.prompts, unseen.cues, seed=seed)
-        rows += unseen.score({f"{video.name}+arrow": unseen_clips[:, -1],
-                              f"{video.name} (language only)": video.edit_batch(
-                                  unseen.sources, unseen.prompts, [None] * len(unseen), seed=seed),
-                              **unseen.planner_predictions(editor, seed), **unseen.baselines()},
-                             probe, lpips, task=task)
+        rows += unseen.score(_table1_predictions(video, editor, unseen, seed)[2], probe, lpips, task=task)
 
     # seconds per full successive plan, both methods, same held-out first frames, same machine, one run
     by_index = {e.meta["episode_index"]: e for e in episodes}

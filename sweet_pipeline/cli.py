@@ -58,10 +58,24 @@ THREADS = bounded_int(1, 256)
 SEED = bounded_int(0, 2**32 - 1)
 
 
-def _import_robomimic(args: argparse.Namespace) -> int:
+def _write_new_dataset(episodes, out: Path, repo_id: str, task_text: str, meta: dict, **writer_options) -> int:
+    """Write episodes as a new dataset at ``out`` through a hidden temp folder: only a finished dataset
+    appears under ``out``, and nothing partial is left behind, whatever happened."""
     import shutil
 
     from sweet_pipeline.data.lerobot_io import write_episodes
+
+    tmp = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        count = write_episodes(episodes, tmp, repo_id=repo_id, task_text=task_text, extra_meta=meta, **writer_options)
+        tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return count
+
+
+def _import_robomimic(args: argparse.Namespace) -> int:
     from sweet_pipeline.data.robomimic import check_task, import_robomimic, list_demos
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
@@ -78,19 +92,12 @@ def _import_robomimic(args: argparse.Namespace) -> int:
     if args.max_demos:
         demos = demos[: args.max_demos]
     sim = make_env(spec, args.image_size)
-    tmp = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        with reading(source, "robomimic HDF5 file"):
-            count = write_episodes(
-                import_robomimic(source, spec, args.image_size, demos=demos, sim=sim), tmp,
-                repo_id=args.repo_id or f"sweet/{spec.name}-robomimic", task_text=spec.task_text,
-                extra_meta={"task": spec.name, "camera_matrix": sim.camera_matrix(args.image_size),
-                            "image_size": args.image_size, "camera": "agentview", "imported_from": str(source)},
-            )
-        tmp.rename(out)  # only a finished dataset appears under --out
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)  # nothing partial is left behind, whatever happened
+    with reading(source, "robomimic HDF5 file"):
+        count = _write_new_dataset(
+            import_robomimic(source, spec, args.image_size, demos=demos, sim=sim), out,
+            repo_id=args.repo_id or f"sweet/{spec.name}-robomimic", task_text=spec.task_text,
+            meta={"task": spec.name, "camera_matrix": sim.camera_matrix(args.image_size),
+                  "image_size": args.image_size, "camera": "agentview", "imported_from": str(source)})
     print(f"wrote {count} episodes of task {spec.name} to {out}")
     return 0
 
@@ -103,20 +110,8 @@ def _camera_matrix(path: str | None) -> list | None:
 
 
 def _write_recorded(episodes, out: Path, repo_id: str, meta: dict, fps: int) -> int:
-    """Write recorded episodes to a new dataset at ``out`` through a hidden temp folder (never half-written)."""
-    import shutil
-
-    from sweet_pipeline.data.lerobot_io import write_episodes
-
-    tmp = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        count = write_episodes(episodes, tmp, repo_id=repo_id, task_text=meta.get("task_text") or "",
-                               extra_meta=meta, fps=fps, robot_type=meta.get("robot_type", "unknown"))
-        tmp.rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return count
+    return _write_new_dataset(episodes, out, repo_id, meta.get("task_text") or "", meta, fps=fps,
+                              robot_type="unknown")
 
 
 def _recorded_meta(args: argparse.Namespace, source: Path, source_kind: str) -> dict:
@@ -125,24 +120,23 @@ def _recorded_meta(args: argparse.Namespace, source: Path, source_kind: str) -> 
     spec = get_task_spec(args.task) if args.task else None
     return {"task": args.task or "recorded", "task_text": spec.task_text if spec else None,
             "camera_matrix": _camera_matrix(args.camera_matrix), "image_size": args.image_size,
-            "camera": None, "imported_from": str(source), "source_kind": source_kind,
-            **({"scene_default": args.scene} if getattr(args, "scene", None) else {})}
+            "camera": None, "imported_from": str(source), "source_kind": source_kind}
 
 
 def _import_lerobot(args: argparse.Namespace) -> int:
     from itertools import islice
 
-    from sweet_pipeline.data.lerobot_source import PRESETS, read_lerobot
+    from sweet_pipeline.data.lerobot_source import keys_from_options, read_lerobot
 
     source, out = Path(args.dir), Path(args.out)
     if out.exists():
         raise InputError(out, "exists; choose a new --out directory", field="--out")
     try:
-        keys = PRESETS[args.preset].with_overrides(
-            image=args.image_key, state=tuple(args.state_keys) if args.state_keys else None,
-            gripper=args.gripper_key, action=tuple(args.action_keys) if args.action_keys else None,
-            eef_pose=args.eef_pose_key, eef_pose_format=args.eef_pose_format, gripper_open=args.gripper_open,
-            gripper_closed=args.gripper_closed, scene=args.scene_key)
+        keys = keys_from_options(args.preset, {
+            "image_key": args.image_key, "state_keys": args.state_keys, "gripper_key": args.gripper_key,
+            "action_keys": args.action_keys, "eef_pose_key": args.eef_pose_key,
+            "eef_pose_format": args.eef_pose_format, "gripper_open": args.gripper_open,
+            "gripper_closed": args.gripper_closed, "scene_key": args.scene_key})
     except ValueError as exc:
         raise InputError(source, str(exc), field="--gripper-open / --gripper-closed") from exc
     summary, episodes = read_lerobot(source, keys, args.image_size, task=args.task or "recorded")
@@ -156,17 +150,17 @@ def _import_lerobot(args: argparse.Namespace) -> int:
 
 
 def _import_mcap(args: argparse.Namespace) -> int:
-    from sweet_pipeline.data.mcap_source import McapTopics, mcap_files, read_mcap
+    from sweet_pipeline.data.mcap_source import mcap_files, read_mcap, topics_from_options
 
     source, out = Path(args.path), Path(args.out)
     if out.exists():
         raise InputError(out, "exists; choose a new --out directory", field="--out")
     try:
-        ranges = {k: v for k, v in (("gripper_open", args.gripper_open), ("gripper_closed", args.gripper_closed))
-                  if v is not None}
-        topics = McapTopics(image=args.image_topic, pose=args.state_topic, gripper=args.gripper_topic,
-                            joints=args.joint_topic, action=args.action_topic, pose_field=args.pose_field,
-                            gripper_field=args.gripper_field, tolerance_s=args.tolerance, **ranges)
+        topics = topics_from_options({
+            "image_topic": args.image_topic, "state_topic": args.state_topic, "gripper_topic": args.gripper_topic,
+            "joint_topic": args.joint_topic, "action_topic": args.action_topic, "pose_field": args.pose_field,
+            "gripper_field": args.gripper_field, "gripper_open": args.gripper_open,
+            "gripper_closed": args.gripper_closed, "tolerance_s": args.tolerance})
     except ValueError as exc:
         raise InputError(source, str(exc), field="--gripper-topic / --tolerance") from exc
     files = mcap_files(source)

@@ -8,16 +8,12 @@ directory of MCAP logs (one episode each). Hidden names and names with ``|`` are
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from sweet_pipeline.data.schema import Episode
 from sweet_pipeline.errors import InputError, reading
 from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
-
-KINDS = ("robomimic", "lerobot", "mcap")
 
 
 def recording_kind(path: Path) -> str | None:
@@ -34,20 +30,14 @@ def recording_kind(path: Path) -> str | None:
     return None
 
 
-def fingerprint(path: Path) -> str:
-    """Names, sizes and modification times of everything under ``path``: changes when the recording does."""
-    path = Path(path)
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    rows = [(str(p.relative_to(path.parent)), p.stat().st_size, p.stat().st_mtime_ns) for p in files]
-    return hashlib.sha1(json.dumps(rows).encode()).hexdigest()[:12]
-
-
 def scan(folder: Path) -> dict[str, str]:
     """{entry name: fingerprint} of the recordings in ``folder`` (empty when it does not exist yet)."""
     folder = Path(folder)
     if not folder.is_dir():
         return {}
-    return {p.name: fingerprint(p) for p in sorted(folder.iterdir())
+    from sweet_pipeline.data.sources import fingerprint_files
+
+    return {p.name: fingerprint_files(p)["fingerprint"] for p in sorted(folder.iterdir())
             if not p.name.startswith(".") and "|" not in p.name and recording_kind(p) is not None}
 
 
@@ -63,13 +53,13 @@ class Recording:
 def read_recording(path: Path, image_size: int, options: dict | None = None) -> Recording:
     """Read one entry. ``options``: the source keys of its kind (``sweet_pipeline.data.sources``), plus
     ``task`` (required for LeRobot and MCAP recordings; a robomimic file names its own)."""
-    from sweet_pipeline.data.sources import SourceSpec, read_source
+    from sweet_pipeline.data.sources import SourceSpec, read_source, source_keys
 
     path = Path(path)
     kind = recording_kind(path)
     if kind is None:
         raise InputError(path, "not a recording (a robomimic .hdf5, a LeRobotDataset directory or .mcap logs)")
-    opts = {k: v for k, v in dict(options or {}).items() if k != "task"}
+    opts = {}  # a robomimic file carries everything it needs
     if kind == "robomimic":
         from sweet_pipeline.data.robomimic import read_env_args
 
@@ -78,19 +68,12 @@ def read_recording(path: Path, image_size: int, options: dict | None = None) -> 
         task = next((t for t in TASK_NAMES if get_task_spec(t).env_name == env_name), None)
         if task is None:
             raise InputError(path, f"env_name {env_name!r} is none of the tasks' environments", field="env_args")
-        opts = {}
     else:
         task = (options or {}).get("task")
         if task not in TASK_NAMES:
             raise InputError(path, f"drop_import.task = {task!r}: name the task these {kind} recordings perform "
                              f"({', '.join(TASK_NAMES)}); robomimic files carry theirs", field="drop_import.task")
-        opts = {k: v for k, v in opts.items() if k in _keys_of(kind)}
+        opts = {k: v for k, v in (options or {}).items() if k in source_keys(kind)}
     spec = SourceSpec.from_config(f"drop:{path.name}", {"kind": kind, "path": str(path), "heldout": 0, **opts})
     read = read_source(spec, get_task_spec(task), image_size, 0, log=lambda _: None)
     return Recording(path.name, kind, task, read.episodes, read.meta)
-
-
-def _keys_of(kind: str) -> set[str]:
-    from sweet_pipeline.data.sources import _COMMON, _OPTIONS
-
-    return (_OPTIONS[kind] | _COMMON) - {"kind", "path", "heldout"}

@@ -73,6 +73,24 @@ PRESETS: dict[str, LeRobotKeys] = {
 }
 
 
+# configuration and CLI names (episode_sources keys, sweet import lerobot options) -> LeRobotKeys fields
+OPTION_FIELDS = {"image_key": "image", "state_keys": "state", "gripper_key": "gripper", "action_keys": "action",
+                 "eef_pose_key": "eef_pose", "eef_pose_format": "eef_pose_format", "gripper_open": "gripper_open",
+                 "gripper_closed": "gripper_closed", "scene_key": "scene"}
+
+
+def keys_from_options(preset: str, options: dict) -> LeRobotKeys:
+    """A preset with options by their configuration names over it (None = the preset's); ValueError for an
+    unknown preset, option or value."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset {preset!r}: choose one of {', '.join(PRESETS)}")
+    unknown = set(options) - set(OPTION_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown LeRobot option(s) {sorted(unknown)}; known: {', '.join(OPTION_FIELDS)}")
+    return PRESETS[preset].with_overrides(**{OPTION_FIELDS[k]: tuple(v) if isinstance(v, list) else v
+                                             for k, v in options.items()})
+
+
 @dataclass
 class LeRobotSummary:
     """What a read found, for logs and metadata."""

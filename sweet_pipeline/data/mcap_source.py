@@ -61,6 +61,23 @@ class McapTopics:
             raise ValueError(f"tolerance_s {self.tolerance_s}: choose a value in (0, 10] seconds")
 
 
+# configuration and CLI names (episode_sources keys, sweet import mcap options) -> McapTopics fields
+OPTION_FIELDS = {"image_topic": "image", "state_topic": "pose", "gripper_topic": "gripper", "joint_topic": "joints",
+                 "action_topic": "action", "pose_field": "pose_field", "gripper_field": "gripper_field",
+                 "gripper_open": "gripper_open", "gripper_closed": "gripper_closed", "tolerance_s": "tolerance_s"}
+
+
+def topics_from_options(options: dict) -> McapTopics:
+    """McapTopics from options by their configuration names (None = the default); ValueError for an unknown
+    option, a missing topic or a bad value."""
+    unknown = set(options) - set(OPTION_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown MCAP option(s) {sorted(unknown)}; known: {', '.join(OPTION_FIELDS)}")
+    if not options.get("image_topic"):
+        raise ValueError("the mcap source needs an image topic (image_topic)")
+    return McapTopics(**{OPTION_FIELDS[k]: v for k, v in options.items() if v is not None})
+
+
 @dataclass
 class McapStats:
     """Per-file counts, for logs and metadata."""

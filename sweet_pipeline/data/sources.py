@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sweet_pipeline.data import lerobot_source, mcap_source
 from sweet_pipeline.data.schema import Episode
 from sweet_pipeline.errors import InputError, reading
 from sweet_pipeline.tasks import TaskSpec
@@ -41,11 +42,24 @@ _OPTIONS = {
     "robomimic": {"max_demos"},
     "dataset": set(),
     "recordings": set(),  # every recording of this task the drop-folder sensor imported (no path)
-    "lerobot": {"preset", "image_key", "state_keys", "gripper_key", "action_keys", "eef_pose_key", "eef_pose_format",
-                "gripper_open", "gripper_closed", "scene_key"},
-    "mcap": {"image_topic", "state_topic", "gripper_topic", "joint_topic", "action_topic", "pose_field",
-             "gripper_field", "gripper_open", "gripper_closed", "tolerance_s"},
+    "lerobot": {"preset", *lerobot_source.OPTION_FIELDS},  # the readers' own option names
+    "mcap": set(mcap_source.OPTION_FIELDS),
 }
+
+
+def source_keys(kind: str) -> set[str]:
+    """The keys a ``kind`` source takes besides ``kind``, ``path`` and ``heldout``."""
+    return (_OPTIONS[kind] | _COMMON) - {"kind", "path", "heldout"}
+
+
+def fingerprint_files(path: str | Path) -> dict:
+    """Count, bytes and a digest of the names, sizes and modification times of everything at ``path``:
+    the digest changes when the file (or any file under the directory) does."""
+    root = Path(path)
+    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+    stats = [(str(p.relative_to(root.parent)), p.stat().st_size, p.stat().st_mtime_ns) for p in files]
+    return {"files": len(files), "bytes": sum(size for _, size, _ in stats),
+            "fingerprint": hashlib.sha1(json.dumps(stats).encode()).hexdigest()[:12]}
 
 
 @dataclass(frozen=True)
@@ -83,13 +97,7 @@ class SourceSpec:
 
     def fingerprint(self) -> dict:
         """Size and modification time of what ``path`` names (a changed file shows in the metadata)."""
-        if not self.path:
-            return {}
-        root = Path(self.path)
-        files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
-        digest = hashlib.sha1(json.dumps([(str(p.relative_to(root.parent)), p.stat().st_size, p.stat().st_mtime_ns)
-                                          for p in files]).encode()).hexdigest()[:12]
-        return {"files": len(files), "bytes": sum(p.stat().st_size for p in files), "fingerprint": digest}
+        return fingerprint_files(self.path) if self.path else {}
 
 
 @dataclass
@@ -155,20 +163,14 @@ def _dataset(spec: SourceSpec, task: TaskSpec, image_size: int, log: Callable[[s
 
 
 def _lerobot(spec: SourceSpec, task: TaskSpec, image_size: int, log: Callable[[str], None]) -> SourceRead:
-    from sweet_pipeline.data.lerobot_source import PRESETS, read_lerobot
+    from sweet_pipeline.data.lerobot_source import keys_from_options, read_lerobot
 
     opts = dict(spec.options)
     preset = opts.pop("preset", "droid-lerobot")
-    if preset not in PRESETS:
-        raise InputError(f"episode_sources.{task.name}", f"preset {preset!r}: choose one of {', '.join(PRESETS)}",
-                         field="preset")
-    mapping = {"image_key": "image", "state_keys": "state", "gripper_key": "gripper", "action_keys": "action",
-               "eef_pose_key": "eef_pose", "scene_key": "scene"}
     try:
-        keys = PRESETS[preset].with_overrides(**{mapping.get(k, k): tuple(v) if isinstance(v, list) else v
-                                                 for k, v in opts.items()})
+        keys = keys_from_options(preset, opts)
     except ValueError as exc:
-        raise InputError(f"episode_sources.{task.name}", str(exc), field="gripper_open") from exc
+        raise InputError(f"episode_sources.{task.name}", str(exc), field="preset / keys") from exc
     summary, episodes = read_lerobot(Path(spec.path), keys, image_size, task=task.name)
     episodes = list(episodes)
     log(f"{task.name}: read {len(episodes)} episodes ({summary.frames} frames) from {spec.path}")
@@ -176,14 +178,11 @@ def _lerobot(spec: SourceSpec, task: TaskSpec, image_size: int, log: Callable[[s
 
 
 def _mcap(spec: SourceSpec, task: TaskSpec, image_size: int, log: Callable[[str], None]) -> SourceRead:
-    from sweet_pipeline.data.mcap_source import McapTopics, read_mcap
+    from sweet_pipeline.data.mcap_source import read_mcap, topics_from_options
 
-    opts = dict(spec.options)
-    names = {"image_topic": "image", "state_topic": "pose", "gripper_topic": "gripper", "joint_topic": "joints",
-             "action_topic": "action"}
     try:
-        topics = McapTopics(**{names.get(k, k): v for k, v in opts.items()})
-    except (TypeError, ValueError) as exc:
+        topics = topics_from_options(spec.options)
+    except ValueError as exc:
         raise InputError(f"episode_sources.{task.name}", str(exc), field="topics") from exc
     episodes, dropped = [], {}
     for episode, stats in read_mcap(Path(spec.path), topics, image_size, task=task.name):
@@ -254,7 +253,7 @@ def _one_camera(reads: list[SourceRead]) -> list | None:
     return cameras[0] if all(c == cameras[0] for c in cameras) else None
 
 
-def iter_in_order(read: SourceRead) -> Iterator[Episode]:
+def in_split_order(read: SourceRead) -> list[Episode]:
     """Episodes as written: training first, then held-out, then unseen (the order the scripted source uses)."""
     order = {"train": 0, "heldout": 1, "unseen": 2}
-    return iter(sorted(read.episodes, key=lambda e: order[e.meta["split"]]))
+    return sorted(read.episodes, key=lambda e: order[e.meta["split"]])
