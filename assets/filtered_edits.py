@@ -71,7 +71,7 @@ def filtered_edits(context: AssetExecutionContext, sweet_config: SweetConfig, st
     plan_episodes = plan_episode_order(edits_index)
     train = [k for k, i in enumerate(infos) if i.split == "train"]  # held-out edits never become training data
     probe = load_probe(store.path(PROBE, task))
-    th = sweet_config.filter_thresholds()
+    th = sweet_config.edit_filter.build()
     if probe is None:  # recorded episodes: every test measures against simulated truth; none can run
         return _not_applicable(context, store, task, inputs, th, probe_unavailable_reason(store.path(PROBE, task)))
     end_pts, start_pts, closed = _truth(store, task, infos)

@@ -23,6 +23,7 @@ from resources.artifacts import (
     all_task_inputs,
     backend_run_settings,
     checkpoints_dir,
+    exemplar_bank,
     load_dataset_meta,
     load_episodes,
     load_task_data,
@@ -49,7 +50,6 @@ from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.planner.arrow_providers import from_annotation
 from sweet_pipeline.planner.base import ArrowCue, plan_batch
 from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
-from sweet_pipeline.planner.exemplars import ExemplarBank
 from sweet_pipeline.planner.training import TrainConfig
 from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
@@ -156,9 +156,10 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     backend = make_backend("planner", sweet_config.planner_backend, sweet_config.planner_backend_settings())
     backend.check_weights()
     strength = sweet_config.planner_retrieval_strength
-    if strength and not backend.supports_retrieval:
-        raise ValueError(f"planner_retrieval_strength = {strength}: backend {backend.name} has no retrieval-"
-                         "initialised editing; set it to 0")
+    if (strength or sweet_config.planner_cue_retrieval_px) and not backend.supports_retrieval:
+        raise ValueError(f"planner_retrieval_strength = {strength}, planner_cue_retrieval_px = "
+                         f"{sweet_config.planner_cue_retrieval_px}: backend {backend.name} has no retrieval-"
+                         "initialised editing; set both to 0")
     inputs = {BASE: store.data_version(BASE, None), **all_task_inputs(store, [ARROWS])}
     triplets = {t: load_task_triplets(store, t) for t in TASK_NAMES}
     samplers = [TransitionSampler(*triplets[t], arrow_dropout=sweet_config.arrow_dropout) for t in TASK_NAMES]
@@ -171,16 +172,19 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     summary = backend.train_lora(store.path(BASE, None), MixedSampler(samplers).sample, cfg, ckpt,
                                  log=context.log.info)
     # the exemplar bank = the LoRA's own training transitions, kept for retrieval-initialised edits
-    bank = ExemplarBank.concatenate([ExemplarBank.from_transitions(*triplets[t]) for t in TASK_NAMES]) \
-        if backend.supports_retrieval else None
+    bank = exemplar_bank(store) if backend.supports_retrieval else None
     if bank is not None:
         context.log.info(f"exemplar bank: {len(bank)} training transitions, retrieval strength {strength}")
 
+    # cue-aware retrieval, like the strength, changes no weight and travels with the LoRA
+    radius = sweet_config.planner_cue_retrieval_px / sweet_config.planner_image_size if bank is not None else 0.0
+
     def save(directory) -> None:
-        backend.save_lora(directory, bank, strength)
+        backend.save_lora(directory, bank, strength, radius)
 
     return training_result(context, store, LORA, None, inputs, summary, save, backend.parameter_counts(),
                            extra_metadata={"backend": backend.name, "retrieval_strength": strength,
+                                           "cue_retrieval_px": sweet_config.planner_cue_retrieval_px,
                                            **({"exemplars": len(bank)} if bank is not None else {})})
 
 

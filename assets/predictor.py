@@ -80,18 +80,14 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
     torch.set_num_threads(sweet_config.torch_threads)
     inputs = {f"{MIXED}[{task}]": store.data_version(MIXED, task)}
     episodes, annotations, edited, stride = load_training_set(store, task)
-    settings = sweet_config.predictor_settings()
+    settings = sweet_config.predictor.build()
+    cfg = sweet_config.predictor_training.build()
     dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
     pool = len(dataset.chunk_ids(variant)) if variant != "mix" else len(dataset)
     context.log.info(f"{task}/{variant}: {len(dataset)} chunks, {len(dataset.edited_chunks)} with an edited goal; "
                      f"training on {pool}")
-    torch.manual_seed(sweet_config.predictor_seed)
+    torch.manual_seed(cfg.seed)
     policy, pre, post = build_policy(settings, dataset.stats(), device=sweet_config.device)
-    cfg = PredictorTrainConfig(steps=sweet_config.predictor_steps, batch_size=sweet_config.predictor_batch_size,
-                               lr=sweet_config.predictor_lr, seed=sweet_config.predictor_seed,
-                               warmup=min(200, max(1, sweet_config.predictor_steps // 10)),
-                               checkpoint_every=max(1, min(100, sweet_config.predictor_steps)),
-                               ema_power=sweet_config.predictor_ema_power)
     key = run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, json.dumps(settings.to_json()), *_ema_key(cfg))
     ckpt = checkpoints_dir(store, PREDICTOR) / f"{task}-{variant}-{key}"
     snapshot_steps = set(sweet_config.predictor_snapshot_steps) if variant in sweet_config.predictor_snapshot_variants \

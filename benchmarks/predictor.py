@@ -110,7 +110,7 @@ def main() -> None:
     p.add_argument("--sampler", default="ddim", choices=["ddim", "ddpm"], help="inference sampler (default ddim)")
     p.add_argument("--sampler-steps", type=int, default=10, help="DDIM steps (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's initialisation, batches and "
-                   "diffusion noise (the profile's predictor_seed; default 0): rerun with others to see how "
+                   "diffusion noise (the profile's predictor_training.seed; default 0): rerun with others to see how "
                    "much of a difference between two configurations is training noise")
     p.add_argument("--trials", type=int, default=20, help="closed-loop seeds (default 20; 0 skips)")
     p.add_argument("--eval-seed-base", type=int, default=None, help="first closed-loop reset seed (default: the "
@@ -150,7 +150,7 @@ def main() -> None:
         settings = PredictorSettings(image_size=args.image_size, crop_ratio=args.crop_ratio,
                                      goal_resolution=args.goal_resolution,
                                      n_obs_steps=args.n_obs_steps,
-                                     extra={"prediction_type": args.prediction_type})
+                                     prediction_type=args.prediction_type)
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
@@ -164,8 +164,7 @@ def main() -> None:
         torch.manual_seed(args.seed)
         policy, pre, post = build_policy(settings, dataset.stats())
         cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                                   warmup=min(200, max(1, args.steps // 10)),  # the asset's rule
-                                   checkpoint_every=100, ema_power=args.ema_power)
+                                   ema_power=args.ema_power)
         summary = train_predictor(policy, pre, dataset, args.variant, cfg, Path(args.out) / "checkpoints", log=print)
         save_predictor(model_dir, policy, pre, post, settings)
         report.update(train_seconds=summary["seconds"], final_loss=float(np.mean(summary["losses"][-50:])),

@@ -34,17 +34,17 @@ def main() -> None:
         p.error("--steps must be at least 2 (the first is warm-up)")
     torch.set_num_threads(args.threads)
     cfg = load_profile(args.profile)
-    s = cfg.predictor_settings()
+    s, training = cfg.predictor.build(), cfg.predictor_training.build()
     image = (3, 1, 1)
     stats = {STATE: _unit_stats((len(STATE_NAMES),)), ACTION: _unit_stats((ACTION_DIM,)),
              CURRENT_IMAGE: _unit_stats(image), GOAL_IMAGE: _unit_stats(image)}
     policy, _, _ = build_policy(s, stats)
-    b, side = cfg.predictor_batch_size, s.image_size
+    b, side = training.batch_size, s.image_size
     batch = {CURRENT_IMAGE: torch.rand(b, s.n_obs_steps, 3, side, side),
              GOAL_IMAGE: torch.rand(b, s.n_obs_steps, 3, side, side),
              STATE: torch.randn(b, s.n_obs_steps, len(STATE_NAMES)), ACTION: torch.randn(b, s.horizon, ACTION_DIM),
              "action_is_pad": torch.zeros(b, s.horizon, dtype=torch.bool)}
-    optimiser = torch.optim.AdamW(policy.parameters(), lr=cfg.predictor_lr)
+    optimiser = torch.optim.AdamW(policy.parameters(), lr=training.lr)
     policy.train()
     seconds = []
     for _ in range(args.steps):
@@ -58,7 +58,7 @@ def main() -> None:
     print(f"profile {args.profile}: {sum(q.numel() for q in policy.parameters()) / 1e6:.1f} M parameters, "
           f"{side} px, crop {s.crop_ratio}, B={b}, down_dims {tuple(s.down_dims)}, {args.threads} threads: "
           f"warm-up {seconds[0]:.2f} s, then {per_step:.2f} s/step ({min(seconds[1:]):.2f}-{max(seconds[1:]):.2f}); "
-          f"{cfg.predictor_steps} steps ~{per_step * cfg.predictor_steps / 3600:.1f} h per predictor")
+          f"{training.steps} steps ~{per_step * training.steps / 3600:.1f} h per predictor")
 
 
 if __name__ == "__main__":

@@ -133,6 +133,22 @@ def load_held_out(store: ArtifactStore, task: str, with_images: bool = False):
     return held_out, load_probe(store.path(PROBE, task))
 
 
+def exemplar_bank(store: ArtifactStore):
+    """The planner LoRA's exemplar bank: every task's training transitions, in task order, with their cue
+    end points (what planner_lora stores; benchmarks rebuild it for banks saved without end points)."""
+    from sweet_pipeline.planner.exemplars import ExemplarBank
+    from sweet_pipeline.tasks import TASK_NAMES
+
+    return ExemplarBank.concatenate([ExemplarBank.from_transitions(*load_task_triplets(store, t)) for t in TASK_NAMES])
+
+
+def probe_floor(store: ArtifactStore, task: str) -> dict:
+    """The task-state probe's own errors on real held-out frames (gripper_px, object_px, agreement):
+    the resolution of every task-state figure read through it; empty when it has none."""
+    path = store.path(PROBE, task) / PROBE_FLOOR_FILE
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 def planner_dirs(store: ArtifactStore) -> tuple[Path, Path]:
     """(planner_base, planner_lora) directories: what ``sweet_pipeline.backends.load_planner`` reads."""
     return store.path(BASE, None), store.path(LORA, None)

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import tomllib
 import types
+import typing
 from importlib import resources as importlib_resources
-from typing import Any, Literal
+from typing import Any, Literal, get_type_hints
 
-from dagster import ConfigurableResource
-from pydantic import Field, ValidationError
+from dagster import Config, ConfigurableResource
+from pydantic import Field, ValidationError, create_model, model_validator
 
 DEFAULT_PROFILE = "cpu"
 # Reset seeds: training episodes start at seed_base; evaluation draws from HELD_OUT_SEED_BASE on,
@@ -19,6 +21,78 @@ DEFAULT_PROFILE = "cpu"
 HELD_OUT_SEED_BASE = 900_000
 # unseen-scene test episodes (rendered in a scene variant never trained on) start here
 UNSEEN_SEED_BASE = HELD_OUT_SEED_BASE + 5_000
+
+
+def library_section(cls: type, what: str) -> type[Config]:
+    """A Dagster ``Config`` class whose fields are exactly those of the library dataclass ``cls``: the same
+    names, defaults, descriptions and bounds (declared once, with ``sweet_pipeline.settings.setting``).
+    ``build()`` returns the library object; building it validates the values where ``cls`` defines them,
+    so a bad value fails when the profile loads, naming the section and the field."""
+    hints = get_type_hints(cls)
+    spec: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        kind, default = hints[f.name], f.default
+        if f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        if typing.get_origin(kind) is tuple:  # Dagster's config types have lists, not tuples
+            kind, default = list[typing.get_args(kind)[0]], list(default)
+        if kind is dict:
+            kind = dict[str, Any]
+        meta = f.metadata
+        spec[f.name] = (kind, Field(default=default, description=meta.get("help") or None))
+
+    def build(self):
+        return cls(**self.model_dump())
+
+    def check(self):
+        try:
+            self.build()
+        except (TypeError, ValueError) as err:
+            raise ValueError(str(err)) from None
+        return self
+
+    section = create_model(f"{cls.__name__}Section", __base__=Config, __doc__=f"{what} (fields of {cls.__module__}."
+                           f"{cls.__name__})", __validators__={"check": model_validator(mode="after")(check)},
+                           **spec)
+    section.build = build
+    section.library_class = cls
+    return section
+
+
+def _predictor_section():
+    from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
+
+    return library_section(PredictorSettings, "the predictor's architecture and sampler")
+
+
+def _predictor_training_section():
+    from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorTrainConfig
+
+    return library_section(PredictorTrainConfig, "how the predictor trains")
+
+
+def _edit_filter_section():
+    from sweet_pipeline.evaluation.edit_filter import FilterThresholds
+
+    return library_section(FilterThresholds, "the edit filter's thresholds")
+
+
+PredictorSection = _predictor_section()
+PredictorTrainingSection = _predictor_training_section()
+EditFilterSection = _edit_filter_section()
+# configuration sections (tables in profiles.toml) and the library class behind each
+SECTIONS = {"predictor": PredictorSection, "predictor_training": PredictorTrainingSection,
+            "edit_filter": EditFilterSection}
+# flat names of earlier versions -> where the setting lives now (named in the unknown-setting error)
+RENAMED = {
+    **{f"filter_{n}": f"edit_filter.{n}" for n in ("background_psnr_min", "object_match_min", "robot_region_mse_max",
+                                                  "robot_region_ratio_max", "require_gripper_state")},
+    "filter_gripper_max": "edit_filter.gripper_px_max", "filter_object_max": "edit_filter.object_px_max",
+    **{f"predictor_{n}": f"predictor.{n}" for n in ("image_size", "crop_ratio", "down_dims", "goal_resolution",
+                                                   "n_obs_steps", "prediction_type")},
+    "predictor_sampler": "predictor.inference_sampler", "predictor_inference_steps": "predictor.num_inference_steps",
+    **{f"predictor_{n}": f"predictor_training.{n}" for n in ("steps", "batch_size", "lr", "seed", "ema_power")},
+}
 
 
 class SweetConfig(ConfigurableResource):
@@ -56,55 +130,29 @@ class SweetConfig(ConfigurableResource):
                                               "nearest same-prompt training keyframe noised to this flow time "
                                               "(SDEdit) instead of pure noise; 0 = from noise (the paper's). "
                                               "Stored with the LoRA with its exemplar bank (docs/BENCHMARKS.md)")
+    planner_cue_retrieval_px: float = Field(ge=0, le=2048, default=0.0, description="kontext-tiny: cue-aware "
+                                            "retrieval: only exemplars whose gripper ends within this many "
+                                            "pixels (at planner_image_size) of the closest one to the cue's end "
+                                            "point compete, the nearest frame among them wins, so the plan goes "
+                                            "where the cue points; 0 = retrieval by the frame only. Stored with "
+                                            "the LoRA (docs/BENCHMARKS.md)")
     probe_steps: int = Field(ge=1, default=600, description="task-state probe training steps")
     torch_threads: int = Field(ge=1, le=256, default=2, description="torch CPU threads for training")
     lpips_weights: str | None = Field(default=None, description="AlexNet state dict for LPIPS; absent = LPIPS "
                                       "reported unavailable")
-    filter_background_psnr_min: float = Field(ge=0, default=24.0, description="edit filter: PSNR (dB) floor outside "
-                                              "the robot/object region (background distortion)")
-    filter_object_match_min: float = Field(ge=-1, le=1, default=0.5,
-                                           description="edit filter: normalised cross-correlation "
-                                           "floor of the object's patch near its true position (disappearance)")
-    filter_robot_region_ratio_max: float = Field(gt=0, default=0.8, description="edit filter: MSE(edit) / MSE(unedited "
-                                                 "source) ceiling inside the robot/object region (robot "
-                                                 "inconsistency: the edit must move the robot clearly closer)")
-    filter_robot_region_mse_max: float = Field(gt=0, default=1.0,
-                                               description="edit filter: absolute MSE ceiling inside "
-                                               "the robot/object region (robot inconsistency); 1.0 = off")
     edited_goal_sources: list[str] = Field(default=["single_step", "plan"], description="which planner outputs "
                                            "are candidate edited goals: single_step (the edit of the real source "
                                            "keyframe, the paper's) and/or plan (the keyframe of the successive plan "
                                            "from the episode's first frame, what the predictor sees at run time)")
-    filter_gripper_max: float = Field(gt=0, default=0.1, description="edit filter: probe gripper-position error "
-                                      "ceiling, fraction of the image side (wrong task state)")
-    filter_object_max: float = Field(gt=0, default=0.2, description="edit filter: probe object-position error ceiling, "
-                                     "fraction of the image side (wrong task state)")
-    filter_require_gripper_state: bool = Field(default=True, description="edit filter: the probe's open/closed "
-                                               "reading of the edit must agree with the truth (wrong task state)")
+    edit_filter: EditFilterSection = Field(default=EditFilterSection(), description="the edit filter's "
+                                           "thresholds (sweet_pipeline.evaluation.edit_filter.FilterThresholds)")
+    predictor: PredictorSection = Field(default=PredictorSection(), description="the predictor's architecture "
+                                        "and sampler (sweet_pipeline.predictor.configuration_goal_diffusion."
+                                        "PredictorSettings)")
+    predictor_training: PredictorTrainingSection = Field(
+        default=PredictorTrainingSection(), description="how the predictor trains (sweet_pipeline.predictor."
+        "modeling_goal_diffusion.PredictorTrainConfig)")
     chunk_stride: int = Field(ge=1, default=8, description="window stride of training chunks inside keyframe intervals")
-    predictor_image_size: int = Field(ge=16, le=1024, default=84,
-                                      description="side the predictor sees frames and goals at")
-    predictor_crop_ratio: float = Field(gt=0, le=1, default=0.9, description="random crop (training) / centre crop "
-                                        "(inference) side as a fraction of the predictor image; 1 = no crop")
-    predictor_down_dims: list[int] = Field(default=[64, 128, 256], description="U-Net widths of the predictor")
-    predictor_goal_resolution: int = Field(ge=0, default=0, description="low-pass goal keyframes to this side before "
-                                           "the goal encoder (0: full detail)")
-    predictor_n_obs_steps: int = Field(ge=1, default=1, description="observation frames per action chunk")
-    predictor_steps: int = Field(ge=1, default=1200, description="predictor training steps per variant")
-    predictor_batch_size: int = Field(ge=1, default=16, description="predictor training batch size")
-    predictor_lr: float = Field(gt=0, le=1, default=1e-4, description="predictor AdamW learning rate")
-    predictor_ema_power: float = Field(ge=0, le=1, default=0.0, description="EMA of the predictor's weights (Diffusion "
-                                       "Policy's warm-up schedule, decay 1 - (1 + step)^-power, at most 0.9999; "
-                                       "0.75 is Diffusion Policy's); the saved policy carries the averaged "
-                                       "weights; 0 = no EMA (measured no gain under the cosine schedule, "
-                                       "docs/BENCHMARKS.md)")
-    predictor_prediction_type: Literal["epsilon", "sample"] = Field(default="epsilon",
-                                                                    description="what the U-Net predicts: epsilon "
-                                           "(the paper) or sample (the clean action chunk)")
-    predictor_seed: int = Field(ge=0, default=0, description="seed of predictor init, batches and diffusion noise")
-    predictor_sampler: Literal["ddim", "ddpm"] = Field(default="ddim",
-                                                       description="inference sampler: ddim or ddpm (100 steps)")
-    predictor_inference_steps: int = Field(ge=1, le=1000, default=10, description="DDIM steps per action chunk")
     predictor_tasks: list[str] = Field(default=["lift"], description="tasks the predictor stage (training and "
                                        "closed-loop evaluation) runs on")
     predictor_snapshot_steps: list[int] = Field(default=[], description="training steps at which an intermediate "
@@ -165,26 +213,6 @@ class SweetConfig(ConfigurableResource):
         return self.task_episodes.get(task, self.episodes_per_task)
 
     # --- the library's configuration objects, built from these fields in one place -------------------
-    def predictor_settings(self):
-        from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
-
-        return PredictorSettings(image_size=self.predictor_image_size, crop_ratio=self.predictor_crop_ratio,
-                                 down_dims=tuple(self.predictor_down_dims),
-                                 goal_resolution=self.predictor_goal_resolution, n_obs_steps=self.predictor_n_obs_steps,
-                                 inference_sampler=self.predictor_sampler,
-                                 num_inference_steps=self.predictor_inference_steps,
-                                 extra={"prediction_type": self.predictor_prediction_type})
-
-    def filter_thresholds(self):
-        from sweet_pipeline.evaluation.edit_filter import FilterThresholds
-
-        return FilterThresholds(background_psnr_min=self.filter_background_psnr_min,
-                                object_match_min=self.filter_object_match_min,
-                                robot_region_mse_max=self.filter_robot_region_mse_max,
-                                robot_region_ratio_max=self.filter_robot_region_ratio_max,
-                                gripper_px_max=self.filter_gripper_max, object_px_max=self.filter_object_max,
-                                require_gripper_state=self.filter_require_gripper_state)
-
     def planner_backend_settings(self):
         from sweet_pipeline.backends import BackendSettings
 
@@ -226,23 +254,18 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
                      "planner_seed"),
     "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",
-                     "planner_seed", "planner_retrieval_strength"),
+                     "planner_seed", "planner_retrieval_strength", "planner_cue_retrieval_px"),
     "video_baseline_model": ("device", "video_backend", "video_options", "planner_image_size",
                              "planner_inference_steps", "video_clip_frames", "arrow_dropout", "video_max_steps",
                              "video_batch_size", "planner_lr", "planner_seed", "video_budget_seconds"),
     "edited_targets": ("device", "planner_seed", "lpips_weights"),
     "video_baseline": ("device", "planner_seed", "lpips_weights", "video_latency_plans"),
-    "filtered_edits": ("filter_background_psnr_min", "filter_object_match_min", "filter_robot_region_mse_max",
-                       "filter_robot_region_ratio_max", "filter_gripper_max", "filter_object_max",
-                       "filter_require_gripper_state"),
+    "filtered_edits": ("edit_filter",),
     "mixed_dataset": ("chunk_stride", "edited_goal_sources"),
-    "trained_predictor": ("device", "predictor_image_size", "predictor_crop_ratio", "predictor_down_dims",
-                          "predictor_goal_resolution", "predictor_n_obs_steps", "predictor_sampler",
-                          "predictor_inference_steps", "predictor_prediction_type", "predictor_steps",
-                          "predictor_batch_size", "predictor_lr", "predictor_seed", "predictor_ema_power",
-                          "predictor_snapshot_steps", "predictor_snapshot_variants"),
+    "trained_predictor": ("device", "predictor", "predictor_training", "predictor_snapshot_steps",
+                          "predictor_snapshot_variants"),
     "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_videos",
-                         "eval_feedback", "eval_curve_trials", "predictor_steps", "episode_sources"),
+                         "eval_feedback", "eval_curve_trials", "predictor_training", "episode_sources"),
     "evaluation_report": ("predictor_tasks",),
 }
 
@@ -292,20 +315,17 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
         # a user's file of settings over the profile (weight paths, a fresh evaluation seed block, ...)
         path = os.environ["SWEET_CONFIG"]
         try:
-            values.update(tomllib.loads(open(path).read()))
+            values = merge_settings(values, tomllib.loads(open(path).read()))
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise ValueError(f"SWEET_CONFIG={path}: cannot read it as TOML ({err})") from err
-    values.update(overrides or {})
-    unknown = sorted(set(values) - set(SweetConfig.model_fields))
-    if unknown:
-        raise ValueError(f"profile {name!r}: unknown setting(s) {unknown} (see resources/config.py SweetConfig)")
+    values = merge_settings(values, overrides or {})
+    check_names(values, name)
     try:
         config = SweetConfig(profile=name, **values)
     except ValidationError as err:
         where = f"profile {name!r}" + (f" with SWEET_CONFIG={os.environ['SWEET_CONFIG']}"
                                        if os.environ.get("SWEET_CONFIG") else "")
-        problems = "; ".join(f"setting {'.'.join(str(x) for x in e['loc'])} = {e.get('input')!r}: {e['msg']}"
-                             for e in err.errors())
+        problems = "; ".join(_problem(e) for e in err.errors())
         raise ValueError(f"{where}: {problems}") from None
     check_sources(config, name)
     from sweet_pipeline.sim.env import SCENES
@@ -314,6 +334,43 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
         raise ValueError(f"profile {name!r}: setting unseen_scene = {config.unseen_scene!r}: choose one of "
                          f"{', '.join(SCENES)}")
     return config
+
+
+def _problem(error: dict) -> str:
+    loc = [str(x) for x in error["loc"]]
+    if len(loc) == 1 and loc[0] in SECTIONS and error["msg"].startswith("Value error, "):
+        # the library class's own check: "field = value: why"
+        return f"setting {loc[0]}.{error['msg'].removeprefix('Value error, ')}"
+    return f"setting {'.'.join(loc)} = {error.get('input')!r}: {error['msg']}"
+
+
+def merge_settings(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``override`` over ``base``; a section (``[predictor]`` ...) is merged field by field, so a user file
+    that sets ``predictor.image_size`` keeps the profile's other predictor settings."""
+    merged = dict(base)
+    for key, value in override.items():
+        if key in SECTIONS and isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return merged
+
+
+def check_names(values: dict[str, Any], profile: str) -> None:
+    """Every setting and section field is known; a setting of an earlier version names its new place."""
+    where = f"profile {profile!r}" + (f" with SWEET_CONFIG={os.environ['SWEET_CONFIG']}"
+                                      if os.environ.get("SWEET_CONFIG") else "")
+    for key in sorted(set(values) - set(SweetConfig.model_fields)):
+        hint = f" (it is now {RENAMED[key]})" if key in RENAMED else " (see resources/config.py SweetConfig)"
+        raise ValueError(f"{where}: unknown setting {key!r}{hint}")
+    for key, section in SECTIONS.items():
+        if key not in values:
+            continue
+        if not isinstance(values[key], dict):
+            raise ValueError(f"{where}: setting {key} must be a table of fields, got {values[key]!r}")
+        for field_name in sorted(set(values[key]) - set(section.model_fields)):
+            raise ValueError(f"{where}: unknown setting {key}.{field_name} (fields of {key}: "
+                             f"{', '.join(section.model_fields)})")
 
 
 def check_sources(config: SweetConfig, profile: str) -> None:

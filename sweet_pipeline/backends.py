@@ -105,7 +105,8 @@ class PlannerBackend(EditorBackend):
                    log=None, on_step: Callable[[int], None] | None = None) -> dict: ...
 
     @abstractmethod
-    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None: ...
+    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0,
+                  cue_retrieval_radius: float = 0.0) -> None: ...
 
 
 class VideoBackend(EditorBackend):
@@ -162,16 +163,18 @@ def stored_backend(directory: Path, kind: str) -> dict:
 
 
 def load_planner(base_dir: Path, lora_dir: Path | None = None, *, device: str = "cpu", num_steps: int | None = None,
-                 retrieval_strength: float | None = None):
+                 retrieval_strength: float | None = None, cue_retrieval_radius: float | None = None):
     """The planner stored in ``base_dir`` (planner_base) + ``lora_dir`` (planner_lora), by the backend that
-    wrote them. ``retrieval_strength`` overrides the one stored with the LoRA (backends that support it)."""
+    wrote them. ``retrieval_strength`` and ``cue_retrieval_radius`` override the ones stored with the LoRA
+    (backends that support retrieval; others refuse a non-zero value)."""
     name = stored_backend(base_dir, "planner")["backend"]
     lora_name = name if lora_dir is None else stored_backend(lora_dir, "planner")["backend"]
     if lora_name != name:
         raise ValueError(f"{lora_dir}: LoRA of backend {lora_name!r} does not fit the {name!r} base in {base_dir}")
     cls = get_backend_class("planner", name)
+    extra = {} if cue_retrieval_radius is None else {"cue_retrieval_radius": cue_retrieval_radius}
     return cls.load(Path(base_dir), None if lora_dir is None else Path(lora_dir), device=device, num_steps=num_steps,
-                    retrieval_strength=retrieval_strength)
+                    retrieval_strength=retrieval_strength, **extra)
 
 
 def load_video_planner(directory: Path, *, device: str = "cpu", num_steps: int | None = None):

@@ -343,6 +343,7 @@ def _plan(args: argparse.Namespace) -> int:
     with reading(base, "planner directory", field="--planner"):
         planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
                                num_steps=args.steps, retrieval_strength=args.retrieval_strength)
+    planner = _with_cue_retrieval(planner, args.cue_retrieval_px, lora)
     size = planner.image_size
     o0 = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA) if w != size else frame
     keyframes = plan(planner, o0, steps, seed=args.seed)
@@ -388,6 +389,7 @@ def _rollout(args: argparse.Namespace) -> int:
         with reading(base, "planner directory", field="--planner"):
             planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
                                    retrieval_strength=args.retrieval_strength)
+        planner = _with_cue_retrieval(planner, args.cue_retrieval_px, lora)
     sim = make_env(spec, args.image_size)
     result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
                        video=Path(args.video) if args.video else None, expert_noise=args.expert_noise,
@@ -421,6 +423,25 @@ def _rebuild(args: argparse.Namespace) -> int:
     if not args.stale:
         raise InputError("sweet rebuild", "name what to rebuild: --stale (the only selection today)")
     return stale_main([] if args.dry_run else ["--materialize"])
+
+
+def _with_cue_retrieval(planner, pixels: float | None, lora: Path):
+    """``planner`` with cue-aware retrieval at ``pixels`` (at its own side), or unchanged when not asked."""
+    if pixels is None:
+        return planner
+    if not hasattr(planner, "with_cue_retrieval"):
+        raise InputError(lora, f"the {planner.name} planner has no retrieval, so no cue-aware retrieval",
+                         field="--cue-retrieval-px")
+    try:
+        return planner.with_cue_retrieval(pixels / planner.image_size)
+    except ValueError as err:
+        raise InputError(lora, str(err), field="--cue-retrieval-px") from None
+
+
+CUE_RETRIEVAL_HELP = ("cue-aware retrieval radius in pixels at the planner's side: only exemplars whose gripper "
+                      "ends within this of the closest one to the arrow's end compete, so the plan goes where the "
+                      "arrow points; 0 = retrieval by the frame only; default: the radius stored with the LoRA "
+                      "(the profile's planner_cue_retrieval_px)")
 
 
 RETRIEVAL_HELP = ("start each edit from the nearest same-prompt training keyframe of the LoRA's exemplar bank, "
@@ -570,6 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="denoising steps per edit from pure noise, 1-1000 (default: "
                     "the model's; retrieval-initialised edits run that fraction of them)")
     pl.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
+    pl.add_argument("--cue-retrieval-px", type=bounded_float(0.0, 2048.0), default=None, help=CUE_RETRIEVAL_HELP)
     pl.set_defaults(func=_plan)
 
     ro = verbs.add_parser(
@@ -588,6 +610,7 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--planner", default=None, help="planner base directory (default: latest planner_base)")
     ro.add_argument("--lora", default=None, help="planner LoRA directory (default: latest planner_lora)")
     ro.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
+    ro.add_argument("--cue-retrieval-px", type=bounded_float(0.0, 2048.0), default=None, help=CUE_RETRIEVAL_HELP)
     ro.add_argument("--target", default="generated", choices=["generated", "real"],
                     help="track the planner's keyframes (generated, default) or the expert's (real)")
     ro.add_argument("--mode", default="one-shot", choices=["one-shot", "feedback"],

@@ -172,9 +172,34 @@ def test_exemplar_bank_retrieves_the_nearest_same_prompt_keyframe(tmp_path):
     with pytest.raises(ValueError, match="no training transition with the prompt 'place'"):
         bank.nearest(query[:1], ["place"])
     bank.save(tmp_path, 0.3)
-    loaded, strength = ExemplarBank.load(tmp_path)
+    loaded, strength, _ = ExemplarBank.load(tmp_path)
     assert strength == 0.3 and loaded.prompts == bank.prompts and np.array_equal(loaded.targets, targets)
     assert loaded.episodes.tolist() == [0, 1, 0, 1]
+
+
+def test_cue_aware_retrieval_follows_the_cue_end_point(tmp_path):
+    """With a cue radius, only exemplars ending near the cue's end compete; the frame picks among them.
+    Without a cue (language only) the frame alone decides, as before."""
+    rng = np.random.default_rng(1)
+    sources = rng.integers(0, 255, (4, 16, 16, 3), dtype=np.uint8)
+    targets = rng.integers(0, 255, (4, 16, 16, 3), dtype=np.uint8)
+    ends = np.array([[0.2, 0.2], [0.8, 0.8], [0.25, 0.2], [0.8, 0.75]], np.float32)
+    bank = ExemplarBank(sources, targets, ["grasp"] * 4, episodes=[0, 1, 2, 3], end_points=ends)
+    frame = sources[1:2]  # looks exactly like exemplar 1 (which ends at 0.8, 0.8)
+    assert np.array_equal(bank.nearest(frame, ["grasp"])[0], targets[1])
+    # a cue pointing at the top left: exemplars 0 and 2 end there; 1 is out whatever the frame says
+    out = bank.nearest(frame, ["grasp"], cue_end_points=[(0.2, 0.2)], cue_radius=0.06)[0]
+    assert any(np.array_equal(out, targets[k]) for k in (0, 2))
+    # a tight radius keeps only the exemplar closest to the cue
+    assert np.array_equal(bank.nearest(frame, ["grasp"], cue_end_points=[(0.26, 0.2)], cue_radius=1e-6)[0],
+                          targets[2])
+    assert np.array_equal(bank.nearest(frame, ["grasp"], cue_end_points=[None], cue_radius=0.06)[0], targets[1])
+    bank.save(tmp_path, 0.3, cue_radius=0.05)
+    loaded, strength, radius = ExemplarBank.load(tmp_path)
+    assert (strength, radius) == (0.3, 0.05) and np.allclose(loaded.end_points, ends)
+    plain = ExemplarBank(sources, targets, ["grasp"] * 4)
+    with pytest.raises(ValueError, match="needs the exemplars' end points"):
+        plain.nearest(frame, ["grasp"], cue_end_points=[(0.2, 0.2)], cue_radius=0.05)
 
 
 def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder):

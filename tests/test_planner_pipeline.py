@@ -30,7 +30,7 @@ def test_planner_artifacts_and_lineage(pipeline):
     assert lora["inputs"]["planner_base"] == store.data_version("planner_base", None)
     assert set(lora["inputs"]) >= {"arrow_frames[lift]", "arrow_frames[can]", "arrow_frames[square]"}
     assert (store.path("planner_lora", None) / "kontext_tiny_lora.safetensors").exists()
-    bank, strength = ExemplarBank.load(store.path("planner_lora", None))
+    bank, strength, _ = ExemplarBank.load(store.path("planner_lora", None))
     assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2  # the training transitions of every task
     assert store.manifest("edited_targets", "can")["inputs"]["planner_lora"] == lora["data_version"]
 
@@ -208,7 +208,7 @@ def test_changing_nothing_marks_nothing_stale(pipeline):
 
 
 def test_a_filter_threshold_marks_the_filter_and_its_downstream_stale(pipeline):
-    assert _stale_after(pipeline, {"filter_background_psnr_min": 1.0}) == {
+    assert _stale_after(pipeline, {"edit_filter": {"background_psnr_min": 1.0}}) == {
         "filtered_edits", "mixed_dataset", "trained_predictor", "closed_loop_eval", "evaluation_report"}
 
 

@@ -296,10 +296,10 @@ def test_profiles_set_the_crop_and_the_paper_matrix():
     from resources import load_profile
     from sweet_pipeline.predictor.configuration_goal_diffusion import make_diffusion_config
 
-    cpu = make_diffusion_config(load_profile("cpu").predictor_settings())
+    cpu = make_diffusion_config(load_profile("cpu").predictor.build())
     assert cpu.crop_shape is None
     paper_profile = load_profile("paper")
-    paper = make_diffusion_config(paper_profile.predictor_settings())
-    side = paper_profile.predictor_image_size
+    paper = make_diffusion_config(paper_profile.predictor.build())
+    side = paper_profile.predictor.image_size
     assert paper.crop_shape == (int(side * 0.9), int(side * 0.9)) and paper.crop_is_random
     assert paper_profile.predictor_tasks == ["lift", "can", "square"] and paper_profile.eval_trials == 200

@@ -27,23 +27,43 @@ import cv2
 import numpy as np
 
 from sweet_pipeline.evaluation.probe import TaskStateProbe, read_task_state
+from sweet_pipeline.settings import check_settings, setting
 
 TESTS = ("background_distortion", "object_disappearance", "robot_inconsistency", "wrong_task_state")
 
 
 @dataclass(frozen=True)
 class FilterThresholds:
-    background_psnr_min: float = 24.0  # dB outside the robot/object region
-    object_match_min: float = 0.5  # best TM_CCOEFF_NORMED of the source's object patch near its target position
-    robot_region_ratio_max: float = 0.8  # MSE(edit) / MSE(source copy) inside the robot region
-    robot_region_mse_max: float = 1.0  # [0,1]^2 absolute ceiling; 1.0 = off (copying the source scores ~0.1 on Lift)
-    gripper_px_max: float = 0.1  # fraction of the image side
-    object_px_max: float = 0.2  # wide: the Lift probe's own object error on real frames is ~0.07-0.2
-    require_gripper_state: bool = True
-    change_threshold: float = 0.08  # |source - target| in [0,1] that marks a pixel as robot/object motion
-    dilate_fraction: float = 0.04  # dilation of that mask, fraction of the image side
-    object_window_fraction: float = 0.08  # half side of the object window, fraction of the image side
-    object_patch_fraction: float = 0.04  # half side of the object template, fraction of the image side
+    """The filter's thresholds and region geometry. The pipeline's ``[<profile>.edit_filter]`` section."""
+
+    background_psnr_min: float = setting(24.0, "background distortion: PSNR (dB) floor outside the robot/object "
+                                         "region", ge=0)
+    object_match_min: float = setting(0.5, "object disappearance: floor of the best normalised cross-correlation "
+                                      "(TM_CCOEFF_NORMED) of the source's object patch near its true target "
+                                      "position", ge=-1, le=1)
+    robot_region_ratio_max: float = setting(0.8, "robot inconsistency: MSE(edit) / MSE(unedited source) ceiling "
+                                            "inside the robot/object region (the edit must move the robot "
+                                            "clearly closer)", gt=0)
+    # copying the source scores ~0.1 on Lift, so an absolute ceiling fails every long reach
+    robot_region_mse_max: float = setting(1.0, "robot inconsistency: absolute MSE ceiling ([0,1] pixels) inside "
+                                          "the robot/object region; 1.0 = off", gt=0)
+    gripper_px_max: float = setting(0.1, "wrong task state: probe gripper-position error ceiling, fraction of the "
+                                    "image side", gt=0)
+    # wide: the Lift probe's own object error on real frames is ~0.07-0.2
+    object_px_max: float = setting(0.2, "wrong task state: probe object-position error ceiling, fraction of the "
+                                   "image side", gt=0)
+    require_gripper_state: bool = setting(True, "wrong task state: the probe's open/closed reading of the edit "
+                                          "must agree with the truth")
+    change_threshold: float = setting(0.08, "|source - target| in [0,1] that marks a pixel as robot/object "
+                                      "motion (the region mask)", gt=0, le=1)
+    dilate_fraction: float = setting(0.04, "dilation of that mask, fraction of the image side", ge=0, le=1)
+    object_window_fraction: float = setting(0.08, "half side of the object window, fraction of the image side",
+                                            gt=0, le=1)
+    object_patch_fraction: float = setting(0.04, "half side of the object template, fraction of the image side",
+                                           gt=0, le=1)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 def _region_masks(source: np.ndarray, target: np.ndarray, object_xy: np.ndarray, th: FilterThresholds):

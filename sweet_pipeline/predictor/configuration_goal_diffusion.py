@@ -4,9 +4,10 @@ so the current frame and the goal are encoded independently and concatenated, as
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, fields
 
 from sweet_pipeline.data.schema import ACTION_DIM, STATE_NAMES
+from sweet_pipeline.settings import check_settings, setting
 
 CURRENT_IMAGE = "observation.images.agentview"
 GOAL_IMAGE = "observation.images.goal"
@@ -17,28 +18,67 @@ VARIANTS = ("real", "gen", "mix")  # which goal keyframes the predictor trains o
 
 @dataclass
 class PredictorSettings:
-    """The sizes that decide cost on a CPU; everything else is lerobot's Diffusion Policy default."""
+    """The predictor's architecture and sampler: the sizes that decide cost on a CPU; everything else is
+    lerobot's Diffusion Policy default. The pipeline's ``[<profile>.predictor]`` section is these fields."""
 
-    image_size: int = 84  # frames are resized to this (INTER_AREA) before the encoders
-    crop_ratio: float = 0.9  # random crop at training, centre crop at inference
-    # Goal keyframes low-passed to this side (area-downsampled, then bilinear back to image_size);
-    # 0 = full detail. A small planner's edits are speckled ghosts of the arm: coarse, they keep where
-    # the arm and object are and look like real keyframes, so one goal encoder can read both.
-    goal_resolution: int = 0
-    vision_backbone: str = "resnet18"
-    spatial_softmax_num_keypoints: int = 32
-    down_dims: tuple[int, ...] = (64, 128, 256)
-    diffusion_step_embed_dim: int = 64
-    n_obs_steps: int = 1
-    horizon: int = 16
-    n_action_steps: int = 8
-    num_train_timesteps: int = 100  # DDPM, squared-cosine schedule (paper)
-    inference_sampler: str = "ddim"  # "ddpm" (all 100 steps) or "ddim"
-    num_inference_steps: int = 10
-    extra: dict = field(default_factory=dict)  # any other DiffusionConfig field, passed through
+    image_size: int = setting(84, "side the predictor sees frames and goals at (INTER_AREA resize)", ge=16, le=1024)
+    crop_ratio: float = setting(0.9, "random crop (training) / centre crop (inference) side as a fraction of "
+                                "the image; 1 = no crop", gt=0, le=1)
+    # A small planner's edits are speckled ghosts of the arm: coarse, they keep where the arm and object
+    # are and look like real keyframes, so one goal encoder can read both.
+    goal_resolution: int = setting(0, "low-pass goal keyframes to this side (area-downsampled, then bilinear "
+                                   "back to image_size) before the goal encoder; 0 = full detail", ge=0)
+    vision_backbone: str = setting("resnet18", "torchvision backbone of each image encoder (from scratch)")
+    spatial_softmax_num_keypoints: int = setting(32, "keypoints of each encoder's spatial softmax", ge=1)
+    down_dims: tuple[int, ...] = setting((64, 128, 256), "U-Net widths", ge=1)
+    diffusion_step_embed_dim: int = setting(64, "diffusion-step embedding width", ge=1)
+    n_obs_steps: int = setting(1, "observation frames per action chunk", ge=1)
+    horizon: int = setting(16, "actions per predicted chunk", ge=1)
+    n_action_steps: int = setting(8, "actions of each chunk executed before predicting again", ge=1)
+    num_train_timesteps: int = setting(100, "DDPM steps, squared-cosine schedule (paper: 100)", ge=1, le=1000)
+    prediction_type: str = setting("epsilon", "what the U-Net predicts: epsilon (the paper) or sample (the "
+                                   "clean action chunk)", choices=("epsilon", "sample"))
+    inference_sampler: str = setting("ddim", "inference sampler: ddim, or ddpm (all num_train_timesteps "
+                                     "steps)", choices=("ddim", "ddpm"))
+    num_inference_steps: int = setting(10, "DDIM steps per action chunk", ge=1, le=1000)
+    extra: dict = setting(help="any other lerobot DiffusionConfig field, passed through", default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.down_dims = tuple(self.down_dims)
+        check_settings(self)
+        named = sorted(set(self.extra) & {f.name for f in fields(self)})
+        if named:
+            raise ValueError(f"extra names {named}: set them as settings of their own")
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(f"n_action_steps = {self.n_action_steps}: at most horizon - n_obs_steps + 1 = "
+                             f"{self.horizon - self.n_obs_steps + 1}")
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+@dataclass
+class PredictorTrainConfig:
+    """How the predictor trains (AdamW, betas (0.95, 0.999), weight decay 1e-6: lerobot's Diffusion Policy
+    preset; warm-up then cosine decay). The pipeline's ``[<profile>.predictor_training]`` section."""
+
+    steps: int = setting(3000, "training steps per goal variant", ge=1)
+    batch_size: int = setting(32, "training batch size", ge=1)
+    lr: float = setting(1e-4, "AdamW peak learning rate", gt=0, le=1)
+    warmup: int | None = setting(None, "linear warm-up steps; unset = min(200, steps // 10)", ge=1)
+    seed: int = setting(0, "seed of the policy's initialisation, batches and diffusion noise", ge=0)
+    checkpoint_every: int = setting(100, "steps between resumable checkpoints (at most steps)", ge=1)
+    grad_clip: float = setting(10.0, "gradient-norm clip", gt=0)
+    ema_power: float = setting(0.0, "EMA of the weights (Diffusion Policy's, via diffusers' EMAModel): decay "
+                               "1 - (1 + step)^-power, at most 0.9999; 0.75 is Diffusion Policy's; 0 = no EMA "
+                               "(measured no gain under the cosine schedule). The saved policy carries the "
+                               "average, the checkpoint both", ge=0, le=1)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        if self.warmup is None:
+            self.warmup = min(200, max(1, self.steps // 10))
+        self.checkpoint_every = min(self.checkpoint_every, self.steps)
 
 
 def make_diffusion_config(settings: PredictorSettings, device: str = "cpu"):
@@ -70,6 +110,7 @@ def make_diffusion_config(settings: PredictorSettings, device: str = "cpu"):
         num_train_timesteps=s.num_train_timesteps,
         beta_schedule="squaredcos_cap_v2",
         num_inference_steps=s.num_train_timesteps,
+        prediction_type=s.prediction_type,
         device=device,
         push_to_hub=False,
         **s.extra,

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Collection
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,7 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import (
     GOAL_IMAGE,
     STATE,
     PredictorSettings,
+    PredictorTrainConfig,
     make_diffusion_config,
 )
 from sweet_pipeline.predictor.dataset import GoalChunkDataset, images_to_tensor, to_policy_goals, to_policy_images
@@ -44,20 +45,6 @@ def build_policy(settings: PredictorSettings, stats: dict[str, dict[str, torch.T
     policy = DiffusionPolicy(config).to(device)
     pre, post = make_diffusion_pre_post_processors(config, dataset_stats=stats)
     return policy, pre, post
-
-
-@dataclass
-class PredictorTrainConfig:
-    steps: int = 3000
-    batch_size: int = 32
-    lr: float = 1e-4  # AdamW, betas (0.95, 0.999), weight decay 1e-6: lerobot's Diffusion Policy preset
-    warmup: int = 200
-    seed: int = 0
-    checkpoint_every: int = 200
-    grad_clip: float = 10.0
-    # EMA of the weights (Diffusion Policy's, via diffusers' EMAModel): decay 1 - (1 + step)^-power,
-    # capped at 0.9999; 0 = no EMA. The saved policy carries the averaged weights, the checkpoint both.
-    ema_power: float = 0.0
 
 
 def _make_ema(params: dict[str, torch.nn.Parameter], cfg: PredictorTrainConfig, checkpoint: Path, start: int):
@@ -172,7 +159,11 @@ def read_settings(path: Path) -> PredictorSettings:
         raw = json.loads(Path(path).read_text())
     if not isinstance(raw, dict) or not isinstance(raw.get("settings"), dict):
         raise InputError(path, "expected an object with a 'settings' object", field="settings")
-    raw = raw["settings"]
+    raw = dict(raw["settings"])
+    if isinstance(raw.get("extra"), dict) and "prediction_type" in raw["extra"] and "prediction_type" not in raw:
+        # saved before prediction_type was a setting of its own (it rode in extra)
+        raw["extra"] = dict(raw["extra"])
+        raw["prediction_type"] = raw["extra"].pop("prediction_type")
     known = {f.name for f in fields(PredictorSettings)}
     for name in sorted(set(raw) - known):
         raise InputError(path, f"unknown field (known: {', '.join(sorted(known))})", field=f"settings.{name}")

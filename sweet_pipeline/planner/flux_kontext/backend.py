@@ -39,7 +39,8 @@ class FluxKontextBackend(LocalDiffusersLora, PlannerBackend):
                    on_step=None) -> dict:
         return self._train_lora(sample_batch, train_config, checkpoint_dir, log, on_step)
 
-    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None:
+    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0,
+                  cue_retrieval_radius: float = 0.0) -> None:
         if retrieval_strength:
             raise ValueError("flux-kontext samples every edit from noise; set planner_retrieval_strength = 0")
         self.planner.save_lora(directory)
@@ -47,9 +48,10 @@ class FluxKontextBackend(LocalDiffusersLora, PlannerBackend):
 
     @classmethod
     def load(cls, base_dir: Path, lora_dir: Path | None, *, device: str = "cpu", num_steps: int | None = None,
-             retrieval_strength: float | None = None) -> FluxKontextPlanner:
-        if retrieval_strength:
-            raise ValueError("flux-kontext has no retrieval-initialised editing (retrieval_strength must be 0)")
+             retrieval_strength: float | None = None, cue_retrieval_radius: float | None = None) -> FluxKontextPlanner:
+        if retrieval_strength or cue_retrieval_radius:
+            raise ValueError("flux-kontext has no retrieval-initialised editing (retrieval_strength and "
+                             "cue_retrieval_radius must be 0)")
         planner = cls._from_reference(json.loads((Path(base_dir) / BACKEND_FILE).read_text()), device, num_steps)
         if lora_dir is not None:
             planner.load_lora(lora_dir)

@@ -55,10 +55,11 @@ class KontextTinyBackend(PlannerBackend):
         add_lora(self.module)
         return self._train(sample_batch, train_config, checkpoint_dir, log, on_step)
 
-    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0) -> None:
+    def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0,
+                  cue_retrieval_radius: float = 0.0) -> None:
         save_lora(self.module, directory)
         if exemplars is not None:
-            exemplars.save(directory, retrieval_strength)
+            exemplars.save(directory, retrieval_strength, cue_retrieval_radius)
         self._write_backend_file(directory)
 
     def _train(self, sample_batch, train_config, checkpoint_dir: Path, log, on_step) -> dict:
@@ -67,8 +68,9 @@ class KontextTinyBackend(PlannerBackend):
 
     @classmethod
     def load(cls, base_dir: Path, lora_dir: Path | None, *, device: str = "cpu", num_steps: int | None = None,
-             retrieval_strength: float | None = None) -> KontextTinyPlanner:
+             retrieval_strength: float | None = None, cue_retrieval_radius: float | None = None) -> KontextTinyPlanner:
         if device != "cpu":
             raise ValueError("kontext-tiny runs on the CPU (device 'cpu')")
         return KontextTinyPlanner.from_pretrained(base_dir, lora_dir, num_steps=num_steps,
-                                                  retrieval_strength=retrieval_strength)
+                                                  retrieval_strength=retrieval_strength,
+                                                  cue_retrieval_radius=cue_retrieval_radius)

@@ -68,13 +68,15 @@ def load_lora(model: KontextTiny, directory: Path) -> KontextTiny:
 class KontextTinyPlanner:
     """Edits with the kontext-tiny model. With an exemplar bank and ``retrieval_strength`` in (0, 1),
     each edit starts from the retrieved training keyframe noised to that strength (SDEdit) instead of
-    from pure noise (``planner/exemplars.py`` says why); strength 0 means no retrieval."""
+    from pure noise (``planner/exemplars.py`` says why); strength 0 means no retrieval. With
+    ``cue_retrieval_radius`` > 0 (normalised), retrieval is cue-aware: the exemplar must end near the
+    cue's end point (``ExemplarBank.nearest``), so the plan goes where the user's arrow points."""
 
     name = "kontext-tiny"
 
     def __init__(self, model: KontextTiny, text_encoder: MiniLMTextEncoder | None = None,
                  num_steps: int | None = None, batch_size: int = 16, exemplars: ExemplarBank | None = None,
-                 retrieval_strength: float = 0.0) -> None:
+                 retrieval_strength: float = 0.0, cue_retrieval_radius: float = 0.0) -> None:
         if not 0.0 <= retrieval_strength < 1.0:
             raise ValueError(f"retrieval_strength must be in [0, 1) (0 = no retrieval), got {retrieval_strength}")
         if retrieval_strength and exemplars is None:
@@ -85,20 +87,29 @@ class KontextTinyPlanner:
         self.batch_size = batch_size
         self.exemplars = exemplars
         self.retrieval_strength = retrieval_strength
+        if cue_retrieval_radius < 0:
+            raise ValueError(f"cue_retrieval_radius must be >= 0 (0 = retrieval by the frame only), got "
+                             f"{cue_retrieval_radius}")
+        if cue_retrieval_radius and (exemplars is None or exemplars.end_points is None):
+            raise ValueError("cue-aware retrieval needs an exemplar bank with end points (re-materialise "
+                             "planner_lora)")
+        self.cue_retrieval_radius = cue_retrieval_radius
 
     @classmethod
     def from_pretrained(cls, base_dir: Path, lora_dir: Path | None = None,
-                        retrieval_strength: float | None = None, **kwargs) -> KontextTinyPlanner:
+                        retrieval_strength: float | None = None, cue_retrieval_radius: float | None = None,
+                        **kwargs) -> KontextTinyPlanner:
         """Base weights, optionally the LoRA, and the LoRA directory's exemplar bank when it has one
         (with the strength stored beside it unless ``retrieval_strength`` overrides it)."""
         model = load_base(base_dir)
-        exemplars, stored_strength = None, 0.0
+        exemplars, stored_strength, stored_radius = None, 0.0, 0.0
         if lora_dir is not None:
             load_lora(model, lora_dir)
             if ExemplarBank.present(lora_dir):
-                exemplars, stored_strength = ExemplarBank.load(lora_dir)
+                exemplars, stored_strength, stored_radius = ExemplarBank.load(lora_dir)
         strength = stored_strength if retrieval_strength is None else retrieval_strength
-        return cls(model, exemplars=exemplars, retrieval_strength=strength, **kwargs)
+        radius = stored_radius if cue_retrieval_radius is None else cue_retrieval_radius
+        return cls(model, exemplars=exemplars, retrieval_strength=strength, cue_retrieval_radius=radius, **kwargs)
 
     @property
     def image_size(self) -> int:
@@ -109,6 +120,16 @@ class KontextTinyPlanner:
         """The same editor sampling every edit from pure noise (the paper's; the retrieval ablation)."""
         return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size)
 
+    def with_cue_retrieval(self, radius: float, exemplars: ExemplarBank | None = None,
+                           strength: float | None = None) -> KontextTinyPlanner:
+        """The same editor with cue-aware retrieval at ``radius`` (normalised; 0 = by the frame only), over
+        ``exemplars`` (default: its own bank), at retrieval ``strength`` (default: its own), e.g. to compare
+        settings on one LoRA."""
+        return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size,
+                                  exemplars=exemplars or self.exemplars,
+                                  retrieval_strength=self.retrieval_strength if strength is None else strength,
+                                  cue_retrieval_radius=radius)
+
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                    seed: int = 0, exclude_episodes: list[int | None] | None = None) -> np.ndarray:
         """``exclude_episodes``: per frame, a training episode whose exemplars retrieval must skip
@@ -118,7 +139,11 @@ class KontextTinyPlanner:
         if images.shape[1:] != (size, size, 3):
             raise ValueError(f"kontext-tiny was trained at {size} px; got frames of shape {images.shape[1:]}")
         conditions = cue_frames(images, arrows)
-        retrieved = self.exemplars.nearest(images, prompts, exclude_episodes) if self.retrieval_strength else None
+        retrieved = None
+        if self.retrieval_strength:
+            cue_ends = [None if a is None else a.end_point for a in arrows]
+            retrieved = self.exemplars.nearest(images, prompts, exclude_episodes, cue_end_points=cue_ends,
+                                               cue_radius=self.cue_retrieval_radius)
         out = []
         for i in range(0, len(images), self.batch_size):
             sl = slice(i, i + self.batch_size)

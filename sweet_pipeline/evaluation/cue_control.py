@@ -1,0 +1,195 @@
+"""Does the cue steer the plan? Controllability of a planner on held-out transitions.
+
+For each held-out transition the cue's end point is displaced to other reachable places (a ring of
+offsets in pixels, several directions, kept inside the workspace the training keyframes' gripper
+positions span), the planner edits the source frame with each displaced cue, and the task-state probe
+reads the gripper position from the edit. Rows:
+
+- ``cue following``: distance from the displaced end point to the gripper read from the edit (the bar
+  in issue #19: at most 6 px at 128 px);
+- ``language only``: the same distance for the planner's edit without any cue, and ``nearest training
+  keyframe``: for the retrieved keyframe; both ignore the cue by construction, so they are the
+  do-nothing baselines a cue-following planner has to beat;
+- ``shift response``: the gripper's displacement between the displaced-cue edit and the true-cue edit,
+  projected on the cue's displacement, divided by its length (1 = the plan moves with the cue, 0 =
+  it ignores it);
+- ``colour``: the cue drawn with the other gripper colour (open <-> closed at the end), and whether the
+  probe's open/closed reading of the edit matches the colour. The probe's own agreement on the true
+  keyframes is reported beside it, since a probe that cannot read the gripper makes the row meaningless.
+
+All distances are in pixels of the held-out frames' side. The probe's own gripper error on real frames
+(its ``heldout_real_frames.json``) is the resolution of every distance here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from sweet_pipeline.evaluation.probe import TaskStateProbe, read_task_state
+from sweet_pipeline.planner.base import ArrowCue
+
+# the other gripper colour: same start state, the other end state
+OTHER_END_STATE = {"open->closed": "open->open", "open->open": "open->closed",
+                   "closed->closed": "closed->open", "closed->open": "closed->closed"}
+
+
+def end_closed(gripper_transition: str) -> bool:
+    """Whether a cue colour asks for a closed gripper at the end of the subtask."""
+    return gripper_transition.split("->")[1] == "closed"
+
+
+@dataclass(frozen=True)
+class DisplacedCue:
+    transition: int  # index into the held-out set
+    offset_px: float
+    direction: float  # radians, image axes (x right, y down)
+    cue: ArrowCue
+
+
+def workspace_box(points: np.ndarray, margin: float) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1), normalised: the box the given gripper points span, grown by ``margin``."""
+    points = np.asarray(points, float).reshape(-1, 2)
+    if not len(points):
+        raise ValueError("workspace_box: no points")
+    lo, hi = points.min(0) - margin, points.max(0) + margin
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def displaced_cues(cues: list[ArrowCue], image_size: int, workspaces: list[tuple[float, float, float, float]],
+                   offsets_px: tuple[float, ...] = (8, 16, 24), directions: int = 8) -> list[DisplacedCue]:
+    """Every cue's end point moved by each offset in each of ``directions`` directions, where the moved
+    end stays inside that cue's workspace box (``workspaces[i]``, e.g. where the training keyframes of
+    the same subtask end); in-place cues (circles) are moved as a whole."""
+    out = []
+    for i, cue in enumerate(cues):
+        x0, y0, x1, y1 = workspaces[i]
+        for r in offsets_px:
+            for k in range(directions):
+                theta = 2 * np.pi * k / directions
+                d = np.array([np.cos(theta), np.sin(theta)]) * r / image_size
+                end = np.asarray(cue.end_point, float) + d
+                if not (x0 <= end[0] <= x1 and y0 <= end[1] <= y1):
+                    continue
+                start = np.asarray(cue.start_point, float) + (d if cue.cue == "circle" else 0.0)
+                out.append(DisplacedCue(i, float(r), float(theta),
+                                        replace(cue, start_point=tuple(start), end_point=tuple(end))))
+    return out
+
+
+def _gripper_px(probe: TaskStateProbe, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    read = read_task_state(probe, images)
+    return read["points"][:, 0] * images.shape[1], read["closed"].astype(bool)
+
+
+def subtask_workspaces(held_out, train_steps: list[int], train_end_points: np.ndarray,
+                       margin: float) -> list[tuple[float, float, float, float]]:
+    """Per held-out transition: the box where the training keyframes of the same subtask (step) end,
+    grown by ``margin`` (normalised): the reachable places a displaced cue may point to."""
+    train_steps, train_end_points = np.asarray(train_steps), np.asarray(train_end_points, float)
+    boxes = {s: workspace_box(train_end_points[train_steps == s], margin) for s in set(train_steps.tolist())}
+    missing = sorted({i.step for i in held_out.infos} - set(boxes))
+    if missing:
+        raise ValueError(f"no training keyframe of subtask step(s) {missing}: no workspace to displace cues in")
+    return [boxes[i.step] for i in held_out.infos]
+
+
+def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[tuple[float, float, float, float]],
+                    seed: int = 0, offsets_px: tuple[float, ...] = (8, 16, 24), directions: int = 8,
+                    examples: int = 0) -> dict:
+    """The controllability rows of one task's held-out set (``keyframe_eval.HeldOutSet``) for ``planner``;
+    ``workspaces``: one box per held-out transition (``subtask_workspaces``). ``examples`` > 0 adds a
+    picture under ``"strip"`` (not JSON): rows of (frame with the displaced cue and a cross at its end,
+    the cue-retrieved keyframe when the planner retrieves by the cue, the edit, the language-only edit)."""
+    size = held_out.image_size
+    n = len(held_out)
+    moved = displaced_cues(held_out.cues, size, workspaces, offsets_px, directions)
+    if not moved:
+        raise ValueError("no displaced cue stays inside the workspace; widen it or use smaller offsets")
+    idx = np.array([m.transition for m in moved])
+    targets = np.array([m.cue.end_point for m in moved]) * size  # (M, 2) px
+    true_ends = np.array([c.end_point for c in held_out.cues]) * size
+    displacement = targets - true_ends[idx]
+
+    with_true_cue = held_out.edits(planner, seed)
+    language_only = held_out.edits(planner, seed, with_cue=False)
+    displaced = planner.edit_batch(held_out.sources[idx], [held_out.prompts[i] for i in idx], [m.cue for m in moved],
+                                   seed=seed)
+    flipped_cues = [replace(c, gripper_transition=OTHER_END_STATE[c.gripper_transition]) for c in held_out.cues]
+    flipped = planner.edit_batch(held_out.sources, held_out.prompts, flipped_cues, seed=seed)
+
+    grip_true_cue, closed_true_cue = _gripper_px(probe, with_true_cue)
+    grip_moved, _ = _gripper_px(probe, displaced)
+    grip_language, _ = _gripper_px(probe, language_only)
+    grip_nearest, _ = _gripper_px(probe, held_out.nearest)
+    _, closed_flipped = _gripper_px(probe, flipped)
+    _, closed_truth_read = _gripper_px(probe, held_out.targets)
+
+    def dist(points: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(points - targets, axis=-1)
+
+    # a planner that retrieves by the cue: how far its retrieved keyframe alone (before the edit) is
+    retrieved_px, retrieved = None, None
+    radius = getattr(planner, "cue_retrieval_radius", 0.0)
+    if radius and getattr(planner, "retrieval_strength", 0.0):
+        retrieved = planner.exemplars.nearest(held_out.sources[idx], [held_out.prompts[i] for i in idx],
+                                              cue_end_points=[m.cue.end_point for m in moved], cue_radius=radius)
+        retrieved_px = float(dist(_gripper_px(probe, retrieved)[0]).mean())
+
+    shift = grip_moved - grip_true_cue[idx]
+    response = (shift * displacement).sum(-1) / np.maximum((displacement ** 2).sum(-1), 1e-9)
+    by_offset = {}
+    for r in offsets_px:
+        sel = np.array([m.offset_px == r for m in moved])
+        if sel.any():
+            by_offset[f"{r:g}"] = {"cues": int(sel.sum()), "cue_following_px": float(dist(grip_moved)[sel].mean()),
+                                   "language_only_px": float(dist(grip_language[idx])[sel].mean()),
+                                   "nearest_px": float(dist(grip_nearest[idx])[sel].mean()),
+                                   "shift_response": float(response[sel].mean())}
+    wanted_closed = np.array([end_closed(c.gripper_transition) for c in flipped_cues])
+    true_closed = np.array([end_closed(c.gripper_transition) for c in held_out.cues])
+    out = {
+        "transitions": n, "displaced_cues": len(moved), "offsets_px": list(offsets_px), "directions": directions,
+        "cue_following_px": float(dist(grip_moved).mean()),
+        "cue_following_median_px": float(np.median(dist(grip_moved))),
+        "language_only_px": float(dist(grip_language[idx]).mean()),
+        "nearest_px": float(dist(grip_nearest[idx]).mean()),
+        "cue_retrieved_keyframe_px": retrieved_px,
+        "shift_response": float(response.mean()),
+        "true_cue_gripper_px": float(np.linalg.norm(grip_true_cue - true_ends, axis=-1).mean()),
+        "colour_agreement_flipped": float((closed_flipped == wanted_closed).mean()),
+        "colour_agreement_true_cue": float((closed_true_cue == true_closed).mean()),
+        "probe_agreement_on_true_keyframes": float((closed_truth_read == true_closed).mean()),
+        "by_offset_px": by_offset,
+    }
+    if examples:
+        out["strip"] = _example_strip(held_out, moved, idx, targets, displaced, language_only, retrieved, examples)
+    return out
+
+
+def _example_strip(held_out, moved, idx, targets, displaced, language_only, retrieved, rows: int) -> np.ndarray:
+    import cv2
+
+    from sweet_pipeline.keyframes.arrows import draw_cue, keyframe_strip
+
+    # the largest displacements show most; one per transition
+    order = sorted(range(len(moved)), key=lambda k: -moved[k].offset_px)
+    picked, seen = [], set()
+    for k in order:
+        if moved[k].transition not in seen:
+            seen.add(moved[k].transition)
+            picked.append(k)
+        if len(picked) == rows:
+            break
+    lines = []
+    for k in picked:
+        c = moved[k].cue
+        frame = draw_cue(held_out.sources[idx[k]], c.start_point, c.end_point, c.gripper_transition, c.cue)
+        tiles = [frame] + ([retrieved[k]] if retrieved is not None else []) + [displaced[k], language_only[idx[k]]]
+        tiles = [np.ascontiguousarray(t.copy()) for t in tiles]
+        for t in tiles:  # the displaced end point, on every tile
+            cv2.drawMarker(t, tuple(int(v) for v in targets[k]), (255, 0, 255), cv2.MARKER_CROSS, 7, 1)
+        labels = ["cue moved"] + (["retrieved"] if retrieved is not None else []) + ["edit", "no cue"]
+        lines.append(keyframe_strip(tiles, labels))
+    return np.concatenate(lines)

@@ -1,0 +1,75 @@
+"""Configuration: sections are the library's own classes, one name and one default per setting, bad
+values and unknown names refused at load with the profile, section and field named."""
+
+import dataclasses
+
+import pytest
+
+from resources.config import SECTIONS, SweetConfig, load_profile, settings_of
+from sweet_pipeline.evaluation.edit_filter import FilterThresholds
+from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings, PredictorTrainConfig
+
+
+@pytest.mark.parametrize("section, library_class", [("predictor", PredictorSettings),
+                                                     ("predictor_training", PredictorTrainConfig),
+                                                     ("edit_filter", FilterThresholds)])
+def test_a_section_has_exactly_the_library_fields_and_defaults(section, library_class):
+    model = SECTIONS[section]
+    assert model.library_class is library_class
+    assert list(model.model_fields) == [f.name for f in dataclasses.fields(library_class)]
+    # an unset section builds the library's own default object
+    assert model().build() == library_class()
+    assert all(f.metadata.get("help") for f in dataclasses.fields(library_class)), "every field says what it is"
+
+
+def test_no_section_field_is_written_again_as_a_flat_setting():
+    flat = set(SweetConfig.model_fields)
+    for section, model in SECTIONS.items():
+        assert not {f"{section}_{name}" for name in model.model_fields} & flat
+
+
+def test_profiles_reach_the_library_in_one_hop():
+    cpu = load_profile("cpu")
+    settings, training = cpu.predictor.build(), cpu.predictor_training.build()
+    assert isinstance(settings, PredictorSettings) and settings.crop_ratio == 1.0 and settings.image_size == 64
+    assert settings.prediction_type == "sample" and training.steps == 1000 and training.lr == 1e-3
+    # fields the profile leaves out keep the library's default
+    assert settings.horizon == PredictorSettings().horizon and training.grad_clip == PredictorTrainConfig().grad_clip
+    assert load_profile("tiny").edit_filter.build().require_gripper_state is False
+
+
+def test_a_bad_section_value_names_profile_section_and_field():
+    with pytest.raises(ValueError, match=r"profile 'cpu'.*setting predictor\.crop_ratio = 1\.5: must be <= 1"):
+        load_profile("cpu", {"predictor": {"crop_ratio": 1.5}})
+    with pytest.raises(ValueError, match=r"predictor\.inference_sampler = 'euler': choose one of"):
+        load_profile("cpu", {"predictor": {"inference_sampler": "euler"}})
+    with pytest.raises(ValueError, match=r"predictor\.n_action_steps = 20: at most horizon"):
+        load_profile("cpu", {"predictor": {"n_action_steps": 20}})
+    with pytest.raises(ValueError, match=r"edit_filter\.gripper_px_max = -1"):
+        load_profile("cpu", {"edit_filter": {"gripper_px_max": -1}})
+
+
+def test_unknown_and_renamed_settings_are_named():
+    with pytest.raises(ValueError, match=r"unknown setting predictor\.crop \(fields of predictor: image_size"):
+        load_profile("cpu", {"predictor": {"crop": 1.0}})
+    with pytest.raises(ValueError, match=r"'predictor_crop_ratio' \(it is now predictor\.crop_ratio\)"):
+        load_profile("cpu", {"predictor_crop_ratio": 1.0})
+    with pytest.raises(ValueError, match=r"'filter_gripper_max' \(it is now edit_filter\.gripper_px_max\)"):
+        load_profile("cpu", {"filter_gripper_max": 0.2})
+
+
+def test_a_user_file_sets_one_field_of_a_section_and_keeps_the_rest(tmp_path, monkeypatch):
+    user = tmp_path / "mine.toml"
+    user.write_text("eval_seed_base = 990000\n[predictor]\nimage_size = 84\n")
+    monkeypatch.setenv("SWEET_CONFIG", str(user))
+    cpu = load_profile("cpu")
+    assert cpu.eval_seed_base == 990_000 and cpu.predictor.image_size == 84
+    assert cpu.predictor.crop_ratio == 1.0 and cpu.predictor.prediction_type == "sample"  # the profile's, kept
+
+
+def test_the_settings_hash_follows_a_section_field():
+    cpu = load_profile("cpu")
+    changed = load_profile("cpu", {"predictor": {"crop_ratio": 0.9}})
+    assert cpu.settings_hash("trained_predictor") != changed.settings_hash("trained_predictor")
+    assert cpu.settings_hash("filtered_edits") == changed.settings_hash("filtered_edits")
+    assert "predictor" in settings_of("trained_predictor") and "edit_filter" in settings_of("filtered_edits")
