@@ -20,6 +20,7 @@ from dagster import (
 from assets.annotations import keyframe_annotations
 from assets.arrow_frames import arrow_frames
 from assets.closed_loop import closed_loop_eval
+from assets.cue_control import cue_controllability
 from assets.episodes import raw_episodes
 from assets.filtered_edits import filter_keeps_true_keyframes, filtered_edits
 from assets.mixed_dataset import mixed_dataset
@@ -33,7 +34,8 @@ from resources.partitions import task_partitions
 
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
 ALL_ASSETS = [imported_recordings, *DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets,
-              video_baseline, filtered_edits, mixed_dataset, trained_predictor, closed_loop_eval, evaluation_report]
+              cue_controllability, video_baseline, filtered_edits, mixed_dataset, trained_predictor,
+              closed_loop_eval, evaluation_report]
 ASSET_CHECKS = [filter_keeps_true_keyframes]
 
 # Per-task stages run per partition; the planner learns from every task at once, so it is one
@@ -50,9 +52,11 @@ planner_job = define_asset_job(
     "planner's measured training time.",
 )
 edits_job = define_asset_job(
-    "sweet_edits", selection=AssetSelection.assets(edited_targets, video_baseline, filtered_edits, mixed_dataset),
+    "sweet_edits", selection=AssetSelection.assets(edited_targets, cue_controllability, video_baseline, filtered_edits,
+                                                mixed_dataset),
     partitions_def=task_partitions,
-    description="Planner edits, held-out keyframe metrics (planner vs video baseline, seconds per plan), the edit "
+    description="Planner edits, held-out keyframe metrics (planner vs video baseline, seconds per plan), the cue's "
+    "controllability, the edit "
     "filter and the predictor's mixed dataset for one task partition.",
 )
 predictor_job = define_asset_job(

@@ -28,6 +28,8 @@ from resources.artifacts import (
     ARROWS,
     BASE,
     CLOSED_LOOP,
+    CUE_CONTROL,
+    CUE_CONTROL_FILE,
     EDITS,
     EPISODES,
     FILTER_FILE,
@@ -68,8 +70,8 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 from sweet_pipeline.tasks import TASK_NAMES
 
 ASSET = REPORT
-CODE_VERSION = "report-3"  # 3: reads its declared inputs only, refuses while one is missing
-PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, VIDEO, FILTER, MIXED, CLOSED_LOOP]
+CODE_VERSION = "report-4"  # 4: the controllability table
+PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, CUE_CONTROL, VIDEO, FILTER, MIXED, CLOSED_LOOP]
 SHARED = [BASE, LORA, VIDEO_MODEL]
 
 
@@ -272,6 +274,8 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
             filter_rows.append({"task": f"{task} {name.replace('_', '-')}".strip(), **summary,
                                 "true_keyframes_passed": f["true_keyframes"]["passed"],
                                 "thresholds": f["thresholds"], "source": _key(FILTER, task)})
+    controllability = [{"task": task, **json.loads((store.path(CUE_CONTROL, task) / CUE_CONTROL_FILE).read_text()),
+                        "source": _key(CUE_CONTROL, task)} for task in TASK_NAMES]
     figures = []
     for task in TASK_NAMES:
         figures += _plan_strips(store, task)
@@ -284,7 +288,8 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
         run_id=context.run_id, profile=sweet_config.profile,
         created=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), keyframe_metrics=keyframe_rows,
         success_rates=success_rows, latency=latency_rows, filter_stats=filter_rows,
-        lineage=_lineage(context, store, predictor_tasks), cost=_cost_rows(store, predictor_tasks), notes=notes)
+        lineage=_lineage(context, store, predictor_tasks), cost=_cost_rows(store, predictor_tasks), notes=notes,
+        controllability=controllability)
     report_dir = write_report(Path(store.root), content, figures)
     inputs = {k: v["data_version"] for k, v in content.lineage.items()}
     with store.write(ASSET, None, inputs=inputs, code_version=version_of(context)) as tmp:

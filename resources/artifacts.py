@@ -34,6 +34,7 @@ MIXED = "mixed_dataset"
 PREDICTOR = "trained_predictor"
 CLOSED_LOOP = "closed_loop_eval"
 REPORT = "evaluation_report"
+CUE_CONTROL = "cue_controllability"
 
 # files inside artifact directories
 DATASET_DIR = "dataset"  # raw_episodes: the LeRobotDataset
@@ -53,6 +54,7 @@ TRIALS_FILE = "trials.json"
 SUCCESS_TABLE_FILE = "success_rates.json"
 SUCCESS_CURVE_FILE = "success_curve.json"
 PROBE_FLOOR_FILE = "heldout_real_frames.json"
+CUE_CONTROL_FILE = "cue_control.json"  # cue_controllability: its rows, or why unavailable
 
 
 def predictor_key(task: str, variant: str) -> str:

@@ -259,6 +259,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
                              "planner_inference_steps", "video_clip_frames", "arrow_dropout", "video_max_steps",
                              "video_batch_size", "planner_lr", "planner_seed", "video_budget_seconds"),
     "edited_targets": ("device", "planner_seed", "lpips_weights"),
+    "cue_controllability": ("device", "planner_seed"),
     "video_baseline": ("device", "planner_seed", "lpips_weights", "video_latency_plans"),
     "filtered_edits": ("edit_filter",),
     "mixed_dataset": ("chunk_stride", "edited_goal_sources"),

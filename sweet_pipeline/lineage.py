@@ -16,7 +16,7 @@ from pathlib import Path
 from sweet_pipeline.errors import InputError
 from sweet_pipeline.paths import artifact_dir
 
-SECTIONS = ("success_rates", "keyframe_metrics", "latency", "filter_stats", "cost")
+SECTIONS = ("success_rates", "keyframe_metrics", "controllability", "latency", "filter_stats", "cost")
 
 
 @dataclass

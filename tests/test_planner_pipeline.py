@@ -150,10 +150,14 @@ def test_report_json_has_every_table_and_lineage(pipeline):
                for r in sr)
     assert {r["method"] for r in report["latency"]} == {"wan-tiny", "kontext-tiny", "kontext-tiny (from noise)"}
     assert all(r["device"] == "cpu" for r in report["latency"])
+    control = {r["task"]: r for r in report["controllability"]}
+    assert set(control) == {"lift", "can", "square"} and all(r["available"] for r in control.values())
+    assert all(r["displaced_cues"] > 0 and r["cue_following_px"] >= 0 and -5 < r["shift_response"] < 5
+               for r in control.values())
     lineage = report["lineage"]
     assert lineage["trained_predictor[lift|mix]"]["data_version"] == store.data_version("trained_predictor", "lift|mix")
     assert lineage["closed_loop_eval[lift]"]["run_id"]  # the Dagster run that produced Table 2
-    for row in kf + sr + report["latency"]:
+    for row in kf + sr + report["latency"] + report["controllability"]:
         assert row["source"] in lineage, row["source"]  # every number is traceable
 
 
@@ -168,7 +172,7 @@ def test_report_opens_in_headless_chromium(pipeline, tmp_path):
     assert images and all(i["ok"] for i in images), [i for i in images if not i["ok"]]
     assert any(i["type"].startswith("image/webp") for i in images)  # the rollout animations
     assert any(i["type"].startswith("image/png") for i in images)
-    for table in ("keyframe-metrics", "success-rates", "latency", "filter-stats", "lineage-table"):
+    for table in ("keyframe-metrics", "controllability", "success-rates", "latency", "filter-stats", "lineage-table"):
         assert tables.get(table, 0) > 0, (table, tables)
     assert (tmp_path / "report.png").stat().st_size > 10_000
 

@@ -88,6 +88,8 @@ def test_recorded_partition_flows_to_the_planner_and_its_metrics(recorded_can):
     assert all(0 <= r["ssim"] <= 1 for r in rows)
     verdicts = json.loads((store.path("filtered_edits", "can") / "filter.json").read_text())
     assert verdicts["not_applicable"] and verdicts["edits"] == []
+    control = json.loads((store.path("cue_controllability", "can") / "cue_control.json").read_text())
+    assert control["available"] is False and "no task-state probe" in control["reason"]  # named, not estimated
 
 
 def test_a_lerobot_partition_with_release_annotations_and_an_unseen_scene(recorded_can):

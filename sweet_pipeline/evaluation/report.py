@@ -58,12 +58,13 @@ class ReportContent:
     lineage: dict[str, dict]
     cost: list[dict] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    controllability: list[dict] = field(default_factory=list)  # one row per task (evaluation.cue_control)
 
     def to_json(self) -> dict:
         return {"schema": REPORT_SCHEMA, "run_id": self.run_id, "profile": self.profile, "created": self.created,
                 "keyframe_metrics": self.keyframe_metrics, "scene_drops": scene_drops(self.keyframe_metrics),
                 "success_rates": self.success_rates, "latency": self.latency, "cost": self.cost,
-                "filter_stats": self.filter_stats,
+                "filter_stats": self.filter_stats, "controllability": self.controllability,
                 "lineage": self.lineage, "notes": self.notes,
                 "paper": {"table1": PAPER_TABLE1, "latency": PAPER_LATENCY,
                           "table2": [{"task": t, "target": g, "real": r[0], "gen": r[1], "mix": r[2]}
@@ -257,6 +258,28 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                             [[_fmt(d["dataset"]), _fmt(d["method"]), _fmt(d["ssim_seen"]), _fmt(d["ssim_unseen"]),
                               _fmt(d["ssim_drop"]), _fmt(d["task_state_seen"], 2), _fmt(d["task_state_unseen"], 2)]
                              for d in drops], "scene-drop"))
+    if c.controllability:
+        parts.append("<h2 id='controllability'>Does the cue steer the plan? (held-out transitions)</h2>"
+                     "<p class='note'>Each cue's end point moved by 8 / 16 / 24 px (at 128 px) in 8 directions, inside "
+                     "where the same subtask's training keyframes end; the task-state probe reads the gripper from "
+                     "each edit. Distances in px from the moved end point; language only and the nearest training "
+                     "keyframe ignore the cue by construction. Shift response: plan displacement per px of cue "
+                     "displacement (1 follows, 0 ignores). Colour: the cue drawn with the other end state; the "
+                     "probe's own agreement on the true keyframes says whether that column can be read.</p>")
+        rows = []
+        for r in c.controllability:
+            if not r.get("available"):
+                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 8 + [_source(r.get("source"))])
+                continue
+            rows.append([_fmt(r["task"]), _fmt(r["displaced_cues"]), _fmt(r["cue_following_px"], 1),
+                         _fmt(r["language_only_px"], 1), _fmt(r["nearest_px"], 1), _fmt(r["shift_response"], 2),
+                         _fmt(r["true_cue_gripper_px"], 1), _fmt(r["colour_agreement_flipped"], 2),
+                         _fmt(r["probe_agreement_on_true_keyframes"], 2),
+                         _fmt(r.get("probe_gripper_px_on_real_frames"), 1), _source(r.get("source"))])
+        parts.append(_table(["task", "moved cues", "cue following (px)", "language only (px)",
+                             "nearest keyframe (px)", "shift response", "gripper px, true cue",
+                             "colour agreement (other colour)", "probe on true keyframes (colour)",
+                             "probe gripper px (real frames)", "from"], rows, "controllability"))
     lpips_reasons = sorted({r["lpips_unavailable"] for r in c.keyframe_metrics if r.get("lpips_unavailable")})
     for reason in lpips_reasons:
         parts.append(f"<p class='note'>LPIPS n/a: {html.escape(reason)}</p>")
