@@ -32,7 +32,7 @@ def test_profiles_reach_the_library_in_one_hop():
     cpu = load_profile("cpu")
     settings, training = cpu.predictor.build(), cpu.predictor_training.build()
     assert isinstance(settings, PredictorSettings) and settings.crop_ratio == 1.0 and settings.image_size == 64
-    assert settings.prediction_type == "sample" and training.steps == 1000 and training.lr == 1e-3
+    assert settings.prediction_type == "sample" and training.steps == 2000 and training.lr == 1e-3
     # fields the profile leaves out keep the library's default
     assert settings.horizon == PredictorSettings().horizon and training.grad_clip == PredictorTrainConfig().grad_clip
     assert load_profile("tiny").edit_filter.build().require_gripper_state is False
