@@ -5,7 +5,6 @@ gripper read from the edits by the task-state probe, against language only and r
 import json
 import time
 
-import numpy as np
 from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
 
 from resources import ArtifactStore, SweetConfig
@@ -17,17 +16,16 @@ from resources.artifacts import (
     LORA,
     PROBE,
     load_held_out,
-    load_task_triplets,
     planner_dirs,
     probe_floor,
 )
 from resources.metadata import preview_metadata, version_of
 from resources.partitions import task_partitions
 from sweet_pipeline.backends import load_planner
-from sweet_pipeline.evaluation.cue_control import controllability, subtask_workspaces
+from sweet_pipeline.evaluation.cue_control import task_controllability
 
 CODE_VERSION = "cue-control-1"
-OFFSETS_PX = (8, 16, 24)  # at 128 px; scaled with the frames' side
+OFFSETS_PX = (8, 16, 24)  # at 128 px; task_controllability scales them to the frames' side
 DIRECTIONS = 8
 MARGIN_PX = 4.0
 
@@ -58,14 +56,9 @@ def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfi
 
         torch.set_num_threads(sweet_config.torch_threads)
         planner = load_planner(*planner_dirs(store), device=sweet_config.device)
-        _, infos = load_task_triplets(store, task)
-        train = [i for i in infos if i.split == "train"]
-        scale = held_out.image_size / 128
-        boxes = subtask_workspaces(held_out, [i.step for i in train], np.array([i.end_point for i in train]),
-                                   MARGIN_PX * scale / held_out.image_size)
         started = time.perf_counter()
-        rows |= controllability(held_out, planner, probe, boxes, seed=sweet_config.planner_seed,
-                                offsets_px=tuple(o * scale for o in OFFSETS_PX), directions=DIRECTIONS, examples=2)
+        rows |= task_controllability(held_out, planner, probe, seed=sweet_config.planner_seed,
+                                     offsets_px=OFFSETS_PX, directions=DIRECTIONS, margin_px=MARGIN_PX, examples=2)
         strip = rows.pop("strip")
         rows |= {"planner": planner.name, "cue_retrieval_radius": getattr(planner, "cue_retrieval_radius", 0.0),
                  "probe_gripper_px_on_real_frames": probe_floor(store, task).get("gripper_px"),

@@ -33,11 +33,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--home", default=None, help="artifact store of a materialised run (default $SWEET_HOME "
                         "or .sweet)")
     parser.add_argument("--tasks", default=",".join(TASK_NAMES), help="comma-separated tasks (default: all)")
-    parser.add_argument("--offsets-px", default="8,16,24", help="cue end-point displacements in pixels at the "
-                        "held-out frames' side (default 8,16,24)")
+    parser.add_argument("--offsets-px", default="8,16,24", help="cue end-point displacements in pixels at 128 px, "
+                        "scaled to the held-out frames' side (default 8,16,24)")
     parser.add_argument("--directions", type=int, default=8, help="directions per offset (default 8)")
-    parser.add_argument("--margin-px", type=float, default=4.0, help="growth of the workspace box around the "
-                        "training keyframes' gripper positions (default 4 px)")
+    parser.add_argument("--margin-px", type=float, default=4.0, help="growth of the workspace box around where the "
+                        "same subtask's training keyframes end, in pixels at 128 px (default 4)")
     parser.add_argument("--cue-radius-px", default=None, help="comma-separated cue-aware retrieval radii in "
                         "pixels to compare (0 = retrieval by the frame only; default: the LoRA's stored one); a "
                         "bank saved without end points is rebuilt from the store's training transitions")
@@ -95,21 +95,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args, store, planner, offsets) -> dict:
-    from resources.artifacts import load_held_out, load_task_triplets, probe_floor
-    from sweet_pipeline.evaluation.cue_control import controllability, subtask_workspaces
+    from resources.artifacts import load_held_out, probe_floor
+    from sweet_pipeline.evaluation.cue_control import task_controllability
 
     rows = {}
     for task in args.tasks.split(","):
         held_out, probe = load_held_out(store, task)
         if probe is None or held_out.true_points is None:
             raise SystemExit(f"{task}: no task-state probe (recorded data): the gripper cannot be read from edits")
-        _, infos = load_task_triplets(store, task)
-        train = [i for i in infos if i.split == "train"]
-        boxes = subtask_workspaces(held_out, [i.step for i in train], np.array([i.end_point for i in train]),
-                                   args.margin_px / held_out.image_size)
         started = time.perf_counter()
-        rows[task] = controllability(held_out, planner, probe, boxes, seed=args.seed, offsets_px=offsets,
-                                     directions=args.directions, examples=2 if args.picture else 0)
+        rows[task] = task_controllability(held_out, planner, probe, seed=args.seed, offsets_px=offsets,
+                                          directions=args.directions, margin_px=args.margin_px,
+                                          examples=2 if args.picture else 0)
         rows[task]["probe_gripper_px_on_real_frames"] = probe_floor(store, task).get("gripper_px")
         rows[task]["seconds"] = round(time.perf_counter() - started, 1)
         print(f"{task}: {rows[task]['displaced_cues']} displaced cues on {rows[task]['transitions']} transitions, "

@@ -132,9 +132,10 @@ def main() -> None:
         if args.raw_weights:
             load_raw_weights(saved.policy, Path(args.raw_weights))
         if args.n_action_steps:
-            if not 1 <= args.n_action_steps <= settings.horizon - settings.n_obs_steps + 1:
-                p.error(f"--n-action-steps must be 1..{settings.horizon - settings.n_obs_steps + 1}")
-            settings = replace(settings, n_action_steps=args.n_action_steps)
+            try:  # PredictorSettings checks the range (1 .. horizon - n_obs_steps + 1)
+                settings = replace(settings, n_action_steps=args.n_action_steps)
+            except ValueError as err:
+                p.error(f"--n-action-steps: {err}")
             saved.policy.config.n_action_steps = args.n_action_steps
         model_dir = Path(args.out) / "predictor"
         save_predictor(model_dir, saved.policy, saved.pre, saved.post, settings,

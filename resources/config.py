@@ -15,6 +15,9 @@ from typing import Any, Literal, get_type_hints
 from dagster import Config, ConfigurableResource
 from pydantic import Field, ValidationError, create_model, model_validator
 
+from sweet_pipeline.evaluation.edit_filter import FilterThresholds
+from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings, PredictorTrainConfig
+
 DEFAULT_PROFILE = "cpu"
 # Reset seeds: training episodes start at seed_base; evaluation draws from HELD_OUT_SEED_BASE on,
 # a range no profile's training seeds reach, so held-out trials never reuse a training scene.
@@ -59,27 +62,9 @@ def library_section(cls: type, what: str) -> type[Config]:
     return section
 
 
-def _predictor_section():
-    from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
-
-    return library_section(PredictorSettings, "the predictor's architecture and sampler")
-
-
-def _predictor_training_section():
-    from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorTrainConfig
-
-    return library_section(PredictorTrainConfig, "how the predictor trains")
-
-
-def _edit_filter_section():
-    from sweet_pipeline.evaluation.edit_filter import FilterThresholds
-
-    return library_section(FilterThresholds, "the edit filter's thresholds")
-
-
-PredictorSection = _predictor_section()
-PredictorTrainingSection = _predictor_training_section()
-EditFilterSection = _edit_filter_section()
+PredictorSection = library_section(PredictorSettings, "the predictor's architecture and sampler")
+PredictorTrainingSection = library_section(PredictorTrainConfig, "how the predictor trains")
+EditFilterSection = library_section(FilterThresholds, "the edit filter's thresholds")
 # configuration sections (tables in profiles.toml) and the library class behind each
 SECTIONS = {"predictor": PredictorSection, "predictor_training": PredictorTrainingSection,
             "edit_filter": EditFilterSection}
@@ -144,14 +129,10 @@ class SweetConfig(ConfigurableResource):
                                            "are candidate edited goals: single_step (the edit of the real source "
                                            "keyframe, the paper's) and/or plan (the keyframe of the successive plan "
                                            "from the episode's first frame, what the predictor sees at run time)")
-    edit_filter: EditFilterSection = Field(default=EditFilterSection(), description="the edit filter's "
-                                           "thresholds (sweet_pipeline.evaluation.edit_filter.FilterThresholds)")
-    predictor: PredictorSection = Field(default=PredictorSection(), description="the predictor's architecture "
-                                        "and sampler (sweet_pipeline.predictor.configuration_goal_diffusion."
-                                        "PredictorSettings)")
-    predictor_training: PredictorTrainingSection = Field(
-        default=PredictorTrainingSection(), description="how the predictor trains (sweet_pipeline.predictor."
-        "modeling_goal_diffusion.PredictorTrainConfig)")
+    edit_filter: EditFilterSection = Field(default=EditFilterSection(), description=EditFilterSection.__doc__)
+    predictor: PredictorSection = Field(default=PredictorSection(), description=PredictorSection.__doc__)
+    predictor_training: PredictorTrainingSection = Field(default=PredictorTrainingSection(),
+                                                         description=PredictorTrainingSection.__doc__)
     chunk_stride: int = Field(ge=1, default=8, description="window stride of training chunks inside keyframe intervals")
     predictor_tasks: list[str] = Field(default=["lift"], description="tasks the predictor stage (training and "
                                        "closed-loop evaluation) runs on")
@@ -324,10 +305,8 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
     try:
         config = SweetConfig(profile=name, **values)
     except ValidationError as err:
-        where = f"profile {name!r}" + (f" with SWEET_CONFIG={os.environ['SWEET_CONFIG']}"
-                                       if os.environ.get("SWEET_CONFIG") else "")
         problems = "; ".join(_problem(e) for e in err.errors())
-        raise ValueError(f"{where}: {problems}") from None
+        raise ValueError(f"{_where(name)}: {problems}") from None
     check_sources(config, name)
     from sweet_pipeline.sim.env import SCENES
 
@@ -335,6 +314,12 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
         raise ValueError(f"profile {name!r}: setting unseen_scene = {config.unseen_scene!r}: choose one of "
                          f"{', '.join(SCENES)}")
     return config
+
+
+def _where(profile: str) -> str:
+    """Which configuration a message is about: the profile, and the user's file when one is set."""
+    return f"profile {profile!r}" + (f" with SWEET_CONFIG={os.environ['SWEET_CONFIG']}"
+                                     if os.environ.get("SWEET_CONFIG") else "")
 
 
 def _problem(error: dict) -> str:
@@ -359,8 +344,7 @@ def merge_settings(base: dict[str, Any], override: dict[str, Any]) -> dict[str, 
 
 def check_names(values: dict[str, Any], profile: str) -> None:
     """Every setting and section field is known; a setting of an earlier version names its new place."""
-    where = f"profile {profile!r}" + (f" with SWEET_CONFIG={os.environ['SWEET_CONFIG']}"
-                                      if os.environ.get("SWEET_CONFIG") else "")
+    where = _where(profile)
     for key in sorted(set(values) - set(SweetConfig.model_fields)):
         hint = f" (it is now {RENAMED[key]})" if key in RENAMED else " (see resources/config.py SweetConfig)"
         raise ValueError(f"{where}: unknown setting {key!r}{hint}")

@@ -1,8 +1,8 @@
 """Does the cue steer the plan? Controllability of a planner on held-out transitions.
 
 For each held-out transition the cue's end point is displaced to other reachable places (a ring of
-offsets in pixels, several directions, kept inside the workspace the training keyframes' gripper
-positions span), the planner edits the source frame with each displaced cue, and the task-state probe
+offsets in pixels, several directions, kept inside the box where the training keyframes of the same
+subtask end), the planner edits the source frame with each displaced cue, and the task-state probe
 reads the gripper position from the edit. Rows:
 
 - ``cue following``: distance from the displaced end point to the gripper read from the edit (the bar
@@ -95,6 +95,20 @@ def subtask_workspaces(held_out, train_steps: list[int], train_end_points: np.nd
     return [boxes[i.step] for i in held_out.infos]
 
 
+def task_controllability(held_out, planner, probe: TaskStateProbe, seed: int = 0,
+                         offsets_px: tuple[float, ...] = (8, 16, 24), directions: int = 8, margin_px: float = 4.0,
+                         examples: int = 0) -> dict:
+    """``controllability`` of one task: the workspaces from its training transitions
+    (``held_out.train_infos``), offsets and margin given in pixels at 128 px and scaled to the held-out
+    frames' side. What the ``cue_controllability`` asset and ``benchmarks.cue_control`` both run."""
+    train = held_out.train_infos
+    scale = held_out.image_size / 128
+    boxes = subtask_workspaces(held_out, [i.step for i in train], np.array([i.end_point for i in train]),
+                               margin_px * scale / held_out.image_size)
+    return controllability(held_out, planner, probe, boxes, seed=seed, offsets_px=tuple(o * scale for o in offsets_px),
+                           directions=directions, examples=examples)
+
+
 def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[tuple[float, float, float, float]],
                     seed: int = 0, offsets_px: tuple[float, ...] = (8, 16, 24), directions: int = 8,
                     examples: int = 0) -> dict:
@@ -171,7 +185,8 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
 def _example_strip(held_out, moved, idx, targets, displaced, language_only, retrieved, rows: int) -> np.ndarray:
     import cv2
 
-    from sweet_pipeline.keyframes.arrows import draw_cue, keyframe_strip
+    from sweet_pipeline.keyframes.arrows import keyframe_strip
+    from sweet_pipeline.planner.base import cue_frames
 
     # the largest displacements show most; one per transition
     order = sorted(range(len(moved)), key=lambda k: -moved[k].offset_px)
@@ -184,8 +199,7 @@ def _example_strip(held_out, moved, idx, targets, displaced, language_only, retr
             break
     lines = []
     for k in picked:
-        c = moved[k].cue
-        frame = draw_cue(held_out.sources[idx[k]], c.start_point, c.end_point, c.gripper_transition, c.cue)
+        frame = cue_frames(held_out.sources[idx[k]][None], [moved[k].cue])[0]
         tiles = [frame] + ([retrieved[k]] if retrieved is not None else []) + [displaced[k], language_only[idx[k]]]
         tiles = [np.ascontiguousarray(t.copy()) for t in tiles]
         for t in tiles:  # the displaced end point, on every tile

@@ -22,12 +22,15 @@ be re-chosen without re-running the planner.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from sweet_pipeline.evaluation.probe import TaskStateProbe, read_task_state
 from sweet_pipeline.settings import check_settings, setting
+
+if TYPE_CHECKING:
+    from sweet_pipeline.evaluation.probe import TaskStateProbe
 
 TESTS = ("background_distortion", "object_disappearance", "robot_inconsistency", "wrong_task_state")
 
@@ -106,6 +109,9 @@ def score_edits(edits: np.ndarray, sources: np.ndarray, targets: np.ndarray, tru
     """Per-edit scores of the four tests. ``true_points`` (N, 2, 2): normalised gripper and object
     image positions at the target keyframe; ``true_closed`` (N,) 0/1; ``source_points`` the same
     positions at the source frame."""
+    # imported here: FilterThresholds is the pipeline's configuration section, loaded without torch
+    from sweet_pipeline.evaluation.probe import read_task_state
+
     th = th or FilterThresholds()
     read = read_task_state(probe, edits)
     rows = []

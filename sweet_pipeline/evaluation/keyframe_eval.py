@@ -51,6 +51,7 @@ class HeldOutSet:
         self.split = split  # "heldout" (seen scenes) or "unseen" (a scene variant never trained on)
         self.indices = [k for k, i in enumerate(infos) if i.split == split]
         self.train_indices = [k for k, i in enumerate(infos) if i.split == "train"]
+        self.train_infos = [infos[k] for k in self.train_indices]  # e.g. where each subtask's keyframes end
         held = self.indices
         self.infos = [infos[k] for k in held]
         self.image_size = image_size
