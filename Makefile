@@ -6,24 +6,28 @@ export SWEET_HOME ?= $(CURDIR)/.sweet
 export DAGSTER_HOME ?= $(SWEET_HOME)/dagster
 PY := .venv/bin/python
 
-.PHONY: setup run test dev stale rebuild-stale bench lint
+.PHONY: setup instance run test dev stale rebuild-stale bench lint
 
 setup:
 	./scripts/setup.sh
 
-run: setup
-	mkdir -p $(DAGSTER_HOME) && $(PY) -m assets.main
+# the Dagster instance: $(DAGSTER_HOME), with the shipped pool limits unless it has a dagster.yaml of its own
+instance:
+	mkdir -p $(DAGSTER_HOME) && { [ -f $(DAGSTER_HOME)/dagster.yaml ] || cp resources/dagster.yaml $(DAGSTER_HOME)/dagster.yaml; }
+
+run: setup instance
+	$(PY) -m assets.main
 
 test: setup
 	$(PY) -m pytest -q tests
 
-dev: setup
-	mkdir -p $(DAGSTER_HOME) && .venv/bin/dagster dev -w workspace.yaml
+dev: setup instance
+	.venv/bin/dagster dev -w workspace.yaml
 
-stale: setup
+stale: setup instance
 	$(PY) -m assets.stale
 
-rebuild-stale: setup
+rebuild-stale: setup instance
 	$(PY) -m assets.stale --materialize
 
 bench: setup

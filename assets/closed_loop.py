@@ -24,6 +24,7 @@ from resources.artifacts import (
 )
 from resources.metadata import renderer_retry_policy, version_of
 from resources.partitions import task_partitions
+from resources.pools import SIMULATION_POOL
 from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
 from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
@@ -74,7 +75,7 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
 
 
 @asset(
-    retry_policy=renderer_retry_policy(),
+    retry_policy=renderer_retry_policy(), pool=SIMULATION_POOL,
     name=ASSET, partitions_def=task_partitions, deps=[PREDICTOR, LORA, BASE, EPISODES], code_version=CODE_VERSION,
     group_name="evaluation", kinds={"robosuite", "mujoco"},
     description="Closed-loop trials on held-out seeds: each predictor variant (Real/Gen/Mix-trained) tracks "

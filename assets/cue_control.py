@@ -21,6 +21,7 @@ from resources.artifacts import (
 )
 from resources.metadata import preview_metadata, version_of
 from resources.partitions import task_partitions
+from resources.pools import INFERENCE_POOL
 from sweet_pipeline.backends import load_planner
 from sweet_pipeline.evaluation.cue_control import task_controllability
 
@@ -31,7 +32,7 @@ MARGIN_PX = 4.0
 
 
 @asset(
-    name=CUE_CONTROL, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE],
+    name=CUE_CONTROL, pool=INFERENCE_POOL, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE],
     code_version=CODE_VERSION, group_name="planner", kinds={"pytorch"},
     description="Controllability of the planner on held-out transitions: each cue's end point moved by 8/16/24 px "
     "(at 128 px) in 8 directions inside where the same subtask's training keyframes end; the gripper read from "

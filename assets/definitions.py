@@ -1,4 +1,4 @@
-"""The Dagster Definitions: every stage's assets, the main job, the retraining schedule, resources
+"""The Dagster Definitions: every stage's assets, the main job, the retraining job and schedule, resources
 chosen by deployment (SWEET_PROFILE, SWEET_HOME)."""
 
 from __future__ import annotations
@@ -11,10 +11,7 @@ from dagster import (
     AutomationConditionSensorDefinition,
     DefaultSensorStatus,
     Definitions,
-    RunRequest,
-    ScheduleEvaluationContext,
     define_asset_job,
-    schedule,
 )
 
 from assets.annotations import keyframe_annotations
@@ -28,8 +25,10 @@ from assets.planner import edited_targets, planner_base, planner_lora, task_stat
 from assets.predictor import predictor_partitions, trained_predictor
 from assets.recordings import imported_recordings, recordings_sensor
 from assets.report import evaluation_report
+from assets.retraining import RETRAIN_CRON, retraining_job, retraining_schedule
 from assets.video_baseline import video_baseline, video_baseline_model
 from resources import SweetConfig, resources_for_deployment
+from resources.executors import executor_for
 from resources.partitions import task_partitions
 
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
@@ -73,7 +72,6 @@ report_job = define_asset_job(
 )
 
 
-RETRAIN_CRON = "0 3 * * 0"  # Sundays 03:00 UTC
 AUTOMATION_SWITCH = "SWEET_AUTOMATION"  # "on": the automation sensor starts running (else it starts stopped)
 
 # Declarative automation: the episodes refresh on the retraining cron; everything downstream follows its
@@ -100,14 +98,6 @@ def automation_sensor() -> AutomationConditionSensorDefinition:
         default_status=DefaultSensorStatus.RUNNING if running else DefaultSensorStatus.STOPPED,
         description=f"Evaluates the assets' automation conditions (episodes on '{RETRAIN_CRON}', the rest eager "
         f"downstream of new inputs). Stopped unless {AUTOMATION_SWITCH}=on.")
-
-
-@schedule(job=main_job, cron_schedule=RETRAIN_CRON, description="Weekly data refresh, one run per task partition "
-          "(with the automation sensor on, the episodes' on_cron condition does this and the retraining follows "
-          "eagerly; without it, `sweet rebuild --stale` rebuilds what the new data made stale).")
-def weekly_retraining(context: ScheduleEvaluationContext):
-    for task in task_partitions.get_partition_keys():
-        yield RunRequest(run_key=f"{task}-{context.scheduled_execution_time:%Y%m%d}", partition_key=task)
 
 
 def with_configuration_versions(assets: list, config: SweetConfig) -> list:
@@ -138,14 +128,18 @@ def build_definitions(profile: str | None = None, home: str | None = None, asset
                       overrides: dict | None = None) -> Definitions:
     """``profile`` (default $SWEET_PROFILE or cpu) with ``overrides`` of single settings, store at ``home``."""
     resources = resources_for_deployment(profile, home, overrides)
-    return Definitions(
+    built: list[Definitions] = []  # the retraining job runs the stage jobs of these very Definitions
+    retraining = retraining_job(lambda: built[0])
+    built.append(Definitions(
         assets=with_configuration_versions(assets or ALL_ASSETS, resources["sweet_config"]),
         asset_checks=ASSET_CHECKS if assets is None else None,
-        jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job, report_job],
-        schedules=[weekly_retraining],
+        jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job, report_job, retraining],
+        schedules=[retraining_schedule(retraining)],
         sensors=[automation_sensor(), recordings_sensor(resources["sweet_config"], automation_switched_on())],
         resources=resources,
-    )
+        executor=executor_for(resources["sweet_config"].executor),
+    ))
+    return built[0]
 
 
 defs = build_definitions()

@@ -24,6 +24,7 @@ from resources import HELD_OUT_SEED_BASE, UNSEEN_SEED_BASE, ArtifactStore, Sweet
 from resources.artifacts import DATASET_DIR, EPISODES, RECORDINGS
 from resources.metadata import preview_metadata, renderer_retry_policy, version_of
 from resources.partitions import task_partitions
+from resources.pools import SIMULATION_POOL
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta, update_sweet_meta, write_episodes
 from sweet_pipeline.data.sources import in_split_order, read_source
 from sweet_pipeline.keyframes.arrows import keyframe_strip
@@ -60,6 +61,7 @@ def _check_written(tmp, task: str, lengths: list[int]) -> tuple[bool, dict, dict
 
 @asset(
     retry_policy=renderer_retry_policy(),
+    pool=SIMULATION_POOL,
     name=ASSET,
     partitions_def=task_partitions,
     code_version=CODE_VERSION,

@@ -5,7 +5,10 @@ instance at $DAGSTER_HOME (so `dagster dev` shows the runs, lineage and metadata
 """
 
 import argparse
+import os
+import socket
 import sys
+from collections.abc import Callable
 
 from dagster import DagsterInstance, Definitions
 
@@ -34,10 +37,16 @@ STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edit
 
 
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
-                 stages: list[str] | None = None, force: bool = False) -> bool:
+                 stages: list[str] | None = None, force: bool = False, tags: dict[str, str] | None = None,
+                 log: Callable[[str], None] | None = None) -> bool:
     """Per-task data stages for each task, then the planner and video baseline (all tasks), then per-task
     edits, predictors and closed-loop evaluation, then the report.
-    Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``."""
+    Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``. Every run
+    gets ``tags`` and this process's launcher tags; runs an earlier, killed launch left STARTED are failed and
+    their pool slots freed first."""
+    log = log or _say
+    for run_id in release_abandoned_runs(instance):
+        log(f"== run {run_id} was left running by a launch that is gone: marked failed, its pool slots freed")
     chosen = stages or list(STAGES)
     unknown = set(chosen) - set(STAGES)
     if unknown:
@@ -63,18 +72,61 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
             label = f"{job.name}[{partition}]" if partition else job.name
             keys = job_keys if force else needs_materialisation(defs, instance, job_keys, partition)
             if not keys:
-                print(f"== {label}: up to date, skipped", flush=True)
+                log(f"== {label}: up to date, skipped")
                 continue
-            print(f"== materialising {label}: {', '.join(k.to_user_string() for k in keys)}", flush=True)
+            log(f"== materialising {label}: {', '.join(k.to_user_string() for k in keys)}")
             if set(keys) != set(job_keys):
                 job_to_run = job.get_subset(asset_selection=set(keys))
             else:
                 job_to_run = job
-            result = job_to_run.execute_in_process(instance=instance, partition_key=partition)
+            result = job_to_run.execute_in_process(instance=instance, partition_key=partition,
+                                                   tags={**(tags or {}), **launcher_tags()})
             if not result.success:
                 print(f"run {result.run_id} ({label}) failed", file=sys.stderr)
                 return False
-            print(f"== {label}: run {result.run_id} succeeded", flush=True)
+            log(f"== {label}: run {result.run_id} succeeded")
+    return True
+
+
+def _say(line: str) -> None:
+    print(line, flush=True)
+
+
+LAUNCHER_TAG, HOST_TAG, PID_TAG = "sweet/launcher", "sweet/host", "sweet/pid"
+IN_PROCESS = "in-process"  # make run, sweet rebuild, the retraining job: runs executed inside this process
+
+
+def launcher_tags() -> dict[str, str]:
+    """Who runs the in-process job: a run whose launching process is gone is known to be dead."""
+    return {LAUNCHER_TAG: IN_PROCESS, HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
+
+
+def release_abandoned_runs(instance: DagsterInstance) -> list[str]:
+    """In-process runs whose launching process on this host no longer exists (a session killed mid-stage):
+    they stay STARTED and keep their concurrency-pool slots, which would block every later run of that
+    pool for good. Mark each failed and free its slots; returns their run ids."""
+    from dagster import DagsterRunStatus, RunsFilter
+
+    abandoned = []
+    for run in instance.get_runs(RunsFilter(statuses=[DagsterRunStatus.STARTING, DagsterRunStatus.STARTED],
+                                            tags={LAUNCHER_TAG: IN_PROCESS})):
+        if run.tags.get(HOST_TAG) != socket.gethostname() or _alive(int(run.tags.get(PID_TAG, "0"))):
+            continue
+        instance.report_run_failed(run, message=f"its launching process {run.tags.get(PID_TAG)} is gone")
+        instance.event_log_storage.free_concurrency_slots_for_run(run.run_id)
+        abandoned.append(run.run_id)
+    return abandoned
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
     return True
 
 

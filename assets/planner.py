@@ -33,6 +33,7 @@ from resources.artifacts import (
 )
 from resources.metadata import metric_cell, preview_metadata, training_result, version_of
 from resources.partitions import task_partitions
+from resources.pools import INFERENCE_POOL, TRAINING_POOL
 from sweet_pipeline.backends import load_planner, make_backend
 from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
@@ -62,7 +63,8 @@ EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable f
 
 
 @asset(
-    name=PROBE, partitions_def=task_partitions, deps=[EPISODES], code_version=PROBE_CODE_VERSION, group_name="planner",
+    name=PROBE, pool=TRAINING_POOL,
+    partitions_def=task_partitions, deps=[EPISODES], code_version=PROBE_CODE_VERSION, group_name="planner",
     kinds={"pytorch"},
     description="Small CNN reading gripper and object image positions and gripper closed/open from a frame, "
     "trained on real training-split frames; scores generated keyframes on task state.",
@@ -112,7 +114,8 @@ def _train_config(steps: int, batch_size: int, lr: float, seed: int, **extra) ->
 
 
 @asset(
-    name=BASE, deps=[EPISODES, ANNOTATIONS], code_version=BASE_CODE_VERSION, group_name="planner", kinds={"pytorch"},
+    name=BASE, pool=TRAINING_POOL,
+    deps=[EPISODES, ANNOTATIONS], code_version=BASE_CODE_VERSION, group_name="planner", kinds={"pytorch"},
     description="The planner backend's base editor. kontext-tiny: FluxTransformer2DModel with in-context condition "
     "tokens, rectified flow, trained from scratch on temporally related frame pairs of all training episodes, all "
     "tasks. flux-kontext: FLUX.1-Kontext-dev from the configured local directory (checked, fingerprinted, not "
@@ -145,7 +148,8 @@ def _backend_run_settings(sweet_config) -> tuple:
 
 
 @asset(
-    name=LORA, deps=[BASE, ARROWS], code_version=LORA_CODE_VERSION, group_name="planner", kinds={"pytorch", "peft"},
+    name=LORA, pool=TRAINING_POOL,
+    deps=[BASE, ARROWS], code_version=LORA_CODE_VERSION, group_name="planner", kinds={"pytorch", "peft"},
     description="Planner LoRA (peft, rank 32, DiT attention and MLP projections) fine-tuned on the annotated "
     "keyframe transitions of all tasks with arrow dropout; kontext-tiny also keeps the exemplar bank of those "
     "transitions and the retrieval strength its edits start from.",
@@ -189,7 +193,8 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
 
 
 @asset(
-    name=EDITS, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE], code_version=EDITS_CODE_VERSION,
+    name=EDITS, pool=INFERENCE_POOL,
+    partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE], code_version=EDITS_CODE_VERSION,
     group_name="planner", kinds={"pytorch"},
     description="For every ground-truth transition: the planner's single-step edit from the real source keyframe "
     "(with and without the cue); for every episode: the full successive plan from its first frame. Stored with "

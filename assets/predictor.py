@@ -29,6 +29,7 @@ from resources.artifacts import (
 )
 from resources.metadata import loss_plot, preview_metadata, version_of
 from resources.partitions import task_partitions
+from resources.pools import TRAINING_POOL
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 from sweet_pipeline.predictor.dataset import GoalChunkDataset
 from sweet_pipeline.predictor.modeling_goal_diffusion import (
@@ -66,7 +67,7 @@ def _goal_strip(dataset: GoalChunkDataset, rows: int = 4) -> np.ndarray:
 
 
 @asset(
-    name=PREDICTOR, partitions_def=predictor_partitions, deps=[MIXED], code_version=CODE_VERSION,
+    name=PREDICTOR, pool=TRAINING_POOL, partitions_def=predictor_partitions, deps=[MIXED], code_version=CODE_VERSION,
     group_name="predictor",
     kinds={"lerobot", "pytorch"},
     description="lerobot DiffusionPolicy conditioned on the current frame, proprioception and the interval's "

@@ -102,7 +102,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def rebuild(defs: Definitions, instance: DagsterInstance, stale: list[tuple[AssetKey, str | None, list[str]]]) -> bool:
     """Re-materialise stale partitions in topological order, one run per consecutive same-partition
-    group (a run has one partition key; unpartitioned assets run without one)."""
+    group (a run has one partition key; unpartitioned assets run without one). Runs a killed launch left
+    holding pool slots are released first, as in `make run`."""
+    from assets.main import launcher_tags, release_abandoned_runs
+
+    for run_id in release_abandoned_runs(instance):
+        print(f"run {run_id} was left running by a launch that is gone: marked failed, its pool slots freed")
     groups: list[tuple[str | None, set[AssetKey]]] = []
     for key, partition, _ in stale:
         if groups and groups[-1][0] == partition:
@@ -112,7 +117,8 @@ def rebuild(defs: Definitions, instance: DagsterInstance, stale: list[tuple[Asse
     for partition, keys in groups:
         print(f"materialising {sorted(k.to_user_string() for k in keys)} for partition {partition}")
         job = defs.resolve_implicit_job_def_def_for_assets(keys)
-        result = job.get_subset(asset_selection=keys).execute_in_process(instance=instance, partition_key=partition)
+        result = job.get_subset(asset_selection=keys).execute_in_process(instance=instance, partition_key=partition,
+                                                                          tags=launcher_tags())
         if not result.success:
             return False
     return True

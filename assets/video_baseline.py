@@ -35,6 +35,7 @@ from resources.artifacts import (
 )
 from resources.metadata import metric_cell, preview_metadata, training_result, version_of
 from resources.partitions import task_partitions
+from resources.pools import INFERENCE_POOL, TRAINING_POOL
 from sweet_pipeline.backends import load_planner, load_video_planner, make_backend
 from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
@@ -68,7 +69,8 @@ def wan_run_key(inputs: dict[str, str], cfg: TrainConfig, clip_frames: int, budg
 
 
 @asset(
-    name=VIDEO_MODEL, deps=[EPISODES, ANNOTATIONS, BASE, LORA], code_version=MODEL_CODE_VERSION,
+    name=VIDEO_MODEL, pool=TRAINING_POOL,
+    deps=[EPISODES, ANNOTATIONS, BASE, LORA], code_version=MODEL_CODE_VERSION,
     group_name="video_baseline", kinds={"pytorch"},
     description="The dense video baseline, trained on dense clips between keyframes of the planner's training "
     "episodes, all tasks, for the planner's measured training seconds. wan-tiny: diffusers WanTransformer3DModel "
@@ -124,7 +126,8 @@ def _time_plans(planner, firsts: list[np.ndarray], steps: list, seed: int) -> tu
 
 
 @asset(
-    name=VIDEO, partitions_def=task_partitions, deps=[VIDEO_MODEL, LORA, BASE, ARROWS, EPISODES, PROBE],
+    name=VIDEO, pool=INFERENCE_POOL,
+    partitions_def=task_partitions, deps=[VIDEO_MODEL, LORA, BASE, ARROWS, EPISODES, PROBE],
     code_version=CODE_VERSION, group_name="video_baseline", kinds={"pytorch"},
     description="Held-out transitions of one task: the video baseline's keyframes (last frame of the generated "
     "clip) with and without the cue, scored with the planner's metrics beside the planner, identity and the nearest "

@@ -179,6 +179,10 @@ class SweetConfig(ConfigurableResource):
     drop_import: dict[str, Any] = Field(default={}, description="how dropped LeRobot / MCAP recordings are read: "
                                         "task (required for them) and the source keys of their kind (preset, "
                                         "image_topic, gripper_topic, ...); robomimic files name their task")
+    executor: dict[str, Any] = Field(
+        default={"kind": "multiprocess"}, description="how launched runs (dagster dev, the schedule, sensors, "
+        "backfills) execute their steps: kind multiprocess (default), dask or k8s, with that executor's own "
+        "configuration (resources/executors.py); `make run` executes in process and ignores it")
     annotations_dir: str | None = Field(
         default=None, description="folder with human annotation files <task>.json (sweet-annotations/1); "
         "when a task's file exists it replaces the phase-derived keyframes")
@@ -223,7 +227,7 @@ class SweetConfig(ConfigurableResource):
 # Settings each asset reads. Operational settings that do not change an artifact (torch_threads,
 # eval_workers: trials are seeded per seed whatever the worker count) are readable by every asset and
 # stay out of the versions.
-OPERATIONAL = ("profile", "torch_threads", "eval_workers")
+OPERATIONAL = ("profile", "torch_threads", "eval_workers", "executor")
 PLANNER_MODEL = ("device", "planner_backend", "planner_options", "planner_image_size", "planner_inference_steps")
 ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "raw_episodes": ("episodes_per_task", "task_episodes", "heldout_per_task", "image_size", "seed_base",

@@ -14,6 +14,19 @@ from sweet_pipeline.tasks import get_task_spec  # noqa: E402
 TEST_SIZE = 64
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """Before each test's fixtures: forget Dagster's current defs-state storage. Dagster 1.13.27 keeps it
+    in a context variable that every entered instance sets and resets on exit. In the full suite, one
+    reset ran out of order and left it pointing at a disposed test instance. After that, every Definitions
+    resolved outside an instance context failed ("Attempted to resolve undefined DagsterInstance
+    weakref"), 23 tests in all. Each module's tests pass alone. One process per deployment never
+    meets this; a test process builds hundreds of instances."""
+    from dagster._core.storage.defs_state.base import _current_storage
+
+    _current_storage.set(None)
+
+
 @pytest.fixture(scope="session")
 def lift_sim():
     sim = make_env(get_task_spec("lift"), TEST_SIZE)

@@ -220,6 +220,27 @@ def test_an_evaluation_setting_marks_only_the_evaluation_and_report_stale(pipeli
     assert _stale_after(pipeline, {"eval_seed_base": 920_000}) == {"closed_loop_eval", "evaluation_report"}
 
 
+def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
+    """The scheduled retraining run (no data refresh here, to keep the test short) after an evaluation-only
+    change: only the closed loop and the report rebuild, as stage runs tagged with the retraining run."""
+    from dagster import DagsterRunStatus, RunsFilter
+
+    from assets.retraining import RETRAINING_RUN_TAG
+
+    store, instance = pipeline
+    kept = {k: store.data_version(*k) for k in (("raw_episodes", "lift"), ("planner_lora", None),
+                                                ("trained_predictor", "lift|mix"))}
+    defs = build_definitions("tiny", store.root, overrides={"eval_seed_base": 921_000})
+    result = defs.resolve_job_def("sweet_retraining").execute_in_process(
+        instance=instance, run_config={"ops": {"rebuild_stale_stages": {"config": {"refresh_data": False}}}})
+    assert result.success
+    stage_runs = instance.get_runs(RunsFilter(tags={RETRAINING_RUN_TAG: result.run_id}))
+    assert sorted(r.job_name for r in stage_runs) == ["sweet_evaluation", "sweet_report"]
+    assert all(r.status == DagsterRunStatus.SUCCESS for r in stage_runs)
+    assert {k: store.data_version(*k) for k in kept} == kept
+    assert _stale_after(pipeline, {"eval_seed_base": 921_000}) == set()
+
+
 # --- the whole graph again on the GPU backends, built from tiny random local components, on the CPU --------
 
 @pytest.fixture(scope="module")
@@ -312,3 +333,35 @@ def test_new_episodes_trigger_their_downstream_through_automation(pipeline):
     assert after.get_num_requested(AssetKey("planner_base")) == 1
     assert set(after.get_requested_partitions(AssetKey("edited_targets"))) == {"lift"}
     assert set(after.get_requested_partitions(AssetKey("filtered_edits"))) <= {"lift"}
+
+
+def test_a_launched_run_spreads_its_steps_over_two_dask_workers(pipeline, tmp_path):
+    """The distributed executor on the real graph: one launched run of Lift's edits stage with
+    `executor = {kind = "dask", ...}` (a local cluster of two worker processes); the planner's held-out
+    evaluation, the video baseline's and the controllability measurement are independent steps, so they
+    run side by side on both workers. Read back from the run's own step events."""
+    import os
+    import subprocess
+    import sys
+
+    from dagster import DagsterEventType, DagsterInstance, DagsterRunStatus, EventRecordsFilter
+
+    store, _ = pipeline
+    (tmp_path / "dagster").mkdir()
+    (tmp_path / "dask.toml").write_text(
+        '[executor]\nkind = "dask"\ncluster = {local = {n_workers = 2, threads_per_worker = 1, '
+        'processes = true, dashboard_address = ":0"}}\n')
+    env = {**os.environ, "DAGSTER_HOME": str(tmp_path / "dagster"), "SWEET_HOME": store.root,
+           "SWEET_PROFILE": "tiny", "SWEET_CONFIG": str(tmp_path / "dask.toml"), "SWEET_TORCH_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "dagster", "job", "execute", "-m", "assets.definitions", "-a",
+                           "defs", "-j", "sweet_edits", "--tags", '{"dagster/partition": "lift"}'], env=env,
+                          capture_output=True, text=True, timeout=900, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr[-3000:]
+    instance = DagsterInstance.from_config(str(tmp_path / "dagster"))
+    [run] = instance.get_runs()
+    assert run.status == DagsterRunStatus.SUCCESS and run.tags["dagster/partition"] == "lift"
+    starts = instance.get_event_records(EventRecordsFilter(event_type=DagsterEventType.STEP_START))
+    pids = {r.event_log_entry.dagster_event.step_key: r.event_log_entry.dagster_event.pid for r in starts}
+    assert set(pids) >= {"edited_targets", "cue_controllability", "video_baseline", "filtered_edits",
+                         "mixed_dataset"}  # and the filter's asset check
+    assert len(set(pids.values())) == 2 and os.getpid() not in pids.values(), pids  # two workers, not here

@@ -1,0 +1,13 @@
+"""Concurrency pools: what may not share a machine's cores with its own kind.
+
+Every heavy asset names one of these pools (``@asset(pool=...)``); the instance's ``dagster.yaml`` sets the
+limits. The shipped ``resources/dagster.yaml`` (copied into $DAGSTER_HOME by `make run` / `make dev` when
+it has none) sets each to 1, because on the 2-core machine two trainings, two rollout sets or two planner
+evaluations side by side each ran 2-4x slower than alone (docs/BENCHMARKS.md). On a larger machine or a
+cluster raise a pool's limit with ``dagster instance concurrency set <pool> <n>``."""
+
+TRAINING_POOL = "sweet_training"  # planner base / LoRA, video baseline, task-state probe, predictors
+SIMULATION_POOL = "sweet_simulation"  # robosuite rollouts with offscreen rendering: episodes, closed loop
+INFERENCE_POOL = "sweet_inference"  # planner and video-baseline sampling over every held-out transition
+
+POOLS = (TRAINING_POOL, SIMULATION_POOL, INFERENCE_POOL)
