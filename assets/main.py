@@ -28,7 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from assets.definitions import defs
 
-    ok = run_pipeline(defs, DagsterInstance.get(), args.tasks.split(","), args.stages.split(","), args.force)
+    config = (defs.resources or {}).get("sweet_config")
+    ok = run_pipeline(defs, DagsterInstance.get(), args.tasks.split(","), args.stages.split(","), args.force,
+                      data_workers=getattr(config, "data_workers", 1))
     return 0 if ok else 1
 
 
@@ -38,12 +40,14 @@ STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edit
 
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                  stages: list[str] | None = None, force: bool = False, tags: dict[str, str] | None = None,
-                 log: Callable[[str], None] | None = None) -> bool:
+                 log: Callable[[str], None] | None = None, data_workers: int = 1) -> bool:
     """Per-task data stages for each task, then the planner and video baseline (all tasks), then per-task
     edits, predictors and closed-loop evaluation, then the report.
     Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``. Every run
     gets ``tags`` and this process's launcher tags; runs an earlier, killed launch left STARTED are failed and
-    their pool slots freed first."""
+    their pool slots freed first. ``data_workers`` > 1 runs that many task partitions of the data stage at
+    once, each as `python -m assets.main --stages data --tasks T` (so only for the Definitions that module
+    loads from the environment, on $DAGSTER_HOME's instance)."""
     log = log or _say
     for run_id in release_abandoned_runs(instance):
         log(f"== run {run_id} was left running by a launch that is gone: marked failed, its pool slots freed")
@@ -66,6 +70,10 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     plan = [(STAGES[s], partitions_of.get(s, tasks)) for s in STAGES if s in chosen]
     graph = defs.resolve_asset_graph()
     for job_name, partitions in plan:
+        if job_name == STAGES["data"] and data_workers > 1 and len(partitions) > 1:
+            if not data_stage_in_processes(partitions, data_workers, force, log):
+                return False
+            continue
         job = defs.resolve_job_def(job_name)
         job_keys = [k for k in graph.toposorted_asset_keys if k in job.asset_layer.executable_asset_keys]
         for partition in partitions:
@@ -90,6 +98,42 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
 
 def _say(line: str) -> None:
     print(line, flush=True)
+
+
+def data_stage_in_processes(tasks: list[str], workers: int, force: bool, log: Callable[[str], None]) -> bool:
+    """The data stage of ``tasks``, ``workers`` task partitions at a time, each in a process of its own:
+    rendering takes about one core a process, so two run side by side at full speed each on 2 cores
+    (docs/BENCHMARKS.md). Their output is prefixed with the task."""
+    import subprocess
+    import threading
+    import time
+
+    def relay(task: str, stream) -> None:
+        for line in stream:
+            log(f"[{task}] {line.rstrip()}")
+
+    pending, running, failed = list(tasks), [], []
+    log(f"== data stage for {', '.join(tasks)}: {workers} task partitions at a time, one process each")
+    while pending or running:
+        while pending and len(running) < workers:
+            task = pending.pop(0)
+            command = [sys.executable, "-m", "assets.main", "--stages", "data", "--tasks", task] + (
+                ["--force"] if force else [])
+            proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            relayer = threading.Thread(target=relay, args=(task, proc.stdout), daemon=True)
+            relayer.start()
+            running.append((task, proc, relayer))
+        finished = [r for r in running if r[1].poll() is not None]
+        if not finished:
+            time.sleep(1.0)
+        for task, proc, relayer in finished:
+            running.remove((task, proc, relayer))
+            relayer.join()
+            if proc.returncode != 0:
+                failed.append(task)
+    if failed:
+        print(f"the data stage failed for {', '.join(failed)} (its lines above, prefixed [task])", file=sys.stderr)
+    return not failed
 
 
 LAUNCHER_TAG, HOST_TAG, PID_TAG = "sweet/launcher", "sweet/host", "sweet/pid"

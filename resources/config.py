@@ -147,6 +147,9 @@ class SweetConfig(ConfigurableResource):
                                 "tuned on")
     eval_trials: int = Field(ge=0, default=50, description="closed-loop trials per (variant, target) cell")
     eval_workers: int = Field(ge=1, le=256, default=2, description="parallel trial processes (one per core)")
+    data_workers: int = Field(ge=1, le=64, default=1, description="task partitions whose data stage `make run` "
+                              "runs at once, each in its own process (rendering uses about one core a process; "
+                              "the sweet_simulation pool's limit must allow as many)")
     eval_videos: int = Field(ge=0, default=2, description="trials per cell that write an MP4")
     eval_feedback: bool = Field(default=True, description="also run the Mix predictor with feedback replanning")
     video_backend: str = Field(default="wan-tiny", description="video baseline backend, by registered name "
@@ -227,7 +230,7 @@ class SweetConfig(ConfigurableResource):
 # Settings each asset reads. Operational settings that do not change an artifact (torch_threads,
 # eval_workers: trials are seeded per seed whatever the worker count) are readable by every asset and
 # stay out of the versions.
-OPERATIONAL = ("profile", "torch_threads", "eval_workers", "executor")
+OPERATIONAL = ("profile", "torch_threads", "eval_workers", "data_workers", "executor")
 PLANNER_MODEL = ("device", "planner_backend", "planner_options", "planner_image_size", "planner_inference_steps")
 ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "raw_episodes": ("episodes_per_task", "task_episodes", "heldout_per_task", "image_size", "seed_base",

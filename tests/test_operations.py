@@ -126,3 +126,29 @@ def test_pooled_steps_run_on_dask_workers(tmp_path):
     pids = {name: instance.get_latest_materialization_event(AssetKey(name)).asset_materialization.metadata["pid"].value
             for name in ("trains", "simulates")}
     assert os.getpid() not in pids.values()
+
+
+def test_the_data_stage_runs_two_task_partitions_at_once(tmp_path):
+    """`data_workers = 2`: `python -m assets.main --stages data` runs the task partitions two at a time, one
+    process each (rendering takes about a core a process), on the shared instance; every task's data lands."""
+    from dagster import DagsterInstance, DagsterRunStatus
+
+    from resources import ArtifactStore
+
+    home = tmp_path / "dagster"
+    home.mkdir()
+    (tmp_path / "workers.toml").write_text("data_workers = 2\n")
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "DAGSTER_HOME": str(home), "SWEET_HOME": str(tmp_path / "store"), "SWEET_PROFILE": "tiny",
+           "SWEET_CONFIG": str(tmp_path / "workers.toml")}
+    done = subprocess.run([sys.executable, "-m", "assets.main", "--stages", "data"], env=env, capture_output=True,
+                          text=True, timeout=900, cwd=root)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert "2 task partitions at a time" in done.stdout
+    assert {line.split("]")[0] + "]" for line in done.stdout.splitlines() if line.startswith("[")} == {
+        "[lift]", "[can]", "[square]"}
+    store = ArtifactStore(root=str(tmp_path / "store"))
+    assert all(store.data_version("arrow_frames", t) for t in ("lift", "can", "square"))
+    runs = DagsterInstance.from_config(str(home)).get_runs()
+    assert sorted(r.tags["dagster/partition"] for r in runs) == ["can", "lift", "square"]
+    assert all(r.status == DagsterRunStatus.SUCCESS for r in runs)
