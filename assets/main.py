@@ -49,8 +49,7 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     once, each as `python -m assets.main --stages data --tasks T` (so only for the Definitions that module
     loads from the environment, on $DAGSTER_HOME's instance)."""
     log = log or _say
-    for run_id in release_abandoned_runs(instance):
-        log(f"== run {run_id} was left running by a launch that is gone: marked failed, its pool slots freed")
+    release_abandoned_runs(instance, log)
     chosen = stages or list(STAGES)
     unknown = set(chosen) - set(STAGES)
     if unknown:
@@ -105,32 +104,19 @@ def data_stage_in_processes(tasks: list[str], workers: int, force: bool, log: Ca
     rendering takes about one core a process, so two run side by side at full speed each on 2 cores
     (docs/BENCHMARKS.md). Their output is prefixed with the task."""
     import subprocess
-    import threading
-    import time
+    from concurrent.futures import ThreadPoolExecutor
 
-    def relay(task: str, stream) -> None:
-        for line in stream:
-            log(f"[{task}] {line.rstrip()}")
+    def data_stage(task: str) -> bool:
+        command = [sys.executable, "-m", "assets.main", "--stages", "data", "--tasks", task] + (
+            ["--force"] if force else [])
+        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
+            for line in proc.stdout:
+                log(f"[{task}] {line.rstrip()}")
+        return proc.returncode == 0
 
-    pending, running, failed = list(tasks), [], []
     log(f"== data stage for {', '.join(tasks)}: {workers} task partitions at a time, one process each")
-    while pending or running:
-        while pending and len(running) < workers:
-            task = pending.pop(0)
-            command = [sys.executable, "-m", "assets.main", "--stages", "data", "--tasks", task] + (
-                ["--force"] if force else [])
-            proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            relayer = threading.Thread(target=relay, args=(task, proc.stdout), daemon=True)
-            relayer.start()
-            running.append((task, proc, relayer))
-        finished = [r for r in running if r[1].poll() is not None]
-        if not finished:
-            time.sleep(1.0)
-        for task, proc, relayer in finished:
-            running.remove((task, proc, relayer))
-            relayer.join()
-            if proc.returncode != 0:
-                failed.append(task)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        failed = [task for task, ok in zip(tasks, pool.map(data_stage, tasks)) if not ok]
     if failed:
         print(f"the data stage failed for {', '.join(failed)} (its lines above, prefixed [task])", file=sys.stderr)
     return not failed
@@ -145,10 +131,10 @@ def launcher_tags() -> dict[str, str]:
     return {LAUNCHER_TAG: IN_PROCESS, HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
 
 
-def release_abandoned_runs(instance: DagsterInstance) -> list[str]:
+def release_abandoned_runs(instance: DagsterInstance, log: Callable[[str], None] | None = None) -> list[str]:
     """In-process runs whose launching process on this host no longer exists (a session killed mid-stage):
     they stay STARTED and keep their concurrency-pool slots, which would block every later run of that
-    pool for good. Mark each failed and free its slots; returns their run ids."""
+    pool for good. Mark each failed and free its slots (a ``log`` line each); returns their run ids."""
     from dagster import DagsterRunStatus, RunsFilter
 
     abandoned = []
@@ -158,6 +144,8 @@ def release_abandoned_runs(instance: DagsterInstance) -> list[str]:
             continue
         instance.report_run_failed(run, message=f"its launching process {run.tags.get(PID_TAG)} is gone")
         instance.event_log_storage.free_concurrency_slots_for_run(run.run_id)
+        (log or _say)(f"== run {run.run_id} was left running by a launch that is gone: marked failed, its pool "
+                      "slots freed")
         abandoned.append(run.run_id)
     return abandoned
 

@@ -106,8 +106,7 @@ def rebuild(defs: Definitions, instance: DagsterInstance, stale: list[tuple[Asse
     holding pool slots are released first, as in `make run`."""
     from assets.main import launcher_tags, release_abandoned_runs
 
-    for run_id in release_abandoned_runs(instance):
-        print(f"run {run_id} was left running by a launch that is gone: marked failed, its pool slots freed")
+    release_abandoned_runs(instance)
     groups: list[tuple[str | None, set[AssetKey]]] = []
     for key, partition, _ in stale:
         if groups and groups[-1][0] == partition:

@@ -2,9 +2,10 @@
 
 Every heavy asset names one of these pools (``@asset(pool=...)``); the instance's ``dagster.yaml`` sets the
 limits. The shipped ``resources/dagster.yaml`` (copied into $DAGSTER_HOME by `make run` / `make dev` when
-it has none) sets each to 1, because on the 2-core machine two trainings, two rollout sets or two planner
-evaluations side by side each ran 2-4x slower than alone (docs/BENCHMARKS.md). On a larger machine or a
-cluster raise a pool's limit with ``dagster instance concurrency set <pool> <n>``."""
+it has none) sets each to 1: on the 2-core machine two trainings side by side each ran 2-4x slower than alone.
+Simulation is the exception measured so far: two rendering processes run at full speed each
+(docs/BENCHMARKS.md), so with ``data_workers = 2`` raise ``sweet_simulation`` to 2. On a larger machine or
+a cluster raise a pool's limit with ``dagster instance concurrency set <pool> <n>``."""
 
 TRAINING_POOL = "sweet_training"  # planner base / LoRA, video baseline, task-state probe, predictors
 SIMULATION_POOL = "sweet_simulation"  # robosuite rollouts with offscreen rendering: episodes, closed loop
