@@ -11,9 +11,11 @@ PY := .venv/bin/python
 setup:
 	./scripts/setup.sh
 
-# the Dagster instance: $(DAGSTER_HOME), with the shipped pool limits unless it has a dagster.yaml of its own
+# the Dagster instance: $(DAGSTER_HOME), with the shipped pool limits unless it has a dagster.yaml of its own;
+# a new instance lets two simulation steps run at once (the cpu profile's two data workers, resources/pools.py)
 instance:
-	mkdir -p $(DAGSTER_HOME) && { [ -f $(DAGSTER_HOME)/dagster.yaml ] || cp resources/dagster.yaml $(DAGSTER_HOME)/dagster.yaml; }
+	mkdir -p $(DAGSTER_HOME) && { [ -f $(DAGSTER_HOME)/dagster.yaml ] || { cp resources/dagster.yaml $(DAGSTER_HOME)/dagster.yaml \
+	  && .venv/bin/dagster instance concurrency set sweet_simulation 2; }; }
 
 run: setup instance
 	$(PY) -m assets.main

@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> int:
 
     config = (defs.resources or {}).get("sweet_config")
     ok = run_pipeline(defs, DagsterInstance.get(), args.tasks.split(","), args.stages.split(","), args.force,
-                      data_workers=getattr(config, "data_workers", 1))
+                      data_workers=getattr(config, "data_workers", 1),
+                      torch_threads=getattr(config, "torch_threads", 2))
     return 0 if ok else 1
 
 
@@ -40,14 +41,14 @@ STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edit
 
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                  stages: list[str] | None = None, force: bool = False, tags: dict[str, str] | None = None,
-                 log: Callable[[str], None] | None = None, data_workers: int = 1) -> bool:
+                 log: Callable[[str], None] | None = None, data_workers: int = 1, torch_threads: int = 2) -> bool:
     """Per-task data stages for each task, then the planner and video baseline (all tasks), then per-task
     edits, predictors and closed-loop evaluation, then the report.
     Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``. Every run
     gets ``tags`` and this process's launcher tags; runs an earlier, killed launch left STARTED are failed and
     their pool slots freed first. ``data_workers`` > 1 runs that many task partitions of the data stage at
     once, each as `python -m assets.main --stages data --tasks T` (so only for the Definitions that module
-    loads from the environment, on $DAGSTER_HOME's instance)."""
+    loads from the environment, on $DAGSTER_HOME's instance), sharing ``torch_threads`` among them."""
     log = log or _say
     release_abandoned_runs(instance, log)
     chosen = stages or list(STAGES)
@@ -70,7 +71,7 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     graph = defs.resolve_asset_graph()
     for job_name, partitions in plan:
         if job_name == STAGES["data"] and data_workers > 1 and len(partitions) > 1:
-            if not data_stage_in_processes(partitions, data_workers, force, log):
+            if not data_stage_in_processes(instance, partitions, data_workers, force, log, torch_threads):
                 return False
             continue
         job = defs.resolve_job_def(job_name)
@@ -99,17 +100,29 @@ def _say(line: str) -> None:
     print(line, flush=True)
 
 
-def data_stage_in_processes(tasks: list[str], workers: int, force: bool, log: Callable[[str], None]) -> bool:
+def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers: int, force: bool,
+                            log: Callable[[str], None], torch_threads: int = 2) -> bool:
     """The data stage of ``tasks``, ``workers`` task partitions at a time, each in a process of its own:
     rendering takes about one core a process, so two run side by side at full speed each on 2 cores
-    (docs/BENCHMARKS.md). Their output is prefixed with the task."""
+    (docs/BENCHMARKS.md). Each process trains its task-state probe on ``torch_threads // workers`` threads
+    (unless $SWEET_TORCH_THREADS says otherwise), so the probes do not take the renderers' cores. Their
+    output is prefixed with the task."""
     import subprocess
     from concurrent.futures import ThreadPoolExecutor
+
+    from resources.pools import SIMULATION_POOL
+
+    limit = instance.event_log_storage.get_concurrency_info(SIMULATION_POOL).limit
+    if limit is not None and limit < workers:
+        log(f"== note: the {SIMULATION_POOL} pool allows {limit} step(s) at a time, so the {workers} data workers "
+            f"will queue; raise it with `dagster instance concurrency set {SIMULATION_POOL} {workers}`")
+    env = dict(os.environ)
+    env.setdefault("SWEET_TORCH_THREADS", str(max(1, torch_threads // workers)))
 
     def data_stage(task: str) -> bool:
         command = [sys.executable, "-m", "assets.main", "--stages", "data", "--tasks", task] + (
             ["--force"] if force else [])
-        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
+        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) as proc:
             for line in proc.stdout:
                 log(f"[{task}] {line.rstrip()}")
         return proc.returncode == 0

@@ -93,6 +93,7 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
                 np.concatenate([lab["closed"] for lab in labels]))
 
     images, points, closed = stack(split["train"])
+    context.log.info(f"{task}: task-state probe on {len(images)} frames, {sweet_config.torch_threads} torch thread(s)")
     model, losses = train_probe(images, points, closed, ProbeConfig(image_size=size, steps=sweet_config.probe_steps),
                                 log=context.log.info)
     held = stack(split["heldout"] or split["train"])

@@ -4,7 +4,8 @@ Every heavy asset names one of these pools (``@asset(pool=...)``); the instance'
 limits. The shipped ``resources/dagster.yaml`` (copied into $DAGSTER_HOME by `make run` / `make dev` when
 it has none) sets each to 1: on the 2-core machine two trainings side by side each ran 2-4x slower than alone.
 Simulation is the exception measured so far: two rendering processes run at full speed each
-(docs/BENCHMARKS.md), so with ``data_workers = 2`` raise ``sweet_simulation`` to 2. On a larger machine or
+(docs/BENCHMARKS.md), so with ``data_workers = 2`` (the cpu profile's) ``sweet_simulation`` needs 2: `make run`
+and friends set that when they create the instance. On a larger machine or
 a cluster raise a pool's limit with ``dagster instance concurrency set <pool> <n>``."""
 
 TRAINING_POOL = "sweet_training"  # planner base / LoRA, video baseline, task-state probe, predictors

@@ -130,7 +130,8 @@ def test_pooled_steps_run_on_dask_workers(tmp_path):
 
 def test_the_data_stage_runs_two_task_partitions_at_once(tmp_path):
     """`data_workers = 2`: `python -m assets.main --stages data` runs the task partitions two at a time, one
-    process each (rendering takes about a core a process), on the shared instance; every task's data lands."""
+    process each (rendering takes about a core a process), one torch thread each, on the shared instance;
+    every task's data lands."""
     from dagster import DagsterInstance, DagsterRunStatus
 
     from resources import ArtifactStore
@@ -145,6 +146,8 @@ def test_the_data_stage_runs_two_task_partitions_at_once(tmp_path):
                           text=True, timeout=900, cwd=root)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert "2 task partitions at a time" in done.stdout
+    # the two processes share the machine's 2 torch threads: one each for their probes
+    assert done.stdout.count("1 torch thread(s)") == 3, done.stdout[-3000:]
     assert {line.split("]")[0] + "]" for line in done.stdout.splitlines() if line.startswith("[")} == {
         "[lift]", "[can]", "[square]"}
     store = ArtifactStore(root=str(tmp_path / "store"))
