@@ -21,7 +21,7 @@ run: setup instance
 	$(PY) -m assets.main
 
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=25 tests
 
 dev: setup instance
 	.venv/bin/dagster dev -w workspace.yaml

@@ -320,6 +320,12 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
     if config.unseen_scene not in SCENES:
         raise ValueError(f"profile {name!r}: setting unseen_scene = {config.unseen_scene!r}: choose one of "
                          f"{', '.join(SCENES)}")
+    from resources.executors import executor_for
+
+    try:  # against the chosen executor's own schema, so a typo names the file it came from
+        executor_for(config.executor)
+    except ValueError as err:
+        raise ValueError(f"{_where(name)}: {err}") from None
     return config
 
 

@@ -73,3 +73,15 @@ def test_the_settings_hash_follows_a_section_field():
     assert cpu.settings_hash("trained_predictor") != changed.settings_hash("trained_predictor")
     assert cpu.settings_hash("filtered_edits") == changed.settings_hash("filtered_edits")
     assert "predictor" in settings_of("trained_predictor") and "edit_filter" in settings_of("filtered_edits")
+
+
+def test_a_bad_executor_setting_names_the_file_it_came_from(tmp_path, monkeypatch):
+    bad = tmp_path / "cluster.toml"
+    bad.write_text('executor = {kind = "multiprocess", max_concurent = 2}\n')
+    monkeypatch.setenv("SWEET_CONFIG", str(bad))
+    where = rf"profile 'tiny' with SWEET_CONFIG={bad}"
+    with pytest.raises(ValueError, match=rf"{where}: setting executor \(kind multiprocess\).*max_concurent"):
+        load_profile("tiny")
+    bad.write_text('executor = {kind = "slurm"}\n')
+    with pytest.raises(ValueError, match=rf"SWEET_CONFIG={bad}: setting executor.kind = 'slurm'"):
+        load_profile("tiny")
