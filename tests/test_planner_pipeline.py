@@ -365,3 +365,16 @@ def test_a_launched_run_spreads_its_steps_over_two_dask_workers(pipeline, tmp_pa
     assert set(pids) >= {"edited_targets", "cue_controllability", "video_baseline", "filtered_edits",
                          "mixed_dataset"}  # and the filter's asset check
     assert len(set(pids.values())) == 2 and os.getpid() not in pids.values(), pids  # two workers, not here
+
+
+def test_stage_times_account_for_every_run_and_step_of_the_main_job(pipeline):
+    from benchmarks.stage_times import markdown, stage_times
+
+    _, instance = pipeline
+    times = stage_times(instance)
+    assert {"data", "planner", "edits", "predictor", "evaluation", "report"} <= set(times["stages"])
+    steps = {s["step"] for s in times["steps"]}
+    assert steps >= {"raw_episodes", "planner_base", "closed_loop_eval", "evaluation_report"}
+    assert 0 < max(times["stages"].values()) <= times["span_seconds"]
+    table = markdown(times)
+    assert "| data |" in table and "| evaluation | closed_loop_eval | lift |" in table
