@@ -33,7 +33,7 @@ from resources.artifacts import (
 )
 from resources.metadata import metric_cell, preview_metadata, training_result, version_of
 from resources.partitions import task_partitions
-from resources.pools import INFERENCE_POOL, TRAINING_POOL
+from resources.pools import INFERENCE_POOL, SIMULATION_POOL, TRAINING_POOL
 from sweet_pipeline.backends import load_planner, make_backend
 from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
@@ -63,7 +63,9 @@ EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable f
 
 
 @asset(
-    name=PROBE, pool=TRAINING_POOL,
+    # the data stage's pool: with data workers the probe trains on its worker's one thread beside the other
+    # worker's renderer, and waiting for a training slot left a core idle (docs/BENCHMARKS.md)
+    name=PROBE, pool=SIMULATION_POOL,
     partitions_def=task_partitions, deps=[EPISODES], code_version=PROBE_CODE_VERSION, group_name="planner",
     kinds={"pytorch"},
     description="Small CNN reading gripper and object image positions and gripper closed/open from a frame, "

@@ -8,8 +8,10 @@ Simulation is the exception measured so far: two rendering processes run at full
 and friends set that when they create the instance. On a larger machine or
 a cluster raise a pool's limit with ``dagster instance concurrency set <pool> <n>``."""
 
-TRAINING_POOL = "sweet_training"  # planner base / LoRA, video baseline, task-state probe, predictors
-SIMULATION_POOL = "sweet_simulation"  # robosuite rollouts with offscreen rendering: episodes, closed loop
+TRAINING_POOL = "sweet_training"  # planner base / LoRA, video baseline, predictors
+# robosuite rollouts with offscreen rendering (episodes, closed loop), and the data stage's task-state probe,
+# which a data worker trains on one thread: about one core a step
+SIMULATION_POOL = "sweet_simulation"
 INFERENCE_POOL = "sweet_inference"  # planner and video-baseline sampling over every held-out transition
 
 POOLS = (TRAINING_POOL, SIMULATION_POOL, INFERENCE_POOL)

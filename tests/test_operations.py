@@ -16,7 +16,7 @@ from resources.pools import INFERENCE_POOL, POOLS, SIMULATION_POOL, TRAINING_POO
 
 SHIPPED_INSTANCE = Path(__file__).resolve().parents[1] / "resources" / "dagster.yaml"
 POOL_OF = {"raw_episodes": SIMULATION_POOL, "closed_loop_eval": SIMULATION_POOL,
-           "planner_base": TRAINING_POOL, "planner_lora": TRAINING_POOL, "task_state_probe": TRAINING_POOL,
+           "planner_base": TRAINING_POOL, "planner_lora": TRAINING_POOL, "task_state_probe": SIMULATION_POOL,
            "video_baseline_model": TRAINING_POOL, "trained_predictor": TRAINING_POOL,
            "edited_targets": INFERENCE_POOL, "video_baseline": INFERENCE_POOL, "cue_controllability": INFERENCE_POOL}
 
@@ -83,7 +83,7 @@ def test_the_kubernetes_deployment_loads_and_validates(monkeypatch):
     steps = config.executor["per_step_k8s_config"]
     graph = {k.to_user_string() for k in defs.resolve_asset_graph().toposorted_asset_keys}
     assert set(steps) <= graph
-    training = {name for name, pool in POOL_OF.items() if pool == TRAINING_POOL} - {"task_state_probe"}
+    training = {name for name, pool in POOL_OF.items() if pool == TRAINING_POOL}
     assert training <= set(steps)
     for name in training:
         parsed = UserDefinedDagsterK8sConfig.from_dict(steps[name])
