@@ -83,7 +83,7 @@ RENAMED = {
 class SweetConfig(ConfigurableResource):
     """Sizes and seeds of one run. Every task constant lives in the task specs, not here."""
 
-    profile: str = Field(default=DEFAULT_PROFILE, description="profile name (tiny, cpu, paper)")
+    profile: str = Field(default=DEFAULT_PROFILE, description="profile name (tiny, cpu, cpu-full, paper)")
     episodes_per_task: int = Field(ge=1, description="successful scripted demonstrations to keep per task")
     task_episodes: dict[str, int] = Field(default={}, description="per-task override of episodes_per_task "
                                           "(e.g. more Lift demonstrations for the predictor)")
@@ -294,9 +294,7 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
     """A profile of ``profiles.toml`` (default $SWEET_PROFILE or cpu), with ``overrides`` on top."""
     name = name or os.environ.get("SWEET_PROFILE", DEFAULT_PROFILE)
     profiles = tomllib.loads(importlib_resources.files(__package__).joinpath("profiles.toml").read_text())
-    if name not in profiles:
-        raise KeyError(f"unknown profile {name!r}; known: {', '.join(profiles)} (set SWEET_PROFILE)")
-    values = dict(profiles[name])
+    values = profile_values(profiles, name)
     if os.environ.get("SWEET_TORCH_THREADS"):
         # per-process override, e.g. two 1-thread trainings side by side on 2 cores
         values["torch_threads"] = int(os.environ["SWEET_TORCH_THREADS"])
@@ -327,6 +325,30 @@ def load_profile(name: str | None = None, overrides: dict[str, Any] | None = Non
     except ValueError as err:
         raise ValueError(f"{_where(name)}: {err}") from None
     return config
+
+
+INHERITS = "inherits"  # a profile's key naming the profile it extends (its settings over that one's)
+
+
+def profile_values(profiles: dict[str, dict[str, Any]], name: str) -> dict[str, Any]:
+    """The settings of profile ``name``: those of the profile it ``inherits`` (recursively), with its own over
+    them, section by section; so a profile that differs in sizes only writes the sizes."""
+    chain: list[str] = []
+    while True:
+        if name not in profiles:
+            raise KeyError(f"unknown profile {name!r}; known: {', '.join(profiles)} (set SWEET_PROFILE"
+                           + (f"; {chain[-1]!r} inherits it)" if chain else ")"))
+        if name in chain:
+            raise ValueError(f"profiles.toml: profile {chain[0]!r} inherits in a cycle ({' -> '.join(chain + [name])})")
+        chain.append(name)
+        parent = profiles[name].get(INHERITS)
+        if parent is None:
+            break
+        name = parent
+    values: dict[str, Any] = {}
+    for link in reversed(chain):
+        values = merge_settings(values, {k: v for k, v in profiles[link].items() if k != INHERITS})
+    return values
 
 
 def _where(profile: str) -> str:

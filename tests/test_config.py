@@ -32,10 +32,31 @@ def test_profiles_reach_the_library_in_one_hop():
     cpu = load_profile("cpu")
     settings, training = cpu.predictor.build(), cpu.predictor_training.build()
     assert isinstance(settings, PredictorSettings) and settings.crop_ratio == 1.0 and settings.image_size == 64
-    assert settings.prediction_type == "sample" and training.steps == 2000 and training.lr == 1e-3
+    assert settings.prediction_type == "sample" and training.steps == 1000 and training.lr == 1e-3
     # fields the profile leaves out keep the library's default
     assert settings.horizon == PredictorSettings().horizon and training.grad_clip == PredictorTrainConfig().grad_clip
     assert load_profile("tiny").edit_filter.build().require_gripper_state is False
+
+
+def test_a_profile_inherits_another_and_overrides_sizes_field_by_field():
+    cpu, full = load_profile("cpu"), load_profile("cpu-full")
+    assert full.profile == "cpu-full" and full.predictor_training.steps == 2000 and full.episodes_per_task == 24
+    # what cpu-full does not write is cpu's, sections field by field
+    assert full.predictor_training.lr == cpu.predictor_training.lr == 1e-3
+    assert full.predictor.build() == cpu.predictor.build() and full.task_episodes == cpu.task_episodes
+    assert full.settings_hash("trained_predictor") != cpu.settings_hash("trained_predictor")
+
+
+def test_an_inheritance_cycle_or_unknown_parent_is_named():
+    from resources.config import profile_values
+
+    with pytest.raises(ValueError, match=r"profile 'a' inherits in a cycle \(a -> b -> a\)"):
+        profile_values({"a": {"inherits": "b"}, "b": {"inherits": "a"}}, "a")
+    with pytest.raises(KeyError, match=r"unknown profile 'gone'.*'a' inherits it"):
+        profile_values({"a": {"inherits": "gone"}}, "a")
+    values = profile_values({"a": {"x": 1, "predictor": {"image_size": 64, "crop_ratio": 1.0}},
+                             "b": {"inherits": "a", "predictor": {"image_size": 84}}}, "b")
+    assert values == {"x": 1, "predictor": {"image_size": 84, "crop_ratio": 1.0}}
 
 
 def test_a_bad_section_value_names_profile_section_and_field():
