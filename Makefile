@@ -12,10 +12,10 @@ setup:
 	./scripts/setup.sh
 
 # the Dagster instance: $(DAGSTER_HOME), with the shipped pool limits unless it has a dagster.yaml of its own;
-# a new instance lets two simulation steps run at once (the cpu profile's two data workers, resources/pools.py)
+# a new instance lets as many simulation steps run at once as the profile has data workers (resources/pools.py)
 instance:
 	mkdir -p $(DAGSTER_HOME) && { [ -f $(DAGSTER_HOME)/dagster.yaml ] || { cp resources/dagster.yaml $(DAGSTER_HOME)/dagster.yaml \
-	  && .venv/bin/dagster instance concurrency set sweet_simulation 2; }; }
+	  && $(PY) -m resources.pools; }; }
 
 run: setup instance
 	$(PY) -m assets.main

@@ -33,6 +33,21 @@ def test_heavy_assets_name_their_pool_and_the_shipped_instance_limits_each_to_on
             assert info.limit == 1 and info.using_default_limit, pool  # slots are made at first claim
 
 
+def test_a_new_instance_gets_the_simulation_pool_the_profile_needs(tmp_path):
+    """`make run` creates the instance with `python -m resources.pools`: sweet_simulation admits the
+    profile's data workers (cpu: 2), the other pools keep the shipped 1."""
+    (tmp_path / "dagster.yaml").write_text(SHIPPED_INSTANCE.read_text())
+    env = {**os.environ, "DAGSTER_HOME": str(tmp_path), "SWEET_PROFILE": "cpu"}
+    done = subprocess.run([sys.executable, "-m", "resources.pools"], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "set pool sweet_simulation to 2 (profile 'cpu', data_workers = 2)" in done.stdout
+    from dagster import DagsterInstance
+
+    with DagsterInstance.from_config(str(tmp_path)) as instance:
+        assert instance.event_log_storage.get_concurrency_info(SIMULATION_POOL).slot_count == 2
+        assert instance.event_log_storage.get_concurrency_info(TRAINING_POOL).limit == 1
+
+
 def test_the_weekly_schedule_launches_the_retraining_job():
     defs = build_definitions("tiny", "/tmp/unused-home")
     schedule = defs.resolve_schedule_def("weekly_retraining")
