@@ -2,6 +2,7 @@
 target type), plus the feedback-replanning mode, on held-out seeds."""
 
 import json
+import shutil
 import time
 
 from dagster import AssetExecutionContext, DataVersion, Failure, MaterializeResult, MetadataValue, asset
@@ -25,12 +26,14 @@ from resources.artifacts import (
 from resources.metadata import renderer_retry_policy, version_of
 from resources.partitions import task_partitions
 from resources.pools import SIMULATION_POOL
-from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
+from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate, merge_results, reusable_results
 from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 
 ASSET = CLOSED_LOOP
 CODE_VERSION = "closed-loop-5"  # 5: robomimic sources start trials from held-out demos (authors' protocol)
+REUSE_FILE = "reuse.json"  # what the trials depended on: a later evaluation with the same reuses them
+CURVE_TRIALS_FILE = "curve_trials.json"
 
 
 def trial_plan(sweet_config: SweetConfig, seed_index: int) -> list[TrialSpec]:
@@ -46,20 +49,26 @@ def _cm2(value: float | None) -> str:
 
 
 def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task: str, seeds: list[int],
-                  final_results: list[dict]) -> list[dict]:
+                  final_results: list[dict], previous: list[dict], out_dir) -> list[dict]:
     """Success of the Mix predictor's training snapshots (generated targets, one-shot) on the first
-    ``eval_curve_trials`` seeds; the last point is the final policy's trials on the same seeds."""
+    ``eval_curve_trials`` seeds; the last point is the final policy's trials on the same seeds. The snapshot
+    trials go to ``out_dir``; those in ``previous`` (the last evaluation's, when it had the same inputs) are
+    reused."""
     n = min(sweet_config.eval_curve_trials, len(seeds))
     root = store.path(PREDICTOR, predictor_key(task, "mix")) / SNAPSHOTS_DIR
     if not n or not root.exists():
         return []
     snapshots = {p.name: str(p) for p in sorted(root.glob("step-*"))}
-    context.log.info(f"{task}: success curve: {len(snapshots)} Mix snapshots x {n} seeds")
-    results = evaluate(task, sweet_config.image_size, snapshots, seeds[:n],
-                       lambda s: [TrialSpec(name, "generated", "one-shot") for name in snapshots],
-                       planner_dirs=tuple(str(d) for d in planner_dirs(store)), device=sweet_config.device,
-                       planner_steps=None, workers=sweet_config.eval_workers,
-                       expert_noise=sweet_config.expert_noise)
+    reused, to_run = reusable_results(previous, seeds[:n],
+                                      lambda s: [TrialSpec(name, "generated", "one-shot") for name in snapshots])
+    context.log.info(f"{task}: success curve: {len(snapshots)} Mix snapshots x {n} seeds "
+                     f"({len(reused)} trials reused from the last evaluation)")
+    new = evaluate(task, sweet_config.image_size, snapshots, list(to_run), lambda s: to_run[s],
+                   planner_dirs=tuple(str(d) for d in planner_dirs(store)), device=sweet_config.device,
+                   planner_steps=None, workers=sweet_config.eval_workers,
+                   expert_noise=sweet_config.expert_noise) if to_run else []
+    results = merge_results(reused, new)
+    (out_dir / CURVE_TRIALS_FILE).write_text(json.dumps(results, indent=1))
     final = [r for r in final_results if r["seed"] in seeds[:n] and r.get("variant") == "mix"
              and r["target"] == "generated" and r["mode"] == "one-shot"]
     rows = []
@@ -72,6 +81,20 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
         rows.append({"step": int(name.split("-")[1]), "trials": cell["trials"], "successes": cell["successes"],
                      "success_rate": cell["success_rate"], "ci_low": cell["ci_low"], "ci_high": cell["ci_high"]})
     return rows
+
+
+def _previous_trials(store: ArtifactStore, task: str, reuse: dict):
+    """The last evaluation's trial results and snapshot-curve trials, and its directory, when it depended on
+    exactly ``reuse``; otherwise nothing to reuse."""
+    root = store.path(ASSET, task)
+    try:
+        if json.loads((root / REUSE_FILE).read_text()) == json.loads(json.dumps(reuse, sort_keys=True)):
+            curve = root / CURVE_TRIALS_FILE
+            return (json.loads((root / TRIALS_FILE).read_text()),
+                    json.loads(curve.read_text()) if curve.exists() else [], root.resolve())
+    except (OSError, ValueError):  # no last evaluation, or one from before reuse.json
+        pass
+    return [], [], root
 
 
 @asset(
@@ -105,23 +128,37 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
         protocol = f"held-out seeds {seeds[0]}-{seeds[-1]}" if seeds else "no trials"
     index_of = {s: i for i, s in enumerate(seeds)}
     trials = trial_plan(sweet_config, 0)
-    context.log.info(f"{task}: {len(seeds)} seeds x {len(trials)} trials, {sweet_config.eval_workers} workers")
+    # Trials are seeded per seed: those the last evaluation ran with the same predictors, planner, protocol,
+    # trial settings and code are reused, so more trials or an overlapping seed block run only what is new.
+    reuse = {"code_version": CODE_VERSION, "inputs": inputs, "protocol": "robomimic" if demo_dataset else "seeds",
+             "settings": {k: getattr(sweet_config, k) for k in ("device", "image_size", "expert_noise")}}
+    previous, previous_curve, previous_dir = _previous_trials(store, task, reuse)
+    reused, to_run = reusable_results(previous, seeds, lambda s: trial_plan(sweet_config, index_of[s]))
+    context.log.info(f"{task}: {len(seeds)} seeds x {len(trials)} trials, {sweet_config.eval_workers} workers; "
+                     f"{len(reused)} trial results reused from the last evaluation, "
+                     f"{sum(map(len, to_run.values()))} to run")
     t0 = time.perf_counter()
     with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
-        results = evaluate(
-            task, sweet_config.image_size, {v: str(store.path(PREDICTOR, k)) for v, k in keys.items()}, seeds,
-            lambda s: trial_plan(sweet_config, index_of[s]),
+        new = evaluate(
+            task, sweet_config.image_size, {v: str(store.path(PREDICTOR, k)) for v, k in keys.items()},
+            list(to_run), lambda s: to_run[s],
             planner_dirs=tuple(str(d) for d in planner_dirs(store)), device=sweet_config.device,
             planner_steps=None, workers=sweet_config.eval_workers,
             video_dir=tmp / "videos", expert_noise=sweet_config.expert_noise, log=context.log.info,
-            demo_dataset=demo_dataset)
-        for r in results:  # videos move with the artifact: store them relative to it
+            demo_dataset=demo_dataset) if to_run else []
+        for r in new:  # videos move with the artifact: store them relative to it
             if r.get("video"):
                 r["video"] = str(r["video"]).replace(str(tmp) + "/", "")
+        for r in reused:  # a reused trial's video comes along from the last version
+            if r.get("video"):
+                (tmp / r["video"]).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(previous_dir / r["video"], tmp / r["video"])
+        results = merge_results(reused, new)
         table = success_table(results)
         (tmp / TRIALS_FILE).write_text(json.dumps(results, indent=1))
         (tmp / SUCCESS_TABLE_FILE).write_text(json.dumps(table, indent=1))
-        curve = success_curve(context, sweet_config, store, task, seeds, results)
+        (tmp / REUSE_FILE).write_text(json.dumps(reuse, indent=1, sort_keys=True))
+        curve = success_curve(context, sweet_config, store, task, seeds, results, previous_curve, tmp)
         if curve:
             (tmp / SUCCESS_CURVE_FILE).write_text(json.dumps(curve, indent=1))
     seconds = time.perf_counter() - t0
@@ -136,7 +173,7 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
     return MaterializeResult(
         data_version=DataVersion(store.data_version(ASSET, task)),
         metadata={"seeds": len(seeds), "protocol": protocol, "trials": sum(r["trials"] for r in table),
-                  "excluded_seeds": sum("excluded" in r for r in results),
+                  "excluded_seeds": sum("excluded" in r for r in results), "reused_trials": len(reused),
                   "seconds": MetadataValue.float(round(seconds, 1)),
                   "seconds_per_trial": MetadataValue.float(round(sum(r.get("seconds", 0) for r in results)
                                                                  / max(1, len(results)), 2)),

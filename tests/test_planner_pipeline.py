@@ -7,7 +7,7 @@ from pathlib import Path
 
 import cv2
 import pytest
-from dagster import DagsterInstance
+from dagster import AssetKey, DagsterInstance
 from safetensors.numpy import load_file
 
 from assets.definitions import build_definitions
@@ -239,6 +239,28 @@ def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
     assert all(r.status == DagsterRunStatus.SUCCESS for r in stage_runs)
     assert {k: store.data_version(*k) for k in kept} == kept
     assert _stale_after(pipeline, {"eval_seed_base": 921_000}) == set()
+
+
+def test_more_trials_run_only_the_new_seeds(pipeline):
+    """An evaluation-only change that keeps the predictors and planner: the closed loop reuses the trials it
+    already ran (same seeds, same cells) and runs only the new seed's, and writes them in one order."""
+    store, instance = pipeline
+    settings = {"eval_seed_base": 921_000}
+    assert run_pipeline(build_definitions("tiny", store.root, overrides=settings), instance, ["lift"],
+                        stages=["evaluation"])
+    before = json.loads((store.path("closed_loop_eval", "lift") / "trials.json").read_text())
+    assert {r["seed"] for r in before} == {921_000}
+    assert run_pipeline(build_definitions("tiny", store.root, overrides={**settings, "eval_trials": 2}), instance,
+                        ["lift"], stages=["evaluation"])
+    after = json.loads((store.path("closed_loop_eval", "lift") / "trials.json").read_text())
+    assert {r["seed"] for r in after} == {921_000, 921_001}
+    assert [r for r in after if r["seed"] == 921_000] == before  # reused as they were, seconds and all
+    assert len(after) == 2 * len(before)
+    for r in after:
+        if r.get("video"):  # a reused trial's video came along with it
+            assert (store.path("closed_loop_eval", "lift") / r["video"]).exists()
+    materialisation = instance.get_latest_materialization_event(AssetKey("closed_loop_eval"))
+    assert materialisation.asset_materialization.metadata["reused_trials"].value == len(before)
 
 
 # --- the whole graph again on the GPU backends, built from tiny random local components, on the CPU --------

@@ -303,3 +303,22 @@ def test_profiles_set_the_crop_and_the_paper_matrix():
     side = paper_profile.predictor.image_size
     assert paper.crop_shape == (int(side * 0.9), int(side * 0.9)) and paper.crop_is_random
     assert paper_profile.predictor_tasks == ["lift", "can", "square"] and paper_profile.eval_trials == 200
+
+
+def test_reusable_results_answer_the_same_trials_and_leave_the_rest():
+    from sweet_pipeline.evaluation.closed_loop import TrialSpec, merge_results, reusable_results
+
+    def plan(seed):
+        return [TrialSpec("mix", "generated", "one-shot", video=seed == 1), TrialSpec("real", "real")]
+
+    previous = [{"seed": 1, "variant": "mix", "target": "generated", "mode": "one-shot", "video": "v/1.mp4", "s": 1},
+                {"seed": 1, "variant": "real", "target": "real", "mode": "one-shot", "video": None, "s": 2},
+                {"seed": 2, "variant": "mix", "target": "generated", "mode": "one-shot", "video": "v/2.mp4", "s": 3},
+                {"seed": 3, "excluded": "no reference: the expert never grasped"}]
+    reused, to_run = reusable_results(previous, [1, 2, 3, 4], plan)
+    assert [r.get("s") for r in reused] == [1, 2, None]  # seed 2's mix trial had a video the plan does not ask for
+    assert reused[-1]["excluded"]  # an excluded seed stays excluded
+    assert {s: [(t.variant, t.target) for t in specs] for s, specs in to_run.items()} == {
+        2: [("mix", "generated"), ("real", "real")], 4: [("mix", "generated"), ("real", "real")]}
+    merged = merge_results(reused, [{"seed": 0, "variant": "mix", "target": "real", "mode": "one-shot"}])
+    assert [r["seed"] for r in merged] == [0, 1, 1, 3]

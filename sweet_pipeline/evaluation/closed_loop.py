@@ -324,3 +324,35 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
 def _ordered(results: list[dict]) -> list[dict]:
     # one order whatever the worker count or completion order, so trials.json is reproducible
     return sorted(results, key=lambda r: (r["seed"], r.get("variant", ""), r.get("target", ""), r.get("mode", "")))
+
+
+def reusable_results(previous: list[dict], seeds: list[int], trials_for_seed) -> tuple[list[dict], dict[int, list]]:
+    """Split a trial plan into what ``previous`` results (of an evaluation with the same predictors, planner,
+    protocol and code) already answer and what still has to run: (reused results, {seed: [TrialSpec] to
+    run}). A trial is answered by a result of the same seed, variant, target, mode and video flag; a seed
+    the previous evaluation excluded (its expert reference failed, which is seeded) stays excluded. So
+    more trials, another seed block that overlaps this one, or a cell added to the plan run only what is
+    new."""
+    done, excluded = {}, {}
+    for r in previous:
+        if "excluded" in r:
+            excluded[r["seed"]] = r
+        else:
+            done[(r["seed"], r["variant"], r["target"], r["mode"], r.get("video") is not None)] = r
+    reused, to_run = [], {}
+    for seed in seeds:
+        if seed in excluded:
+            reused.append(excluded[seed])
+            continue
+        specs = trials_for_seed(seed)
+        hits = [done.get((seed, t.variant, t.target, t.mode, bool(t.video))) for t in specs]
+        reused += [h for h in hits if h is not None]
+        missing = [t for t, h in zip(specs, hits) if h is None]
+        if missing:
+            to_run[seed] = missing
+    return reused, to_run
+
+
+def merge_results(reused: list[dict], new: list[dict]) -> list[dict]:
+    """Reused and newly run trial results in the one reproducible order of ``evaluate``."""
+    return _ordered([*reused, *new])
