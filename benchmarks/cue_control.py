@@ -43,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
                         "bank saved without end points is rebuilt from the store's training transitions")
     parser.add_argument("--retrieval-strengths", default=None, help="with --cue-radius-px: comma-separated "
                         "retrieval (SDEdit) strengths in (0, 1) to compare (default: the LoRA's stored one)")
+    parser.add_argument("--lora", default=None, help="a planner LoRA directory to score instead of the store's "
+                        "planner_lora (e.g. benchmarks.planner_lora_steps' <out>/lora-<step>), on the store's base "
+                        "editor, held-out transitions and probe")
     parser.add_argument("--seed", type=int, default=0, help="sampling seed of the edits (default 0)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -62,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     from sweet_pipeline.backends import load_planner
 
     store = ArtifactStore(root=args.home) if args.home else ArtifactStore()
-    stored = load_planner(*planner_dirs(store))
+    base_dir, lora_dir = planner_dirs(store)
+    stored = load_planner(base_dir, Path(args.lora) if args.lora else lora_dir)
     planners = {"stored": stored}
     if args.cue_radius_px:
         if getattr(stored, "exemplars", None) is None:
@@ -90,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         strips = [np.pad(s, ((0, 0), (0, width - s.shape[1]), (0, 0)), constant_values=255) for s in strips]
         cv2.imwrite(args.picture, np.concatenate(strips)[:, :, ::-1])
     if args.out:
-        Path(args.out).write_text(json.dumps({"planner": stored.name, "seed": args.seed, "rows": results}, indent=1))
+        Path(args.out).write_text(json.dumps({"planner": stored.name, "lora": str(args.lora or lora_dir),
+                                              "seed": args.seed, "rows": results}, indent=1))
     return 0
 
 

@@ -79,7 +79,12 @@ def main() -> None:
     p.add_argument("--retrieval-fraction", type=float, default=0.0, help="retrieval-aware LoRA training: this "
                    "fraction of samples start their flow from the transition's leave-one-episode-out retrieved "
                    "keyframe at t < --retrieval-strength (default 0: the asset's training)")
+    p.add_argument("--cue-retrieval-px", type=float, default=0.0, help="cue-aware retrieval radius in pixels at the "
+                   "planner's side: the retrieval-aware samples' neighbours and the saved planner's retrieval both "
+                   "pick by the cue's end point (default 0: by the frame only)")
     args = p.parse_args()
+    if args.cue_retrieval_px and not args.retrieval_strength:
+        p.error("--cue-retrieval-px retrieves for retrieval-initialised edits: give --retrieval-strength too")
     if args.retrieval_fraction and not args.retrieval_strength:
         p.error("--retrieval-fraction trains for retrieval-initialised edits: give --retrieval-strength too")
     torch.set_num_threads(args.threads)
@@ -110,9 +115,11 @@ def main() -> None:
     if args.retrieval_strength and not backend.supports_retrieval:
         p.error(f"--retrieval-strength: backend {backend.name!r} samples every edit from noise")
     triplets = [load_task_triplets(store, t) for t in TASK_NAMES]
+    cue_radius = args.cue_retrieval_px / config.planner_image_size
     sampler = MixedSampler([TransitionSampler(*t, arrow_dropout=args.arrow_dropout,
                                               retrieval_fraction=args.retrieval_fraction,
-                                              retrieval_strength=args.retrieval_strength) for t in triplets])
+                                              retrieval_strength=args.retrieval_strength,
+                                              cue_retrieval_radius=cue_radius) for t in triplets])
     bank = ExemplarBank.concatenate([ExemplarBank.from_transitions(*t) for t in triplets]) \
         if backend.supports_retrieval else None
     held_out = {t: load_held_out(store, t) for t in TASK_NAMES}
@@ -126,7 +133,7 @@ def main() -> None:
             return
         lora_dir = out / f"lora-{step}"
         lora_dir.mkdir(exist_ok=True)
-        backend.save_lora(lora_dir, bank, args.retrieval_strength)
+        backend.save_lora(lora_dir, bank, args.retrieval_strength, cue_retrieval_radius=cue_radius)
         planner = load_planner(base_dir, lora_dir, device=config.device, retrieval_strength=args.retrieval_strength)
         rows, picture = score_held_out(planner, held_out, args.seed)
         for r in rows:

@@ -266,6 +266,25 @@ def test_retrieval_aware_batches_start_from_another_episodes_keyframe(text_encod
     assert torch.isfinite(loss)
 
 
+def test_cue_aware_retrieval_aware_batches_start_from_the_keyframe_that_ends_at_the_cue():
+    """With a cue radius the training neighbour is the other-episode exemplar whose gripper ends nearest the
+    transition's own cue end, even when another one's source frame is nearer."""
+    from sweet_pipeline.keyframes.triplets import TripletInfo
+    from sweet_pipeline.planner.data import TransitionSampler
+
+    rng = np.random.default_rng(4)
+    frames = rng.integers(0, 255, (3, 32, 32, 3), dtype=np.uint8)
+    frames[1] = np.clip(frames[0].astype(int) + 3, 0, 255)  # episode 1's source looks like episode 0's
+    ends = [(0.2, 0.2), (0.8, 0.8), (0.21, 0.2)]  # but episode 2's gripper ends where episode 0's cue points
+    infos = [TripletInfo(e, 0, 1, 0, 1, "grasp", "open->closed", "arrow", (0.5, 0.5), end)
+             for e, end in enumerate(ends)]
+    targets = frames[::-1].copy()
+    arrays = {"arrow_frames": frames, "source_frames": frames, "target_frames": targets}
+    by_frame = TransitionSampler(arrays, infos, retrieval_fraction=1.0).neighbours
+    by_cue = TransitionSampler(arrays, infos, retrieval_fraction=1.0, cue_retrieval_radius=0.05).neighbours
+    assert np.array_equal(by_frame[0], targets[1]) and np.array_equal(by_cue[0], targets[2])
+
+
 def test_flow_matching_euler_recovers_the_prediction_and_sdedit_runs_part_of_the_schedule():
     """With a model that always predicts the same x0, Euler integration lands on it, from pure noise or
     from an SDEdit start; SDEdit at strength s runs round(n * s) steps."""

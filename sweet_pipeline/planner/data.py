@@ -43,7 +43,12 @@ class EditBatch:
 
 class TransitionSampler:
     def __init__(self, arrays: dict[str, np.ndarray], infos: list[TripletInfo], arrow_dropout: float = 0.5,
-                 split: str = "train", retrieval_fraction: float = 0.0, retrieval_strength: float = 0.3) -> None:
+                 split: str = "train", retrieval_fraction: float = 0.0, retrieval_strength: float = 0.3,
+                 cue_retrieval_radius: float = 0.0) -> None:
+        """Keyframe transitions of ``split``. With ``retrieval_fraction`` > 0 that fraction of samples starts its
+        flow from the transition's retrieved keyframe (leave-one-episode-out), as retrieval-initialised edits
+        do; with ``cue_retrieval_radius`` > 0 (normalised) the neighbour is retrieved cue-aware, by the
+        transition's own cue end point, as a planner with that radius retrieves at planning time."""
         keep = np.array([i.split == split for i in infos])
         if not keep.any():
             raise ValueError(f"no {split} transitions to train on")
@@ -56,8 +61,11 @@ class TransitionSampler:
         if retrieval_fraction:
             # what the planner's bank retrieves for each transition, its own episode left out
             episodes = [i.episode_index for i, k in zip(infos, keep) if k]
-            bank = ExemplarBank(self.plain, self.target, self.prompts, np.array(episodes))
-            self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=episodes)
+            ends = [tuple(i.end_point) for i, k in zip(infos, keep) if k]
+            bank = ExemplarBank(self.plain, self.target, self.prompts, np.array(episodes),
+                                np.array(ends, dtype=np.float32).reshape(len(ends), 2))
+            self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=episodes,
+                                           cue_end_points=ends, cue_radius=cue_retrieval_radius)
 
     def __len__(self) -> int:
         return len(self.prompts)
