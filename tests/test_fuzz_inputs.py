@@ -16,8 +16,12 @@ from sweet_pipeline.keyframes.annotation_io import SCHEMA_ID, load_annotations, 
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
+# no subnormal floats: a native library loaded earlier in the same test process can switch the CPU to
+# flush-to-zero, and hypothesis then refuses to draw them (FloatingPointError); the readers' bounds checks
+# do not depend on them
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-5, 300) | st.floats(allow_nan=True) | st.text(max_size=8),
+    st.none() | st.booleans() | st.integers(-5, 300) | st.floats(allow_nan=True, allow_subnormal=False)
+    | st.text(max_size=8),
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=12), inner, max_size=4),
     max_leaves=20)
 transition = st.fixed_dictionaries({}, optional={
@@ -26,7 +30,8 @@ transition = st.fixed_dictionaries({}, optional={
     "prompt": json_values | st.text(max_size=10), "text": st.text(max_size=10),
     "step": json_values, "gripper_transition": st.sampled_from(["open->closed", "closed->open", "x"]) | json_values,
     "cue": st.sampled_from(["arrow", "circle"]) | json_values,
-    "start_point": json_values, "end_point": st.lists(st.floats(0, 1), min_size=2, max_size=2) | json_values})
+    "start_point": json_values,
+    "end_point": st.lists(st.floats(0, 1, allow_subnormal=False), min_size=2, max_size=2) | json_values})
 records = st.lists(transition | json_values | st.builds(lambda t, k: {**t, k: 1}, transition, st.text(max_size=5)),
                    min_size=1, max_size=3)
 episode_names = st.sampled_from(["demo_0", "demo_1", "0", "1", "1.0", "demo_x", "episode_2", ""]) | st.text(max_size=6)
