@@ -59,13 +59,11 @@ class TransitionSampler:
         self.retrieval_fraction, self.retrieval_strength = retrieval_fraction, retrieval_strength
         self.neighbours = None
         if retrieval_fraction:
-            # what the planner's bank retrieves for each transition, its own episode left out
-            episodes = [i.episode_index for i, k in zip(infos, keep) if k]
-            ends = [tuple(i.end_point) for i, k in zip(infos, keep) if k]
-            bank = ExemplarBank(self.plain, self.target, self.prompts, np.array(episodes),
-                                np.array(ends, dtype=np.float32).reshape(len(ends), 2))
-            self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=episodes,
-                                           cue_end_points=ends, cue_radius=cue_retrieval_radius)
+            # what the planner's bank (the same split's transitions) retrieves for each, its own episode left out
+            bank = ExemplarBank.from_transitions(arrays, infos, split)
+            self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=bank.episodes.tolist(),
+                                           cue_end_points=[tuple(e) for e in bank.end_points],
+                                           cue_radius=cue_retrieval_radius)
 
     def __len__(self) -> int:
         return len(self.prompts)
