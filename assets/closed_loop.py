@@ -29,9 +29,10 @@ from resources.pools import SIMULATION_POOL
 from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate, merge_results, reusable_results
 from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
+from sweet_pipeline.tasks import get_task_spec
 
 ASSET = CLOSED_LOOP
-CODE_VERSION = "closed-loop-5"  # 5: robomimic sources start trials from held-out demos (authors' protocol)
+CODE_VERSION = "closed-loop-6"  # 6: scripted step budgets (Can); 5: robomimic trials from held-out demos
 REUSE_FILE = "reuse.json"  # what the trials depended on: a later evaluation with the same reuses them
 CURVE_TRIALS_FILE = "curve_trials.json"
 
@@ -41,7 +42,13 @@ def trial_plan(sweet_config: SweetConfig, seed_index: int) -> list[TrialSpec]:
     trials = [TrialSpec(v, t, "one-shot", video) for v in VARIANTS for t in ("generated", "real")]
     if sweet_config.eval_feedback:
         trials.append(TrialSpec("mix", "generated", "feedback", video))
+    if sweet_config.eval_scene_cues:
+        trials.append(TrialSpec("mix", "generated", "one-shot", video, cues="scene"))
     return trials
+
+
+def _cue_tag(cues: str) -> str:
+    return "" if cues == "expert" else f"_{cues}_cues"
 
 
 def _cm2(value: float | None) -> str:
@@ -130,7 +137,9 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
     trials = trial_plan(sweet_config, 0)
     # Trials are seeded per seed: those the last evaluation ran with the same predictors, planner, protocol,
     # trial settings and code are reused, so more trials or an overlapping seed block run only what is new.
+    budgets = list(get_task_spec(task).step_budgets(scripted=demo_dataset is None))
     reuse = {"code_version": CODE_VERSION, "inputs": inputs, "protocol": "robomimic" if demo_dataset else "seeds",
+             "step_budgets": budgets,
              "settings": {k: getattr(sweet_config, k) for k in ("device", "image_size", "expert_noise")}}
     previous, previous_curve, previous_dir = _previous_trials(store, task, reuse)
     reused, to_run = reusable_results(previous, seeds, lambda s: trial_plan(sweet_config, index_of[s]))
@@ -162,17 +171,18 @@ def closed_loop_eval(context: AssetExecutionContext, sweet_config: SweetConfig, 
         if curve:
             (tmp / SUCCESS_CURVE_FILE).write_text(json.dumps(curve, indent=1))
     seconds = time.perf_counter() - t0
-    md = "| variant | target | mode | trials | successes | success % (95% CI) | endpoint MSE (cm²) |\n" \
-         "|---|---|---|---|---|---|---|\n" + "".join(
-             f"| {r['variant']} | {r['target']} | {r['mode']} | {r['trials']} | {r['successes']} | "
+    md = "| variant | target | mode | cues | trials | successes | success % (95% CI) | endpoint MSE (cm²) |\n" \
+         "|---|---|---|---|---|---|---|---|\n" + "".join(
+             f"| {r['variant']} | {r['target']} | {r['mode']} | {r['cues']} | {r['trials']} | {r['successes']} | "
              f"{100 * r['success_rate']:.1f} ({100 * r['ci_low']:.1f}-{100 * r['ci_high']:.1f}) | "
              f"{_cm2(r['endpoint_mse'])} |\n"
              for r in table)
-    headline = {f"success_{r['variant']}_{r['target']}_{r['mode']}": MetadataValue.float(round(r["success_rate"], 4))
-                for r in table}
+    headline = {f"success_{r['variant']}_{r['target']}_{r['mode']}" + _cue_tag(r["cues"]):
+                MetadataValue.float(round(r["success_rate"], 4)) for r in table}
     return MaterializeResult(
         data_version=DataVersion(store.data_version(ASSET, task)),
-        metadata={"seeds": len(seeds), "protocol": protocol, "trials": sum(r["trials"] for r in table),
+        metadata={"seeds": len(seeds), "protocol": protocol, "step_budgets": str(budgets),
+                  "trials": sum(r["trials"] for r in table),
                   "excluded_seeds": sum("excluded" in r for r in results), "reused_trials": len(reused),
                   "seconds": MetadataValue.float(round(seconds, 1)),
                   "seconds_per_trial": MetadataValue.float(round(sum(r.get("seconds", 0) for r in results)

@@ -33,7 +33,7 @@ from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.tasks import get_task_spec
 
 ASSET = EPISODES
-CODE_VERSION = "episodes-7"  # 7: configured sources (robomimic, lerobot, mcap, dataset); unseen-scene split
+CODE_VERSION = "episodes-8"  # 8: full-speed Can expert; 7: configured sources, unseen-scene split
 
 
 def episode_integrity(episodes, lengths: list[int]) -> tuple[bool, dict]:

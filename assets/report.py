@@ -173,13 +173,14 @@ def _rollout_figures(store: ArtifactStore, task: str) -> list[Figure]:
     trials_path = store.path(CLOSED_LOOP, task) / TRIALS_FILE
     figures, seen = [], set()
     for trial in json.loads(trials_path.read_text()):
-        cell = (trial["variant"], trial["target"], trial["mode"])
+        cell = (trial["variant"], trial["target"], trial["mode"], trial.get("cues", "expert"))
         if not trial.get("video") or cell in seen:
             continue
         seen.add(cell)
         webp = video_to_webp(store.path(CLOSED_LOOP, task) / trial["video"])
         outcome = "success" if trial["success"] else "failure"
-        figures.append(Figure(f"{task} seed {trial['seed']}: {cell[0]}-trained, {cell[1]} targets, {cell[2]}",
+        cues = "" if cell[3] == "expert" else f", {cell[3]} cues"
+        figures.append(Figure(f"{task} seed {trial['seed']}: {cell[0]}-trained, {cell[1]} targets, {cell[2]}{cues}",
                               webp, mime="image/webp", section="rollouts",
                               caption=f"{outcome}; left: agentview camera, right: current target keyframe"))
     return figures
@@ -298,7 +299,7 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
     context.log.info(f"report: {report_dir / 'report.html'} ({len(figures)} pictures)")
     headline = {}
     for r in success_rows:
-        if r.get("mode") == "one-shot":
+        if r.get("mode") == "one-shot" and r.get("cues", "expert") == "expert":
             headline[f"success_{r['task']}_{r['variant']}_{r['target']}"] = MetadataValue.float(
                 round(r["success_rate"], 4))
     models = {_backend_name(store, BASE), _backend_name(store, VIDEO_MODEL)}

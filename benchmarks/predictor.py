@@ -112,6 +112,12 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's initialisation, batches and "
                    "diffusion noise (the profile's predictor_training.seed; default 0): rerun with others to see how "
                    "much of a difference between two configurations is training noise")
+    p.add_argument("--snapshot-steps", default="", metavar="N,N,...",
+                   help="also save the policy at these training steps and run the same trials with each (a success "
+                        "curve from one training run), e.g. 1000,2000")
+    p.add_argument("--targets", default="both", choices=["both", "generated", "real"],
+                   help="closed-loop target keyframes: planner edits, the expert's real keyframes, or both (default "
+                        "both; real needs no planner in the store)")
     p.add_argument("--trials", type=int, default=20, help="closed-loop seeds (default 20; 0 skips)")
     p.add_argument("--eval-seed-base", type=int, default=None, help="first closed-loop reset seed (default: the "
                    "profile's eval_seed_base, 910000; use a block nothing was tuned on for a figure you report)")
@@ -166,7 +172,11 @@ def main() -> None:
         policy, pre, post = build_policy(settings, dataset.stats())
         cfg = PredictorTrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                                    ema_power=args.ema_power)
-        summary = train_predictor(policy, pre, dataset, args.variant, cfg, Path(args.out) / "checkpoints", log=print)
+        snapshot_steps = [int(n) for n in args.snapshot_steps.split(",") if n]
+        summary = train_predictor(policy, pre, dataset, args.variant, cfg, Path(args.out) / "checkpoints", log=print,
+                                  snapshot_steps=snapshot_steps,
+                                  on_snapshot=lambda n: save_predictor(Path(args.out) / f"step-{n:06d}", policy, pre,
+                                                                       post, settings))
         save_predictor(model_dir, policy, pre, post, settings)
         report.update(train_seconds=summary["seconds"], final_loss=float(np.mean(summary["losses"][-50:])),
                       chunks=len(dataset))
@@ -180,12 +190,20 @@ def main() -> None:
 
         seed_base = args.eval_seed_base if args.eval_seed_base is not None else load_profile().eval_seed_base
         report["eval_seeds"] = [seed_base, seed_base + args.trials - 1]
+        generated = args.targets != "real"
         t0 = time.perf_counter()
-        results = evaluate(args.task, 128, {"real": str(model_dir)}, [seed_base + i for i in range(args.trials)],
-                           lambda s: [TrialSpec("real", "generated"), TrialSpec("real", "real")]
-                           + ([TrialSpec("real", "generated", "feedback")] if args.feedback else []),
+        # the final policy is labelled "real" (whatever it trained on), its snapshots by their step
+        policies = {"real": str(model_dir)}
+        if args.out:
+            policies.update({d.name: str(d) for d in sorted(Path(args.out).glob("step-*")) if d.is_dir()})
+        results = evaluate(args.task, 128, policies, [seed_base + i for i in range(args.trials)],
+                           lambda s: [spec for v in policies for spec in
+                                      ([TrialSpec(v, "generated")] if generated else [])
+                                      + ([TrialSpec(v, "real")] if args.targets != "generated" else [])
+                                      + ([TrialSpec(v, "generated", "feedback")] if args.feedback else [])],
                            planner_dirs=(str(artifact_dir("planner_base", None, args.home)),
-                                         args.lora or str(artifact_dir("planner_lora", None, args.home))),
+                                         args.lora or str(artifact_dir("planner_lora", None, args.home)))
+                           if generated or args.feedback else None,
                            workers=args.workers, sampler=(args.sampler, args.sampler_steps),
                            retrieval_strength=args.retrieval_strength)
         report["closed_loop"] = success_table(results)

@@ -152,6 +152,9 @@ class SweetConfig(ConfigurableResource):
                               "the sweet_simulation pool's limit must allow as many)")
     eval_videos: int = Field(ge=0, default=2, description="trials per cell that write an MP4")
     eval_feedback: bool = Field(default=True, description="also run the Mix predictor with feedback replanning")
+    eval_scene_cues: bool = Field(default=True, description="also run the Mix predictor on generated targets planned "
+                                  "with cues computed from the scene's poses instead of the seed's expert path (what "
+                                  "a user without an expert has)")
     video_backend: str = Field(default="wan-tiny", description="video baseline backend, by registered name "
                                "(sweet_pipeline.backends.VIDEO_BACKENDS: wan-tiny, wan2.2-ti2v)")
     video_options: dict[str, Any] = Field(default={}, description="the video backend's own configuration fields "
@@ -254,7 +257,8 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "trained_predictor": ("device", "predictor", "predictor_training", "predictor_snapshot_steps",
                           "predictor_snapshot_variants"),
     "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_videos",
-                         "eval_feedback", "eval_curve_trials", "predictor_training", "episode_sources"),
+                         "eval_feedback", "eval_scene_cues", "eval_curve_trials", "predictor_training",
+                         "episode_sources"),
     "evaluation_report": ("predictor_tasks",),
 }
 

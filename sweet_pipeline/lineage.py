@@ -76,7 +76,9 @@ def find_row(report: dict, field_path: str, report_path: Path) -> dict:
 
     hits = [r for r in rows if all(matches(r, p) for p in parts)]
     if len(hits) > 1 and section == "success_rates":
-        hits = [r for r in hits if r.get("mode") == "one-shot"] or hits  # the headline mode unless named
+        # the headline cell unless named: one-shot, cues from the seed's expert path
+        hits = [r for r in hits if r.get("mode") == "one-shot"] or hits
+        hits = [r for r in hits if r.get("cues", "expert") == "expert"] or hits
     if len(hits) > 1 and section == "keyframe_metrics":
         hits = [r for r in hits if r.get("split") == "heldout"] or hits  # seen-scene rows unless unseen is named
     if not hits:

@@ -12,6 +12,8 @@ REPORT = {"keyframe_metrics": [
     "success_rates": [
     {"task": "lift", "variant": "mix", "target": "generated", "mode": "one-shot", "source": "closed_loop_eval[lift]"},
     {"task": "lift", "variant": "mix", "target": "generated", "mode": "feedback", "source": "closed_loop_eval[lift]"},
+    {"task": "lift", "variant": "mix", "target": "generated", "mode": "one-shot", "cues": "scene",
+     "source": "closed_loop_eval[lift]"},
     {"task": "lift", "variant": "real", "target": "generated", "mode": "one-shot", "source": "closed_loop_eval[lift]"}]}
 
 
@@ -22,6 +24,8 @@ def test_values_with_dots_and_suffixes_are_matched():
 
 def test_one_shot_is_the_default_mode_and_ambiguity_is_named():
     assert find_row(REPORT, "success_rates.lift.mix.generated", "r.json")["mode"] == "one-shot"
+    assert "cues" not in find_row(REPORT, "success_rates.lift.mix.generated", "r.json")  # the expert-cue row
+    assert find_row(REPORT, "success_rates.lift.mix.generated.scene", "r.json")["cues"] == "scene"
     assert find_row(REPORT, "success_rates.lift.mix.generated.feedback", "r.json")["mode"] == "feedback"
     with pytest.raises(InputError, match="rows match"):
         find_row(REPORT, "success_rates.lift.generated", "r.json")

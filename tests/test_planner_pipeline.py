@@ -87,9 +87,10 @@ def test_predictor_variants_and_closed_loop_table(pipeline):
     assert strip is not None and strip.shape[1] == 3 * 2 * size and strip.shape[0] % (2 * size) == 0
     eval_dir = store.path("closed_loop_eval", "lift")
     table = json.loads((eval_dir / "success_rates.json").read_text())
-    cells = {(r["variant"], r["target"], r["mode"]) for r in table}
-    assert cells == {(v, t, "one-shot") for v in ("real", "gen", "mix") for t in ("generated", "real")} | {
-        ("mix", "generated", "feedback")}
+    cells = {(r["variant"], r["target"], r["mode"], r["cues"]) for r in table}
+    # every Mix/generated cell also with cues from the scene: what a user without an expert gets
+    assert cells == {(v, t, "one-shot", "expert") for v in ("real", "gen", "mix") for t in ("generated", "real")} | {
+        ("mix", "generated", "feedback", "expert"), ("mix", "generated", "one-shot", "scene")}
     assert all(r["trials"] == 1 and 0 <= r["success_rate"] <= 1 for r in table)
     trials = json.loads((eval_dir / "trials.json").read_text())
     videos = [eval_dir / t["video"] for t in trials if t.get("video")]
@@ -144,7 +145,7 @@ def test_report_json_has_every_table_and_lineage(pipeline):
     seen = next(r for r in kf if (r["dataset"], r["method"], r["split"]) == ("robomimic-lift", "identity", "heldout"))
     assert drops[("robomimic-lift", "identity")]["ssim_seen"] == seen["ssim"]
     sr = report["success_rates"]
-    assert {(r["variant"], r["target"]) for r in sr if r["mode"] == "one-shot"} == {
+    assert {(r["variant"], r["target"]) for r in sr if r["mode"] == "one-shot" and r["cues"] == "expert"} == {
         (v, t) for v in ("real", "gen", "mix") for t in ("generated", "real")}
     assert all(set(r) >= {"task", "variant", "target", "trials", "successes", "success_rate", "endpoint_mse"}
                for r in sr)

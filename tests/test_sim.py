@@ -42,6 +42,11 @@ def test_pick_place_experts_succeed(task):
             episode, ok = run_expert(sim, seed)
             assert ok, f"{task} expert failed on seed {seed}"
             assert np.ptp(episode.gripper_command) == 2.0
+            # every subgoal of the demonstration fits the closed loop's budget for it, with slack
+            ends = [int(np.nonzero(episode.phases == sim.spec.phase_index(k.end_phase))[0].max()) + 1
+                    for k in sim.spec.keyframes]
+            lengths = np.diff([0, *ends])
+            assert (lengths <= 0.9 * np.asarray(sim.spec.step_budgets(scripted=True))).all(), (seed, lengths)
     finally:
         sim.close()
 

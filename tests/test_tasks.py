@@ -11,6 +11,10 @@ def test_specs_match_the_paper_horizons_and_texts():
                                      "Step2: Move the grasped red can to the target area on the right.")
     assert get_task_spec("lift").subgoal_step_budgets == (48, 48)
     assert get_task_spec("square").subgoal_step_budgets == (64, 64, 64)
+    # the scripted expert cannot carry a can across the bins in 64 steps: its trials get their own budgets
+    assert get_task_spec("can").step_budgets(scripted=True) == (96, 96, 32)
+    assert get_task_spec("can").step_budgets(scripted=False) == (64, 64, 64)
+    assert get_task_spec("lift").step_budgets(scripted=True) == (48, 48)
     assert task_for_env_name("NutAssemblySquare").name == "square"
 
 

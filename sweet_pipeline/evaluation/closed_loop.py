@@ -2,7 +2,9 @@
 
 Protocol (paper + release, our seeds): reset to the initial state of ``seed`` (or, for a robomimic
 source, the authors' protocol: reset, restore a held-out demo's first state), 10 zero-action
-warm-up steps, then the subgoals in order, each with the task spec's step budget; the predictor
+warm-up steps, then the subgoals in order, each with the task spec's step budget (the authors' for
+recorded demos; for the scripted ground truth its ``scripted_step_budgets`` where set, which fit
+what the expert can do); the predictor
 sees the current frame, proprioception and the current target keyframe and returns a chunk whose
 first ``n_action_steps`` actions are executed before it is asked again (receding horizon).
 Success = the env's own check at any step of the last subgoal. Endpoint error = squared distance
@@ -77,6 +79,7 @@ class TrialResult:
     plan_seconds: float
     expert_success: bool
     video: str | None = None
+    cues: str = "expert"  # where the plan's cues came from (CUE_SOURCES)
     extra: dict = field(default_factory=dict)
 
     @property
@@ -170,9 +173,10 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
     n_exec = policy.settings.n_action_steps
     n_obs = policy.settings.n_obs_steps
     success, success_step, errors, total = False, None, [], 0
-    last = len(spec.subgoal_step_budgets) - 1
+    budgets = spec.step_budgets(scripted=initial_state is None)
+    last = len(budgets) - 1
     used_goals = []
-    for m, budget in enumerate(spec.subgoal_step_budgets):
+    for m, budget in enumerate(budgets):
         goal = targets[m]
         if mode == "feedback" and m > 0:
             t0 = time.perf_counter()
@@ -205,7 +209,7 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
         writer.close()
     return TrialResult(spec.name, seed, target, mode, success, success_step, errors, total,
                        time.perf_counter() - t_start, plan_seconds, reference.expert_success,
-                       str(video) if video else None)
+                       str(video) if video else None, cues)
 
 
 # ---- many trials, one process per core ------------------------------------------------------------
@@ -214,12 +218,18 @@ _WORKER: dict = {}
 
 @dataclass
 class TrialSpec:
-    """One cell entry: predictor ``variant`` tracking ``target`` keyframes in ``mode``."""
+    """One cell entry: predictor ``variant`` tracking ``target`` keyframes in ``mode``, the plan's cues from
+    ``cues`` (the seed's expert path, or the scene's poses: what a user without an expert has)."""
 
     variant: str
     target: str
     mode: str = "one-shot"
     video: bool = False
+    cues: str = "expert"
+
+    def __post_init__(self) -> None:
+        if self.cues not in CUE_SOURCES:
+            raise ValueError(f"cues must be one of {CUE_SOURCES}; got {self.cues!r}")
 
 
 def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner_dirs: tuple[str, str] | None,
@@ -263,22 +273,23 @@ def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list
             reference = expert_reference(sim, seed, _WORKER["expert_noise"])
     except ValueError as err:  # the expert's run lacks a phase: no ground truth for this seed
         return [{"seed": seed, "excluded": f"no reference: {err}"}]
-    one_shot, plan_seconds = None, 0.0
-    if any(t.target == "generated" for t in trials):
+    one_shot, plan_seconds = {}, {}  # by cue source: one plan per seed, shared by the trials using it
+    for cues in dict.fromkeys(t.cues for t in trials if t.target == "generated"):
         t0 = time.perf_counter()
-        if demos is None:  # the first observation after warm-up is the expert run's frame 0: same seed, same state
-            first = reference.keyframes[0]
-        else:  # a demo's frame 0 precedes the warm-up: plan from the frame the trial starts from
-            warm_up(sim, seed, initial_state)
-            first = sim.render()
-        one_shot = plan_targets(planner, first, reference, seed=0)
-        plan_seconds = time.perf_counter() - t0
+        obs = warm_up(sim, seed, initial_state)
+        # the first observation after warm-up; for a seed it is the expert run's frame 0 (same state), while a
+        # demo's frame 0 precedes the warm-up
+        first = reference.keyframes[0] if demos is None else sim.render()
+        one_shot[cues] = plan_targets(planner, first, reference, seed=0, steps=cue_steps(sim, obs, reference, cues))
+        plan_seconds[cues] = time.perf_counter() - t0
     out = []
     for t in trials:
-        video = Path(video_dir) / f"{sim.spec.name}-{t.variant}-{t.target}-{t.mode}-{seed}.mp4" \
+        tag = "" if t.cues == "expert" else f"-{t.cues}-cues"
+        video = Path(video_dir) / f"{sim.spec.name}-{t.variant}-{t.target}-{t.mode}{tag}-{seed}.mp4" \
             if (t.video and video_dir) else None
         result = run_trial(sim, _WORKER["policies"][t.variant], seed, t.target, planner, t.mode, reference, video,
-                           plan=one_shot, plan_seconds=plan_seconds, initial_state=initial_state)
+                           plan=one_shot.get(t.cues), plan_seconds=plan_seconds.get(t.cues, 0.0),
+                           cues=t.cues, initial_state=initial_state)
         out.append({**result.to_json(), "variant": t.variant})
     return out
 
@@ -323,7 +334,8 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
 
 def _ordered(results: list[dict]) -> list[dict]:
     # one order whatever the worker count or completion order, so trials.json is reproducible
-    return sorted(results, key=lambda r: (r["seed"], r.get("variant", ""), r.get("target", ""), r.get("mode", "")))
+    return sorted(results, key=lambda r: (r["seed"], r.get("variant", ""), r.get("target", ""), r.get("mode", ""),
+                                          r.get("cues", "expert")))
 
 
 def reusable_results(previous: list[dict], seeds: list[int], trials_for_seed) -> tuple[list[dict], dict[int, list]]:
@@ -338,14 +350,15 @@ def reusable_results(previous: list[dict], seeds: list[int], trials_for_seed) ->
         if "excluded" in r:
             excluded[r["seed"]] = r
         else:
-            done[(r["seed"], r["variant"], r["target"], r["mode"], r.get("video") is not None)] = r
+            done[(r["seed"], r["variant"], r["target"], r["mode"], r.get("video") is not None,
+                  r.get("cues", "expert"))] = r
     reused, to_run = [], {}
     for seed in seeds:
         if seed in excluded:
             reused.append(excluded[seed])
             continue
         specs = trials_for_seed(seed)
-        hits = [done.get((seed, t.variant, t.target, t.mode, bool(t.video))) for t in specs]
+        hits = [done.get((seed, t.variant, t.target, t.mode, bool(t.video), t.cues)) for t in specs]
         reused += [h for h in hits if h is not None]
         missing = [t for t, h in zip(specs, hits) if h is None]
         if missing:

@@ -148,7 +148,8 @@ def line_plot(curves: dict[str, list[float]], title: str, xlabel: str, ylabel: s
 def bar_plot(rows: list[dict], title: str) -> bytes:
     """Success rate with Wilson 95 % intervals per (variant, target) cell of one task."""
     fig, ax = _axes()
-    labels = [f"{r['variant']}/{r['target'][0].upper()}" + ("+fb" if r.get("mode") == "feedback" else "") for r in rows]
+    labels = [f"{r['variant']}/{r['target'][0].upper()}" + ("+fb" if r.get("mode") == "feedback" else "")
+              + ("" if r.get("cues", "expert") == "expert" else f"+{r['cues']}") for r in rows]
     rates = np.array([100 * r["success_rate"] for r in rows])
     err = np.array([[100 * (r["success_rate"] - r["ci_low"]) for r in rows],
                     [100 * (r["ci_high"] - r["success_rate"]) for r in rows]])
@@ -288,14 +289,15 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
     rows = []
     for r in c.success_rates:
         paper = PAPER_TABLE2.get((r["task"], r["target"]))
-        one_shot = paper and r.get("mode") == "one-shot"
+        one_shot = paper and r.get("mode") == "one-shot" and r.get("cues", "expert") == "expert"
         paper_value = paper[("real", "gen", "mix").index(r["variant"])] if one_shot else None
-        rows.append([_fmt(r["task"]), _fmt(r["variant"]), _fmt(r["target"]), _fmt(r.get("mode")), _fmt(r["trials"]),
+        rows.append([_fmt(r["task"]), _fmt(r["variant"]), _fmt(r["target"]), _fmt(r.get("mode")),
+                     _fmt(r.get("cues", "expert")), _fmt(r["trials"]),
                      _fmt(r["successes"]), f"{100 * r['success_rate']:.1f}",
                      f"{100 * r['ci_low']:.1f} - {100 * r['ci_high']:.1f}",
                      _fmt(None if r.get("endpoint_mse") is None else 1e4 * r["endpoint_mse"], 2),
                      _fmt(paper_value, 1), _source(r.get("source"))])
-    parts.append(_table(["task", "predictor trained on", "target keyframes", "mode", "trials", "successes",
+    parts.append(_table(["task", "predictor trained on", "target keyframes", "mode", "cues", "trials", "successes",
                          "success %", "95% CI (Wilson)", "endpoint MSE (cm²)", "paper success %", "from"], rows,
                         "success-rates"))
     if not c.success_rates:

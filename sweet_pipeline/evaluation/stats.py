@@ -16,17 +16,18 @@ def wilson_interval(successes: int, trials: int, alpha: float = 0.05) -> tuple[f
 
 
 def success_table(results: list[dict]) -> list[dict]:
-    """One row per (task, variant, target, mode): trials, successes, rate, Wilson CI, endpoint MSE (m^2)."""
+    """One row per (task, variant, target, mode, cues): trials, successes, rate, Wilson CI, endpoint MSE (m^2)."""
     cells: dict[tuple, list[dict]] = {}
     for r in results:
         if "success" in r:
-            cells.setdefault((r["task"], r["variant"], r["target"], r["mode"]), []).append(r)
+            cells.setdefault((r["task"], r["variant"], r["target"], r["mode"], r.get("cues", "expert")), []).append(r)
     rows = []
-    for (task, variant, target, mode), rs in cells.items():
+    for (task, variant, target, mode, cues), rs in cells.items():
         n, k = len(rs), sum(bool(r["success"]) for r in rs)
         lo, hi = wilson_interval(k, n)
         endpoint = [r["endpoint_mse"] for r in rs if r.get("endpoint_mse") is not None]
-        rows.append({"task": task, "variant": variant, "target": target, "mode": mode, "trials": n, "successes": k,
+        rows.append({"task": task, "variant": variant, "target": target, "mode": mode, "cues": cues,
+                     "trials": n, "successes": k,
                      "success_rate": k / n, "ci_low": lo, "ci_high": hi,
                      "endpoint_mse": float(np.mean(endpoint)) if endpoint else None,
                      "seconds_per_trial": float(np.mean([r["seconds"] for r in rs]))})

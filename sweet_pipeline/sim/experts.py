@@ -189,6 +189,9 @@ class PickPlaceExpert(PhaseExpert):
     place_xy_tol: float = 0.008
     empty_grip: float = 0.005  # finger qpos below this after closing = nothing between the fingers
     retries: int = 0
+    # height above the grasp at which the lift hands over to the transport, which climbs the rest of the
+    # way while it moves; None = lift all the way to the carry height first
+    lift_clearance: float | None = None
 
     def grasp_point(self, obs: dict) -> np.ndarray:
         return obs[self.sim.spec.object_obs[0]].copy()
@@ -225,7 +228,11 @@ class PickPlaceExpert(PhaseExpert):
         carry_xy = eef[:2] + (place[:2] - self.object_xy(obs))
         if name == "lift":
             t = np.array([eef[0], eef[1], place[2] + self.carry_height])
-            return t, GRIPPER_CLOSED, eef[2] > t[2] - 0.015 or self.steps_in_phase > 60
+            if self.steps_in_phase == 0:
+                self.lift_start_z = float(eef[2])
+            high_enough = eef[2] > t[2] - 0.015 or (self.lift_clearance is not None
+                                                    and eef[2] > self.lift_start_z + self.lift_clearance)
+            return t, GRIPPER_CLOSED, high_enough or self.steps_in_phase > 60
         if name == "transport":
             t = np.array([carry_xy[0], carry_xy[1], place[2] + self.carry_height])
             err = np.linalg.norm(self.object_xy(obs) - place[:2])
@@ -259,8 +266,14 @@ class PickPlaceExpert(PhaseExpert):
 
 @dataclass
 class CanExpert(PickPlaceExpert):
+    """Full speed, climbing while it carries: at 0.6 and a vertical lift first the carry alone took
+    124 steps (mean) of the 64 the authors budget per subgoal; now 71, the can's ~0.7 m at OSC's top
+    speed (docs/BENCHMARKS.md)."""
+
     grasp_offset_z: float = 0.0
-    carry_height: float = 0.24  # clear the bins' walls with the can hanging below the fingers
+    max_speed: float = 1.0
+    lift_clearance: float | None = 0.05
+    carry_height: float = 0.20  # clear the bins' walls with the can hanging below the fingers (40/40 seeds)
     lower_height: float = 0.10
     place_xy_tol: float = 0.025  # the bin quadrant is ~10 cm wide; its centre is near the reach limit
 
@@ -277,6 +290,9 @@ class SquareExpert(PickPlaceExpert):
     grasp_offset_z: float = 0.0
     carry_height: float = 0.12
     lower_height: float = 0.0
+    # 0.8: subgoals of 61 / 72 steps (mean; p90 76 / 73) where 0.6 took 73 / 87, 29/30 seeds; 1.0 failed
+    # 3/30 (the yaw alignment overshoots)
+    max_speed: float = 0.8
 
     def _handle(self) -> np.ndarray:
         sim = self.sim.env.sim

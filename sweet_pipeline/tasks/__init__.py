@@ -36,6 +36,9 @@ class TaskSpec:
     max_expert_steps: int
     phases: tuple[str, ...]
     keyframes: tuple[KeyframeSpec, ...]
+    # budgets when the ground truth is the scripted expert (a seed's own run) rather than a recorded demo;
+    # empty = subgoal_step_budgets, the authors' (see specs.toml for why Can differs)
+    scripted_step_budgets: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.keyframes) != self.editing_horizon:
@@ -45,9 +48,16 @@ class TaskSpec:
             )
         if len(self.subgoal_step_budgets) != self.editing_horizon:
             raise ValueError(f"task {self.name!r}: one step budget per subgoal is required")
+        if self.scripted_step_budgets and len(self.scripted_step_budgets) != self.editing_horizon:
+            raise ValueError(f"task {self.name!r}: one scripted step budget per subgoal is required")
         for kf in self.keyframes:
             if kf.end_phase not in self.phases:
                 raise ValueError(f"task {self.name!r}: keyframe phase {kf.end_phase!r} not in phases")
+
+    def step_budgets(self, scripted: bool) -> tuple[int, ...]:
+        """Steps per subgoal in closed loop: the authors' budgets for trials from recorded demos, the
+        scripted budgets (where set) for trials whose ground truth is the scripted expert."""
+        return (self.scripted_step_budgets or self.subgoal_step_budgets) if scripted else self.subgoal_step_budgets
 
     def phase_index(self, phase: str) -> int:
         return self.phases.index(phase)
@@ -69,6 +79,7 @@ def _load_all() -> dict[str, TaskSpec]:
             keyframes=keyframes,
             object_obs=tuple(body.pop("object_obs")),
             subgoal_step_budgets=tuple(body.pop("subgoal_step_budgets")),
+            scripted_step_budgets=tuple(body.pop("scripted_step_budgets", ())),
             phases=tuple(body.pop("phases")),
             **body,
         )
