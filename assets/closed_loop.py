@@ -80,7 +80,7 @@ def success_curve(context, sweet_config: SweetConfig, store: ArtifactStore, task
              and r["target"] == "generated" and r["mode"] == "one-shot"]
     rows = []
     for name, group in [*((k, [r for r in results if r.get("variant") == k]) for k in snapshots),
-                        (f"step-{sweet_config.predictor_training.steps:06d}", final)]:
+                        (f"step-{sweet_config.predictor_training_for(task).steps:06d}", final)]:
         table = success_table(group)
         if not table:  # every seed excluded (the expert failed on it)
             continue

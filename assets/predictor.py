@@ -81,8 +81,8 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
     torch.set_num_threads(sweet_config.torch_threads)
     inputs = {f"{MIXED}[{task}]": store.data_version(MIXED, task)}
     episodes, annotations, edited, stride = load_training_set(store, task)
-    settings = sweet_config.predictor.build()
-    cfg = sweet_config.predictor_training.build()
+    settings = sweet_config.predictor_for(task)
+    cfg = sweet_config.predictor_training_for(task)
     dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
     pool = len(dataset.chunk_ids(variant)) if variant != "mix" else len(dataset)
     context.log.info(f"{task}/{variant}: {len(dataset)} chunks, {len(dataset.edited_chunks)} with an edited goal; "

@@ -133,6 +133,11 @@ class SweetConfig(ConfigurableResource):
     predictor: PredictorSection = Field(default=PredictorSection(), description=PredictorSection.__doc__)
     predictor_training: PredictorTrainingSection = Field(default=PredictorTrainingSection(),
                                                          description=PredictorTrainingSection.__doc__)
+    task_predictor: dict[str, dict[str, Any]] = Field(
+        default={}, description="per-task overrides of the predictor section, field by field, e.g. can = "
+        "{ image_size = 128 } (Can's grasp needs finer depth than Lift's)")
+    task_predictor_training: dict[str, dict[str, Any]] = Field(
+        default={}, description="per-task overrides of the predictor_training section, e.g. can = { steps = 2500 }")
     chunk_stride: int = Field(ge=1, default=8, description="window stride of training chunks inside keyframe intervals")
     predictor_tasks: list[str] = Field(default=["lift"], description="tasks the predictor stage (training and "
                                        "closed-loop evaluation) runs on")
@@ -199,6 +204,14 @@ class SweetConfig(ConfigurableResource):
 
         return SourceSpec.from_config(task, self.episode_sources.get(task))
 
+    def predictor_for(self, task: str):
+        """The task's ``PredictorSettings``: the predictor section with ``task_predictor[task]`` over it."""
+        return _with_overrides(self.predictor, self.task_predictor, task, "task_predictor")
+
+    def predictor_training_for(self, task: str):
+        """The task's ``PredictorTrainConfig``: predictor_training with ``task_predictor_training[task]``."""
+        return _with_overrides(self.predictor_training, self.task_predictor_training, task, "task_predictor_training")
+
     def episodes_for(self, task: str) -> int:
         """Training demonstrations kept for ``task``."""
         return self.task_episodes.get(task, self.episodes_per_task)
@@ -254,11 +267,11 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "video_baseline": ("device", "planner_seed", "lpips_weights", "video_latency_plans"),
     "filtered_edits": ("edit_filter",),
     "mixed_dataset": ("chunk_stride", "edited_goal_sources"),
-    "trained_predictor": ("device", "predictor", "predictor_training", "predictor_snapshot_steps",
-                          "predictor_snapshot_variants"),
+    "trained_predictor": ("device", "predictor", "predictor_training", "task_predictor", "task_predictor_training",
+                          "predictor_snapshot_steps", "predictor_snapshot_variants"),
     "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_videos",
                          "eval_feedback", "eval_scene_cues", "eval_curve_trials", "predictor_training",
-                         "episode_sources"),
+                         "task_predictor_training", "episode_sources"),
     "evaluation_report": ("predictor_tasks",),
 }
 
@@ -267,6 +280,18 @@ def settings_of(asset: str) -> tuple[str, ...]:
     if asset not in ASSET_SETTINGS:
         raise KeyError(f"asset {asset!r} declares no settings in resources.config.ASSET_SETTINGS")
     return ASSET_SETTINGS[asset]
+
+
+def _with_overrides(section, overrides: dict[str, dict[str, Any]], task: str, name: str):
+    cls = section.library_class
+    values = {**section.model_dump(), **overrides.get(task, {})}
+    unknown = sorted(set(overrides.get(task, {})) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"{name}.{task}: unknown field(s) {unknown} (fields of {cls.__name__})")
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}.{task}: {err}") from None
 
 
 class SettingsView:
@@ -409,3 +434,12 @@ def check_sources(config: SweetConfig, profile: str) -> None:
             config.source_for(task)
         except InputError as err:
             raise ValueError(f"profile {profile!r}: {err}") from None
+    # per-task predictor overrides build (names and bounds checked) when the profile loads, not mid-run
+    for name in ("task_predictor", "task_predictor_training"):
+        for task in getattr(config, name):
+            if task not in TASK_NAMES:
+                raise ValueError(f"profile {profile!r}: {name}.{task}: not a task ({', '.join(TASK_NAMES)})")
+            try:
+                getattr(config, name.replace("task_", "") + "_for")(task)
+            except ValueError as err:
+                raise ValueError(f"profile {profile!r}: {err}") from None

@@ -106,3 +106,18 @@ def test_a_bad_executor_setting_names_the_file_it_came_from(tmp_path, monkeypatc
     bad.write_text('executor = {kind = "slurm"}\n')
     with pytest.raises(ValueError, match=rf"SWEET_CONFIG={bad}: setting executor.kind = 'slurm'"):
         load_profile("tiny")
+
+
+def test_a_task_overrides_predictor_fields_and_a_bad_override_is_named_at_load():
+    cfg = load_profile("cpu", {"task_predictor": {"can": {"image_size": 128}},
+                               "task_predictor_training": {"can": {"steps": 2500}}})
+    assert cfg.predictor_for("can").image_size == 128 and cfg.predictor_for("lift").image_size == 64
+    assert cfg.predictor_for("can").crop_ratio == 1.0  # the rest of the section is the profile's
+    assert cfg.predictor_training_for("can").steps == 2500 and cfg.predictor_training_for("lift").steps == 1000
+    assert cfg.settings_hash("trained_predictor") != load_profile("cpu").settings_hash("trained_predictor")
+    with pytest.raises(ValueError, match=r"task_predictor\.can: unknown field\(s\) \['size'\]"):
+        load_profile("cpu", {"task_predictor": {"can": {"size": 128}}})
+    with pytest.raises(ValueError, match=r"task_predictor_training\.can: .*steps"):
+        load_profile("cpu", {"task_predictor_training": {"can": {"steps": 0}}})
+    with pytest.raises(ValueError, match=r"task_predictor\.stack: not a task"):
+        load_profile("cpu", {"task_predictor": {"stack": {"image_size": 96}}})

@@ -322,3 +322,36 @@ def test_reusable_results_answer_the_same_trials_and_leave_the_rest():
         2: [("mix", "generated"), ("real", "real")], 4: [("mix", "generated"), ("real", "real")]}
     merged = merge_results(reused, [{"seed": 0, "variant": "mix", "target": "real", "mode": "one-shot"}])
     assert [r["seed"] for r in merged] == [0, 1, 1, 3]
+
+
+@pytest.mark.parametrize("task", ["can", "square"])
+def test_a_tiny_pick_and_place_predictor_runs_the_loop(task, tmp_path):
+    """Can and Square through the same path as Lift: one expert demo, a few training steps, one trial
+    through ``evaluate`` with the scripted budgets (the expert's subgoals fit them; the authors' 64 do not)."""
+    from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.sim.rollout import render_episode, run_expert
+    from sweet_pipeline.tasks import get_task_spec
+
+    sim = make_env(get_task_spec(task), 64)
+    try:
+        episode, ok = run_expert(sim, 1000)
+        assert ok
+        render_episode(sim, episode)
+        annotation = annotate_from_phases(sim.spec, episode, 0, sim.camera_matrix(), sim.image_size)
+    finally:
+        sim.close()
+    data = GoalChunkDataset([episode], [annotation], TINY, stride=8)
+    assert {c.step for c in data.chunks} == {1, 2, 3}
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(TINY, data.stats())
+    train_predictor(policy, pre, data, "real", PredictorTrainConfig(steps=2, batch_size=4), tmp_path / "ckpt",
+                    progress=False)
+    save_predictor(tmp_path / "policy", policy, pre, post, TINY)
+    results = evaluate(task, 64, {"real": str(tmp_path / "policy")}, [900_002], lambda s: [TrialSpec("real", "real")],
+                       workers=1)
+    (result,) = results
+    budgets = get_task_spec(task).step_budgets(scripted=True)
+    assert result["task"] == task and result["cues"] == "expert" and result["expert_success"]
+    assert len(result["endpoint_sq_errors"]) == 2 and result["steps"] <= sum(budgets)
+    assert result["steps"] == sum(budgets) or result["success"]
