@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from sweet_pipeline.data.schema import EpisodeFormatError
+from sweet_pipeline.keyframes.annotate import keyframes_from_phases
 from sweet_pipeline.sim import experts
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.sim.rollout import run_expert, warm_up
@@ -28,12 +30,6 @@ from sweet_pipeline.tasks import get_task_spec
 
 def _value(text: str):
     return None if text.lower() == "none" else json.loads(text)
-
-
-def subgoal_lengths(spec, phases: np.ndarray) -> np.ndarray:
-    """Steps of each subgoal k_{m-1} -> k_m of one demonstration (k_m = last frame of its end phase)."""
-    ends = [int(np.nonzero(phases == spec.phase_index(k.end_phase))[0].max()) + 1 for k in spec.keyframes]
-    return np.diff([0, *ends])
 
 
 def main() -> None:
@@ -79,9 +75,9 @@ def main() -> None:
         successes += ok
         total.append(len(episode))
         per_phase.append(np.bincount(episode.phases, minlength=len(spec.phases)))
-        try:
-            lengths.append(subgoal_lengths(spec, episode.phases))
-        except ValueError:  # a phase never reached (a failed run)
+        try:  # steps of each subgoal k_{m-1} -> k_m, as the closed loop counts them
+            lengths.append(np.diff(keyframes_from_phases(spec, episode.phases, "expert", seed)))
+        except EpisodeFormatError:  # a phase never reached (a failed run)
             pass
     lengths = np.array(lengths)
     print(json.dumps({

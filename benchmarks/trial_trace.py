@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sweet_pipeline.evaluation.closed_loop import _state, expert_reference
+from sweet_pipeline.evaluation.closed_loop import expert_reference, proprioception
 from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.sim.rollout import warm_up
@@ -42,7 +42,7 @@ def main() -> None:
     print(json.dumps({"expert_grasp_eef": reference.keyframe_eef[1].round(3).tolist()}))
     budget = spec.step_budgets(scripted=True)[0]
     for step in range(0, budget, policy.settings.n_action_steps):
-        chunk = policy.predict_chunk(frame[None], _state(obs, sim)[None], goal, generator)
+        chunk = policy.predict_chunk(frame[None], proprioception(obs, sim)[None], goal, generator)
         for action in chunk:
             obs = sim.step(action)
         frame = sim.render()

@@ -435,11 +435,12 @@ def check_sources(config: SweetConfig, profile: str) -> None:
         except InputError as err:
             raise ValueError(f"profile {profile!r}: {err}") from None
     # per-task predictor overrides build (names and bounds checked) when the profile loads, not mid-run
-    for name in ("task_predictor", "task_predictor_training"):
+    for name, build in (("task_predictor", config.predictor_for),
+                        ("task_predictor_training", config.predictor_training_for)):
         for task in getattr(config, name):
             if task not in TASK_NAMES:
                 raise ValueError(f"profile {profile!r}: {name}.{task}: not a task ({', '.join(TASK_NAMES)})")
             try:
-                getattr(config, name.replace("task_", "") + "_for")(task)
+                build(task)
             except ValueError as err:
                 raise ValueError(f"profile {profile!r}: {err}") from None

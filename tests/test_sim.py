@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from sweet_pipeline.keyframes.annotate import keyframes_from_phases
 from sweet_pipeline.sim.env import make_env, project_points
 from sweet_pipeline.sim.rollout import run_expert, warm_up
 from sweet_pipeline.tasks import get_task_spec
@@ -43,9 +44,7 @@ def test_pick_place_experts_succeed(task):
             assert ok, f"{task} expert failed on seed {seed}"
             assert np.ptp(episode.gripper_command) == 2.0
             # every subgoal of the demonstration fits the closed loop's budget for it, with slack
-            ends = [int(np.nonzero(episode.phases == sim.spec.phase_index(k.end_phase))[0].max()) + 1
-                    for k in sim.spec.keyframes]
-            lengths = np.diff([0, *ends])
+            lengths = np.diff(keyframes_from_phases(sim.spec, episode.phases, "expert", seed))
             assert (lengths <= 0.9 * np.asarray(sim.spec.step_budgets(scripted=True))).all(), (seed, lengths)
     finally:
         sim.close()

@@ -109,7 +109,8 @@ class _Video:
         self.writer.release()
 
 
-def _state(obs: dict, sim: SimEnv) -> np.ndarray:
+def proprioception(obs: dict, sim: SimEnv) -> np.ndarray:
+    """The predictor's state input from a live observation: eef position, quaternion, gripper qpos."""
     o = observation_arrays(sim, obs)
     return np.concatenate([o["eef_pos"], o["eef_quat"], o["gripper_qpos"]]).astype(np.float32)
 
@@ -184,7 +185,7 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
                                 sample_seed + m)
             plan_seconds += time.perf_counter() - t0
         used_goals.append(goal)
-        history_f, history_s = [frame] * n_obs, [_state(obs, sim)] * n_obs
+        history_f, history_s = [frame] * n_obs, [proprioception(obs, sim)] * n_obs
         t = 0
         while t < budget and not success:
             chunk = policy.predict_chunk(np.stack(history_f[-n_obs:]), np.stack(history_s[-n_obs:]), goal, gen)
@@ -199,7 +200,7 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
                     if writer:
                         writer.add(frame, goal, f"subgoal {m + 1}/{last + 1}")
                     history_f.append(frame)
-                    history_s.append(_state(obs, sim))
+                    history_s.append(proprioception(obs, sim))
                 if m == last and sim.success():
                     success, success_step = True, total
                     break
@@ -274,14 +275,21 @@ def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list
     except ValueError as err:  # the expert's run lacks a phase: no ground truth for this seed
         return [{"seed": seed, "excluded": f"no reference: {err}"}]
     one_shot, plan_seconds = {}, {}  # by cue source: one plan per seed, shared by the trials using it
-    for cues in dict.fromkeys(t.cues for t in trials if t.target == "generated"):
+    cue_sources = list(dict.fromkeys(t.cues for t in trials if t.target == "generated"))
+    if cue_sources:
         t0 = time.perf_counter()
-        obs = warm_up(sim, seed, initial_state)
+        obs = None  # expert and language-only cues need no observation; scene cues and a demo's first frame do
+        if demos is not None or "scene" in cue_sources:
+            obs = warm_up(sim, seed, initial_state)
         # the first observation after warm-up; for a seed it is the expert run's frame 0 (same state), while a
         # demo's frame 0 precedes the warm-up
         first = reference.keyframes[0] if demos is None else sim.render()
-        one_shot[cues] = plan_targets(planner, first, reference, seed=0, steps=cue_steps(sim, obs, reference, cues))
-        plan_seconds[cues] = time.perf_counter() - t0
+        setup_seconds = time.perf_counter() - t0
+        for cues in cue_sources:
+            t0 = time.perf_counter()
+            one_shot[cues] = plan_targets(planner, first, reference, seed=0,
+                                          steps=cue_steps(sim, obs, reference, cues))
+            plan_seconds[cues] = setup_seconds + time.perf_counter() - t0
     out = []
     for t in trials:
         tag = "" if t.cues == "expert" else f"-{t.cues}-cues"
@@ -341,7 +349,8 @@ def _ordered(results: list[dict]) -> list[dict]:
 def reusable_results(previous: list[dict], seeds: list[int], trials_for_seed) -> tuple[list[dict], dict[int, list]]:
     """Split a trial plan into what ``previous`` results (of an evaluation with the same predictors, planner,
     protocol and code) already answer and what still has to run: (reused results, {seed: [TrialSpec] to
-    run}). A trial is answered by a result of the same seed, variant, target, mode and video flag; a seed
+    run}). A trial is answered by a result of the same seed, variant, target, mode, video flag and cue source
+    (results from before cue sources were recorded count as expert cues); a seed
     the previous evaluation excluded (its expert reference failed, which is seeded) stays excluded. So
     more trials, another seed block that overlaps this one, or a cell added to the plan run only what is
     new."""

@@ -290,7 +290,7 @@ class SquareExpert(PickPlaceExpert):
     grasp_offset_z: float = 0.0
     carry_height: float = 0.12
     lower_height: float = 0.0
-    # 0.8: subgoals of 61 / 72 steps (mean; p90 76 / 73) where 0.6 took 73 / 87, 29/30 seeds; 1.0 failed
+    # 0.8: subgoals of 60 / 72 steps (mean; p90 75 / 73) where 0.6 took 65 / 86, 29/30 seeds; 1.0 failed
     # 3/30 (the yaw alignment overshoots)
     max_speed: float = 0.8
 
