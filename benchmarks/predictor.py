@@ -92,6 +92,9 @@ def main() -> None:
                    help="also run generated targets in feedback mode (replan each keyframe from the actual frame)")
     p.add_argument("--goal-resolution", type=int, default=0,
                    help="low-pass goal keyframes to this side before the goal encoder (default 0: full detail)")
+    p.add_argument("--backbone-stages", type=int, default=4,
+                   help="ResNet stages kept in each image encoder (default 4: lerobot's whole ResNet-18; "
+                   "3 drops layer4)")
     p.add_argument("--stride", type=int, default=1, help="chunk window stride for --variant real (default 1)")
     p.add_argument("--variant", default="real", choices=["real", "gen", "mix"],
                    help="goal variant to train on (gen/mix: the materialised mixed_dataset; default real)")
@@ -155,7 +158,7 @@ def main() -> None:
     report = {"args": vars(args)}
     if not args.predictor and not args.evaluate_only:
         settings = PredictorSettings(image_size=args.image_size, crop_ratio=args.crop_ratio,
-                                     goal_resolution=args.goal_resolution,
+                                     goal_resolution=args.goal_resolution, backbone_stages=args.backbone_stages,
                                      n_obs_steps=args.n_obs_steps,
                                      prediction_type=args.prediction_type)
         if args.variant == "real":

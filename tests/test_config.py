@@ -43,7 +43,12 @@ def test_a_profile_inherits_another_and_overrides_sizes_field_by_field():
     assert full.profile == "cpu-full" and full.predictor_training.steps == 2000 and full.episodes_per_task == 24
     # what cpu-full does not write is cpu's, sections field by field
     assert full.predictor_training.lr == cpu.predictor_training.lr == 1e-3
-    assert full.predictor.build() == cpu.predictor.build() and full.task_episodes == cpu.task_episodes
+    # cpu-full writes one predictor field (the whole backbone) and inherits the others
+    from dataclasses import replace
+
+    assert full.predictor.build().backbone_stages == 4 and cpu.predictor.build().backbone_stages == 3
+    assert full.predictor.build() == replace(cpu.predictor.build(), backbone_stages=4)
+    assert full.task_episodes == cpu.task_episodes
     assert full.settings_hash("trained_predictor") != cpu.settings_hash("trained_predictor")
 
 

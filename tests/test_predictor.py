@@ -194,6 +194,38 @@ def test_lerobot_save_load_and_samplers(dataset, tmp_path, lift_episodes):
         GoalPolicy.from_pretrained(tmp_path)
 
 
+def test_a_cut_backbone_has_a_finer_map_and_round_trips(dataset, tmp_path, lift_episodes):
+    from dataclasses import replace
+
+    cut = replace(TINY, backbone_stages=3)
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(cut, dataset.stats())
+    for encoder in policy.diffusion.rgb_encoder:
+        # 32 px: layer3 leaves 2 x 2 at 256 channels where layer4 left 1 x 1 at 512
+        assert encoder.pool._in_c == 256 and encoder.pool._in_h == encoder.pool._in_w == 2
+    full, _, _ = build_policy(TINY, dataset.stats())
+    assert sum(p.numel() for p in policy.parameters()) < sum(p.numel() for p in full.parameters()) / 2
+    save_predictor(tmp_path / "cut", policy, pre, post, cut)
+    loaded = GoalPolicy.from_pretrained(tmp_path / "cut")
+    assert loaded.settings.backbone_stages == 3
+    ep = lift_episodes[0]
+    args = (ep.images[:1], ep.state[:1], ep.images[30])
+    a = GoalPolicy(policy, pre, post, cut).predict_chunk(*args, generator=torch.Generator().manual_seed(1))
+    b = loaded.predict_chunk(*args, generator=torch.Generator().manual_seed(1))
+    assert np.allclose(a, b, atol=1e-5)
+    # the same weights under settings that claim the whole backbone are refused, not half loaded
+    import json
+
+    settings_file = tmp_path / "cut" / "sweet_predictor.json"
+    raw = json.loads(settings_file.read_text())
+    raw["settings"]["backbone_stages"] = 4
+    settings_file.write_text(json.dumps(raw))
+    with pytest.raises(Exception, match="size mismatch|Missing key|Unexpected key"):
+        GoalPolicy.from_pretrained(tmp_path / "cut")
+    with pytest.raises(ValueError, match="from a ResNet only"):
+        replace(TINY, backbone_stages=3, vision_backbone="efficientnet_b0")
+
+
 def test_one_closed_loop_trial(dataset, lift_sim, tmp_path):
     import cv2
 

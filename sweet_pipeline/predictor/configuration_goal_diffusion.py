@@ -29,6 +29,10 @@ class PredictorSettings:
     goal_resolution: int = setting(0, "low-pass goal keyframes to this side (area-downsampled, then bilinear "
                                    "back to image_size) before the goal encoder; 0 = full detail", ge=0)
     vision_backbone: str = setting("resnet18", "torchvision backbone of each image encoder (from scratch)")
+    # At 64 px ResNet-18's last stage sees a 2 x 2 map: the spatial softmax then has four places to put a
+    # keypoint, and that stage costs ~45 % of a training step at ~8 GFLOP/s (docs/BENCHMARKS.md).
+    backbone_stages: int = setting(4, "residual stages of the ResNet backbone kept (4 = lerobot's whole "
+                                   "backbone, 3 drops layer4: a feature map twice as fine, fewer FLOPs)", ge=1, le=4)
     spatial_softmax_num_keypoints: int = setting(32, "keypoints of each encoder's spatial softmax", ge=1)
     down_dims: tuple[int, ...] = setting((64, 128, 256), "U-Net widths", ge=1)
     diffusion_step_embed_dim: int = setting(64, "diffusion-step embedding width", ge=1)
@@ -46,6 +50,9 @@ class PredictorSettings:
     def __post_init__(self) -> None:
         self.down_dims = tuple(self.down_dims)
         check_settings(self)
+        if self.backbone_stages < 4 and not self.vision_backbone.startswith("resnet"):
+            raise ValueError(f"backbone_stages = {self.backbone_stages}: stages can be cut from a ResNet only, "
+                             f"not {self.vision_backbone!r}")
         named = sorted(set(self.extra) & {f.name for f in fields(self)})
         if named:
             raise ValueError(f"extra names {named}: set them as settings of their own")

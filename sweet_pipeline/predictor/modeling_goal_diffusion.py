@@ -42,9 +42,31 @@ def build_policy(settings: PredictorSettings, stats: dict[str, dict[str, torch.T
     # proprioception by mean/std: the eef quaternion barely varies in the demos, and min/max would
     # blow a small deviation at test time up to a large input
     config.normalization_mapping = {**config.normalization_mapping, "STATE": NormalizationMode.MEAN_STD}
-    policy = DiffusionPolicy(config).to(device)
+    policy = DiffusionPolicy(config)
+    cut_backbone(policy, settings)
     pre, post = make_diffusion_pre_post_processors(config, dataset_stats=stats)
-    return policy, pre, post
+    return policy.to(device), pre, post
+
+
+def cut_backbone(policy, settings: PredictorSettings) -> None:
+    """Keep the first ``settings.backbone_stages`` residual stages of each image encoder's ResNet and
+    size its spatial softmax to the finer map that stage leaves; nothing happens at 4 (lerobot's own).
+
+    lerobot's encoder is conv1 .. maxpool followed by layer1 .. layer4 (``children()[:-2]`` of the
+    torchvision model), so the cut drops the last ``4 - backbone_stages`` modules."""
+    from lerobot.policies.diffusion.modeling_diffusion import SpatialSoftmax
+    from lerobot.policies.utils import get_output_shape
+
+    drop = 4 - settings.backbone_stages
+    if drop == 0:
+        return
+    encoders = policy.diffusion.rgb_encoder
+    for encoder in encoders if isinstance(encoders, torch.nn.ModuleList) else [encoders]:
+        encoder.backbone = encoder.backbone[:-drop]
+        # the side lerobot's own dry run sizes the pool at: resize, then crop
+        side = policy.config.crop_shape or policy.config.resize_shape or (settings.image_size,) * 2
+        feature_map = get_output_shape(encoder.backbone, (1, 3, *side))[1:]
+        encoder.pool = SpatialSoftmax(feature_map, num_kp=settings.spatial_softmax_num_keypoints)
 
 
 def _make_ema(params: dict[str, torch.nn.Parameter], cfg: PredictorTrainConfig, checkpoint: Path, start: int):
@@ -199,7 +221,17 @@ class GoalPolicy:
                 raise FileNotFoundError(f"{directory}: not a saved predictor (missing {name})")
         settings = read_settings(directory / SETTINGS_FILE)
         with reading(directory / "config.json", "lerobot DiffusionPolicy config + weights"):
-            policy = DiffusionPolicy.from_pretrained(str(directory), local_files_only=True)
+            if settings.backbone_stages == 4:
+                policy = DiffusionPolicy.from_pretrained(str(directory), local_files_only=True, strict=True)
+            else:
+                # lerobot's own loading, with the encoders cut before the weights go in
+                from lerobot.configs.policies import PreTrainedConfig
+
+                config = PreTrainedConfig.from_pretrained(str(directory), local_files_only=True)
+                policy = DiffusionPolicy(config)
+                cut_backbone(policy, settings)
+                policy = DiffusionPolicy._load_as_safetensor(policy, str(directory / "model.safetensors"),
+                                                             config.device, strict=True).eval()
         overrides = None
         if device and device != policy.config.device:
             policy.config.device = device
