@@ -30,7 +30,7 @@ class PredictorSettings:
                                    "back to image_size) before the goal encoder; 0 = full detail", ge=0)
     vision_backbone: str = setting("resnet18", "torchvision backbone of each image encoder (from scratch)")
     # At 64 px ResNet-18's last stage sees a 2 x 2 map: the spatial softmax then has four places to put a
-    # keypoint, and that stage costs ~45 % of a training step at ~8 GFLOP/s (docs/BENCHMARKS.md).
+    # keypoint, and that stage costs ~40 % of a training step at ~8 GFLOP/s (docs/BENCHMARKS.md).
     backbone_stages: int = setting(4, "residual stages of the ResNet backbone kept (4 = lerobot's whole "
                                    "backbone, 3 drops layer4: a feature map twice as fine, fewer FLOPs)", ge=1, le=4)
     spatial_softmax_num_keypoints: int = setting(32, "keypoints of each encoder's spatial softmax", ge=1)
