@@ -220,7 +220,10 @@ def test_a_cut_backbone_has_a_finer_map_and_round_trips(dataset, tmp_path, lift_
     raw = json.loads(settings_file.read_text())
     raw["settings"]["backbone_stages"] = 4
     settings_file.write_text(json.dumps(raw))
-    with pytest.raises(Exception, match="size mismatch|Missing key|Unexpected key"):
+    from sweet_pipeline.errors import InputError
+
+    mismatch = r"(?s)model\.safetensors.*do not fit.*(size mismatch|Missing key|Unexpected key)"
+    with pytest.raises(InputError, match=mismatch):
         GoalPolicy.from_pretrained(tmp_path / "cut")
     with pytest.raises(ValueError, match="from a ResNet only"):
         replace(TINY, backbone_stages=3, vision_backbone="efficientnet_b0")

@@ -60,11 +60,11 @@ def cut_backbone(policy, settings: PredictorSettings) -> None:
     drop = 4 - settings.backbone_stages
     if drop == 0:
         return
+    # the side lerobot's own dry run sizes the pool at: resize, then crop
+    side = policy.config.crop_shape or policy.config.resize_shape or (settings.image_size,) * 2
     encoders = policy.diffusion.rgb_encoder
     for encoder in encoders if isinstance(encoders, torch.nn.ModuleList) else [encoders]:
         encoder.backbone = encoder.backbone[:-drop]
-        # the side lerobot's own dry run sizes the pool at: resize, then crop
-        side = policy.config.crop_shape or policy.config.resize_shape or (settings.image_size,) * 2
         feature_map = get_output_shape(encoder.backbone, (1, 3, *side))[1:]
         encoder.pool = SpatialSoftmax(feature_map, num_kp=settings.spatial_softmax_num_keypoints)
 
@@ -211,6 +211,7 @@ class GoalPolicy:
     @classmethod
     def from_pretrained(cls, directory: Path, device: str | None = None) -> GoalPolicy:
         """A saved predictor; ``device`` moves it (and its preprocessor's device step) from where it trained."""
+        from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
         from lerobot.processor import PolicyProcessorPipeline
         from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
@@ -221,17 +222,18 @@ class GoalPolicy:
                 raise FileNotFoundError(f"{directory}: not a saved predictor (missing {name})")
         settings = read_settings(directory / SETTINGS_FILE)
         with reading(directory / "config.json", "lerobot DiffusionPolicy config + weights"):
-            if settings.backbone_stages == 4:
-                policy = DiffusionPolicy.from_pretrained(str(directory), local_files_only=True, strict=True)
-            else:
-                # lerobot's own loading, with the encoders cut before the weights go in
-                from lerobot.configs.policies import PreTrainedConfig
-
-                config = PreTrainedConfig.from_pretrained(str(directory), local_files_only=True)
-                policy = DiffusionPolicy(config)
-                cut_backbone(policy, settings)
-                policy = DiffusionPolicy._load_as_safetensor(policy, str(directory / "model.safetensors"),
-                                                             config.device, strict=True).eval()
+            # lerobot's from_pretrained, step by step, so the encoders are cut (when the settings say so)
+            # before the weights go in; strict, so weights of another shape are an error, not half a model
+            config = PreTrainedConfig.from_pretrained(str(directory), local_files_only=True)
+            policy = DiffusionPolicy(config)
+            cut_backbone(policy, settings)
+            weights = directory / "model.safetensors"
+            try:
+                policy = DiffusionPolicy._load_as_safetensor(policy, str(weights), config.device, strict=True)
+            except RuntimeError as exc:  # torch's state-dict mismatch: names the tensors, not the file
+                raise InputError(weights, f"weights do not fit the model that config.json and {SETTINGS_FILE} "
+                                 f"describe ({str(exc).strip()[:600]})") from exc
+            policy = policy.to(config.device).eval()
         overrides = None
         if device and device != policy.config.device:
             policy.config.device = device
