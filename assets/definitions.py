@@ -16,9 +16,10 @@ from dagster import (
 
 from assets.annotations import keyframe_annotations
 from assets.arrow_frames import arrow_frames
-from assets.closed_loop import closed_loop_eval
+from assets.closed_loop import closed_loop_asset, closed_loop_eval
 from assets.cue_control import cue_controllability
 from assets.episodes import raw_episodes
+from assets.evaluation_plans import evaluation_plans
 from assets.filtered_edits import filter_keeps_true_keyframes, filtered_edits
 from assets.mixed_dataset import mixed_dataset
 from assets.planner import edited_targets, planner_base, planner_lora, task_state_probe
@@ -34,7 +35,7 @@ from resources.partitions import task_partitions
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
 ALL_ASSETS = [imported_recordings, *DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets,
               cue_controllability, video_baseline, filtered_edits, mixed_dataset, trained_predictor,
-              closed_loop_eval, evaluation_report]
+              evaluation_plans, closed_loop_eval, evaluation_report]
 ASSET_CHECKS = [filter_keeps_true_keyframes]
 
 # Per-task stages run per partition; the planner learns from every task at once, so it is one
@@ -62,9 +63,14 @@ predictor_job = define_asset_job(
     "sweet_predictor", selection=AssetSelection.assets(trained_predictor), partitions_def=predictor_partitions,
     description="One goal-conditioned predictor for one (task, variant) partition.",
 )
+evaluation_plans_job = define_asset_job(
+    "sweet_evaluation_plans", selection=AssetSelection.assets(evaluation_plans), partitions_def=task_partitions,
+    description="The closed loop's shared inputs for one task partition: each seed's ground truth and one-shot plans.",
+)
+# partitioned like closed_loop_eval: task x (variant, seed block), the blocks the profile's eval_trials make
 evaluation_job = define_asset_job(
-    "sweet_evaluation", selection=AssetSelection.assets(closed_loop_eval), partitions_def=task_partitions,
-    description="Closed-loop trials (Table 2) for one task partition.",
+    "sweet_evaluation", selection=AssetSelection.assets(closed_loop_eval),
+    description="Closed-loop trials (Table 2) of one predictor variant on one seed block of one task.",
 )
 report_job = define_asset_job(
     "sweet_report", selection=AssetSelection.assets(evaluation_report),
@@ -118,7 +124,7 @@ def automation_condition(asset: str, config: SweetConfig) -> AutomationCondition
 
     if asset in NOT_AUTOMATED:
         return None
-    if asset in ("trained_predictor", "closed_loop_eval") and set(config.predictor_tasks) != set(
+    if asset in ("trained_predictor", "evaluation_plans", "closed_loop_eval") and set(config.predictor_tasks) != set(
             tasks.get_partition_keys()):
         return None
     return AUTOMATION.get(asset, DOWNSTREAM_AUTOMATION)
@@ -127,13 +133,18 @@ def automation_condition(asset: str, config: SweetConfig) -> AutomationCondition
 def build_definitions(profile: str | None = None, home: str | None = None, assets: list | None = None,
                       overrides: dict | None = None) -> Definitions:
     """``profile`` (default $SWEET_PROFILE or cpu) with ``overrides`` of single settings, store at ``home``."""
+    custom = assets
     resources = resources_for_deployment(profile, home, overrides)
+    config = resources["sweet_config"]
+    # the closed loop's partitions follow the profile's seed blocks
+    assets = [closed_loop_asset(config.eval_blocks()) if a is closed_loop_eval else a for a in assets or ALL_ASSETS]
     built: list[Definitions] = []  # the retraining job runs the stage jobs of these very Definitions
     retraining = retraining_job(lambda: built[0])
     built.append(Definitions(
-        assets=with_configuration_versions(assets or ALL_ASSETS, resources["sweet_config"]),
-        asset_checks=ASSET_CHECKS if assets is None else None,
-        jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_job, report_job, retraining],
+        assets=with_configuration_versions(assets, config),
+        asset_checks=ASSET_CHECKS if custom is None else None,
+        jobs=[main_job, planner_job, edits_job, predictor_job, evaluation_plans_job, evaluation_job, report_job,
+              retraining],
         schedules=[retraining_schedule(retraining)],
         sensors=[automation_sensor(), recordings_sensor(resources["sweet_config"], automation_switched_on())],
         resources=resources,

@@ -35,8 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ok else 1
 
 
-STAGES = {"data": "sweet_main", "planner": "sweet_planner", "edits": "sweet_edits",
-          "predictor": "sweet_predictor", "evaluation": "sweet_evaluation", "report": "sweet_report"}
+# stage -> its jobs, run in this order (a job holds assets of one partitioning: the evaluation's plans are per
+# task, its trials per task x variant x seed block)
+STAGES = {"data": ("sweet_main",), "planner": ("sweet_planner",), "edits": ("sweet_edits",),
+          "predictor": ("sweet_predictor",), "evaluation": ("sweet_evaluation_plans", "sweet_evaluation"),
+          "report": ("sweet_report",)}
 
 
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
@@ -57,6 +60,7 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
         raise ValueError(f"unknown stages {sorted(unknown)}; choose from {list(STAGES)}")
     from resources import SweetConfig
     from resources.artifacts import predictor_key
+    from resources.partitions import cell_key
     from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 
     # the predictor stage is costly on a CPU: the profile names the tasks it runs on
@@ -64,13 +68,16 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     if isinstance(config, SweetConfig) and {"planner", "edits"} & set(chosen):
         preflight(config)
     predictor_tasks = [t for t in tasks if t in config.predictor_tasks] if isinstance(config, SweetConfig) else tasks
-    partitions_of = {"planner": [None], "report": [None],
-                     "predictor": [predictor_key(t, v) for t in predictor_tasks for v in VARIANTS],
-                     "evaluation": predictor_tasks}
-    plan = [(STAGES[s], partitions_of.get(s, tasks)) for s in STAGES if s in chosen]
+    blocks = config.eval_blocks() if isinstance(config, SweetConfig) else 1
+    partitions_of = {"sweet_planner": [None], "sweet_report": [None],
+                     "sweet_predictor": [predictor_key(t, v) for t in predictor_tasks for v in VARIANTS],
+                     "sweet_evaluation_plans": predictor_tasks,
+                     "sweet_evaluation": [cell_key(t, v, b) for t in predictor_tasks for v in VARIANTS
+                                          for b in range(blocks)]}
+    plan = [(job, partitions_of.get(job, tasks)) for s in STAGES if s in chosen for job in STAGES[s]]
     graph = defs.resolve_asset_graph()
     for job_name, partitions in plan:
-        if job_name == STAGES["data"] and data_workers > 1 and len(partitions) > 1:
+        if job_name == "sweet_main" and data_workers > 1 and len(partitions) > 1:
             if not data_stage_in_processes(instance, partitions, data_workers, force, log, torch_threads):
                 return False
             continue

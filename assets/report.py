@@ -37,11 +37,11 @@ from resources.artifacts import (
     LORA,
     METRICS_FILE,
     MIXED,
+    PLANS,
     PREDICTOR,
     PROBE,
     REPORT,
     SUCCESS_CURVE_FILE,
-    SUCCESS_TABLE_FILE,
     TRAINING_FILE,
     TRIALS_FILE,
     VIDEO,
@@ -54,6 +54,7 @@ from resources.artifacts import (
 )
 from resources.artifacts import FILTERED as FILTER
 from resources.metadata import version_of
+from resources.partitions import cell_key
 from sweet_pipeline.backends import BACKEND_FILE
 from sweet_pipeline.evaluation.report import (
     Figure,
@@ -65,13 +66,14 @@ from sweet_pipeline.evaluation.report import (
     video_to_webp,
     write_report,
 )
+from sweet_pipeline.evaluation.stats import success_table, wilson_interval
 from sweet_pipeline.keyframes.arrows import draw_transition, keyframe_strip
 from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 from sweet_pipeline.tasks import TASK_NAMES
 
 ASSET = REPORT
-CODE_VERSION = "report-4"  # 4: the controllability table
-PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, CUE_CONTROL, VIDEO, FILTER, MIXED, CLOSED_LOOP]
+CODE_VERSION = "report-5"  # 5: Table 2 merged over the closed loop's variant x seed-block partitions
+PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, CUE_CONTROL, VIDEO, FILTER, MIXED]
 SHARED = [BASE, LORA, VIDEO_MODEL]
 
 
@@ -88,29 +90,71 @@ def _materialised(store: ArtifactStore, name: str, partition: str | None) -> boo
     return (store.path(name, partition) / MANIFEST).exists()
 
 
-def declared_inputs(predictor_tasks: list[str]) -> list[tuple[str, str | None]]:
+def closed_loop_partitions(task: str, blocks: int, variant: str | None = None) -> list[str]:
+    """The closed-loop partitions of ``task`` (of one ``variant``, else all), every seed block."""
+    return [cell_key(task, v, b) for v in ([variant] if variant else VARIANTS) for b in range(blocks)]
+
+
+def declared_inputs(predictor_tasks: list[str], blocks: int = 1) -> list[tuple[str, str | None]]:
     """(asset, partition) of everything the report reads: the planner-stage artifacts of every task, the
-    shared models, and the predictors and closed-loop tables of the profile's predictor tasks."""
-    planner_stage = [n for n in PER_TASK if n != CLOSED_LOOP]
-    return ([(n, t) for n in planner_stage for t in TASK_NAMES] + [(n, None) for n in SHARED]
+    shared models, and the predictors, evaluation plans and closed-loop tables (every variant x seed block) of
+    the profile's predictor tasks."""
+    return ([(n, t) for n in PER_TASK for t in TASK_NAMES] + [(n, None) for n in SHARED]
             + [(PREDICTOR, predictor_key(t, v)) for t in predictor_tasks for v in VARIANTS]
-            + [(CLOSED_LOOP, t) for t in predictor_tasks])
+            + [(PLANS, t) for t in predictor_tasks]
+            + [(CLOSED_LOOP, c) for t in predictor_tasks for c in closed_loop_partitions(t, blocks)])
 
 
-def _require_inputs(store: ArtifactStore, predictor_tasks: list[str]) -> None:
-    missing = [_key(n, p) for n, p in declared_inputs(predictor_tasks) if not _materialised(store, n, p)]
+def closed_loop_trials(store: ArtifactStore, task: str, blocks: int, name: str = TRIALS_FILE) -> list[dict]:
+    """Every trial of ``task``'s closed loop, merged over its partitions; each carries ``_partition`` (where its
+    video lies)."""
+    trials = []
+    for partition in closed_loop_partitions(task, blocks):
+        path = store.path(CLOSED_LOOP, partition) / name
+        if path.exists():
+            trials += [{**t, "_partition": partition} for t in json.loads(path.read_text())]
+    return trials
+
+
+def merged_success_rows(store: ArtifactStore, task: str, blocks: int) -> list[dict]:
+    """Table 2's rows of ``task``: each cell's trials over every seed block, with the partitions they came from."""
+    rows = success_table(closed_loop_trials(store, task, blocks))
+    return [{**r, "source": [_key(CLOSED_LOOP, p) for p in closed_loop_partitions(task, blocks, r["variant"])]}
+            for r in rows]
+
+
+def merged_curve(store: ArtifactStore, task: str, blocks: int) -> list[dict]:
+    """The success-vs-training-step curve over the Mix blocks: successes and trials added up per step."""
+    by_step: dict[int, list[int]] = {}
+    for partition in closed_loop_partitions(task, blocks, "mix"):
+        path = store.path(CLOSED_LOOP, partition) / SUCCESS_CURVE_FILE
+        for row in json.loads(path.read_text()) if path.exists() else []:
+            counts = by_step.setdefault(row["step"], [0, 0])
+            counts[0] += row["successes"]
+            counts[1] += row["trials"]
+    curve = []
+    for step, (k, n) in sorted(by_step.items()):
+        lo, hi = wilson_interval(k, n)
+        curve.append({"step": step, "trials": n, "successes": k, "success_rate": k / n, "ci_low": lo, "ci_high": hi})
+    return curve
+
+
+def _require_inputs(store: ArtifactStore, predictor_tasks: list[str], blocks: int) -> None:
+    missing = [_key(n, p) for n, p in declared_inputs(predictor_tasks, blocks) if not _materialised(store, n, p)]
     if missing:
-        raise Failure(description=f"the report reads {len(declared_inputs(predictor_tasks))} declared inputs and "
+        raise Failure(description=f"the report reads {len(declared_inputs(predictor_tasks, blocks))} declared "
+                      f"inputs and "
                       f"{len(missing)} were never materialised: {', '.join(missing[:8])}"
                       f"{' ...' if len(missing) > 8 else ''}; run `make run` (or python -m assets.main for the "
                       "missing stages) first")
 
 
-def _lineage(context: AssetExecutionContext, store: ArtifactStore, predictor_tasks: list[str]) -> dict[str, dict]:
+def _lineage(context: AssetExecutionContext, store: ArtifactStore, predictor_tasks: list[str],
+             blocks: int) -> dict[str, dict]:
     """asset key -> data version, code version, inputs (from the store's manifests) and the Dagster run
     that materialised it (from the instance's event log), for every declared input."""
     lineage = {}
-    for name, partition in declared_inputs(predictor_tasks):
+    for name, partition in declared_inputs(predictor_tasks, blocks):
         manifest = store.manifest(name, partition)
         run_id = None
         try:
@@ -169,15 +213,14 @@ def _plan_strips(store: ArtifactStore, task: str, max_episodes: int = 2) -> list
     return figures
 
 
-def _rollout_figures(store: ArtifactStore, task: str) -> list[Figure]:
-    trials_path = store.path(CLOSED_LOOP, task) / TRIALS_FILE
+def _rollout_figures(store: ArtifactStore, task: str, blocks: int) -> list[Figure]:
     figures, seen = [], set()
-    for trial in json.loads(trials_path.read_text()):
+    for trial in closed_loop_trials(store, task, blocks):
         cell = (trial["variant"], trial["target"], trial["mode"], trial.get("cues", "expert"))
         if not trial.get("video") or cell in seen:
             continue
         seen.add(cell)
-        webp = video_to_webp(store.path(CLOSED_LOOP, task) / trial["video"])
+        webp = video_to_webp(store.path(CLOSED_LOOP, trial["_partition"]) / trial["video"])
         outcome = "success" if trial["success"] else "failure"
         cues = "" if cell[3] == "expert" else f", {cell[3]} cues"
         figures.append(Figure(f"{task} seed {trial['seed']}: {cell[0]}-trained, {cell[1]} targets, {cell[2]}{cues}",
@@ -207,16 +250,16 @@ def _loss_curves(store: ArtifactStore, predictor_tasks: list[str]) -> list[Figur
     return figures
 
 
-def _success_figures(store: ArtifactStore, success_rows: list[dict], predictor_tasks: list[str]) -> list[Figure]:
+def _success_figures(store: ArtifactStore, success_rows: list[dict], predictor_tasks: list[str],
+                     blocks: int) -> list[Figure]:
     figures = []
     for task in predictor_tasks:
         rows = [r for r in success_rows if r["task"] == task]
         if rows:
             figures.append(Figure(f"{task}: success rate (95% Wilson CI)", bar_plot(rows, f"{task} closed loop"),
                                   section="plots"))
-        curve_path = store.path(CLOSED_LOOP, task) / SUCCESS_CURVE_FILE
-        if curve_path.exists():
-            curve = json.loads(curve_path.read_text())
+        curve = merged_curve(store, task, blocks)
+        if curve:
             steps = [c["step"] for c in curve]
             figures.append(Figure(
                 f"{task}: success vs training step (Mix-trained, generated targets, {curve[0]['trials']} seeds each)",
@@ -225,7 +268,7 @@ def _success_figures(store: ArtifactStore, success_rows: list[dict], predictor_t
     return figures
 
 
-def _cost_rows(store: ArtifactStore, predictor_tasks: list[str]) -> list[dict]:
+def _cost_rows(store: ArtifactStore, predictor_tasks: list[str], blocks: int) -> list[dict]:
     rows = []
     editor = _backend_name(store, BASE)
     for name, what in ((BASE, f"{editor} base training"), (LORA, f"{editor} LoRA training"),
@@ -240,16 +283,16 @@ def _cost_rows(store: ArtifactStore, predictor_tasks: list[str]) -> list[dict]:
             summary = json.loads((store.path(PREDICTOR, key) / TRAINING_FILE).read_text())
             rows.append({"what": f"{task} {v} predictor training ({len(summary['losses'])} steps)",
                          "value": float(summary["seconds"]), "unit": "s", "source": _key(PREDICTOR, key)})
-        trials = json.loads((store.path(CLOSED_LOOP, task) / TRIALS_FILE).read_text())
+        trials = [t for t in closed_loop_trials(store, task, blocks) if "seconds" in t]
         if trials:
             rows.append({"what": f"{task} closed-loop trial (mean of {len(trials)})",
                          "value": float(np.mean([t["seconds"] for t in trials])), "unit": "s per trial",
-                         "source": _key(CLOSED_LOOP, task)})
+                         "source": [_key(CLOSED_LOOP, p) for p in closed_loop_partitions(task, blocks)]})
     return rows
 
 
 @asset(
-    name=ASSET, deps=[*PER_TASK, *SHARED, PREDICTOR],  # what declared_inputs() reads, no more
+    name=ASSET, deps=[*PER_TASK, *SHARED, PREDICTOR, PLANS, CLOSED_LOOP],  # what declared_inputs() reads, no more
     code_version=CODE_VERSION,
     group_name="evaluation", kinds={"html"},
     description="The evaluation report: Table 1 (keyframe metrics: video baseline, planner with/without cue, "
@@ -260,12 +303,12 @@ def _cost_rows(store: ArtifactStore, predictor_tasks: list[str]) -> list[dict]:
 def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     sweet_config = sweet_config.reads(ASSET)
     predictor_tasks = list(sweet_config.predictor_tasks)
-    _require_inputs(store, predictor_tasks)
+    blocks = sweet_config.eval_blocks()
+    _require_inputs(store, predictor_tasks, blocks)
     keyframe_rows = _keyframe_rows(store)
     success_rows, latency_rows, filter_rows = [], [], []
     for task in predictor_tasks:
-        success_rows += [{**r, "source": _key(CLOSED_LOOP, task)}
-                         for r in json.loads((store.path(CLOSED_LOOP, task) / SUCCESS_TABLE_FILE).read_text())]
+        success_rows += merged_success_rows(store, task, blocks)
     for task in TASK_NAMES:
         latency_rows += [{**r, "source": _key(VIDEO, task)}
                          for r in json.loads((store.path(VIDEO, task) / LATENCY_FILE).read_text())]
@@ -281,15 +324,16 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
     for task in TASK_NAMES:
         figures += _plan_strips(store, task)
     for task in predictor_tasks:
-        figures += _rollout_figures(store, task)
-    figures += _loss_curves(store, predictor_tasks) + _success_figures(store, success_rows, predictor_tasks)
+        figures += _rollout_figures(store, task, blocks)
+    figures += _loss_curves(store, predictor_tasks) + _success_figures(store, success_rows, predictor_tasks, blocks)
     notes = [f"Tasks without a closed-loop evaluation in this profile: "
              f"{', '.join(t for t in TASK_NAMES if t not in sweet_config.predictor_tasks) or 'none'}."]
     content = ReportContent(
         run_id=context.run_id, profile=sweet_config.profile,
         created=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), keyframe_metrics=keyframe_rows,
         success_rates=success_rows, latency=latency_rows, filter_stats=filter_rows,
-        lineage=_lineage(context, store, predictor_tasks), cost=_cost_rows(store, predictor_tasks), notes=notes,
+        lineage=_lineage(context, store, predictor_tasks, blocks), cost=_cost_rows(store, predictor_tasks, blocks),
+        notes=notes,
         controllability=controllability)
     report_dir = write_report(Path(store.root), content, figures)
     inputs = {k: v["data_version"] for k, v in content.lineage.items()}

@@ -8,6 +8,7 @@ Uses $DAGSTER_HOME's instance (what `dagster dev` and `make run` use).
 """
 
 import argparse
+import re
 import sys
 
 from dagster import AssetKey, DagsterInstance, Definitions
@@ -43,11 +44,13 @@ def needs_materialisation(defs: Definitions, instance: DagsterInstance, keys, pa
 
 
 def _related(parent: str | None, child: str | None) -> bool:
-    """Whether a parent partition feeds a child partition: either is unpartitioned, or they share a
-    dimension key (task "lift" feeds predictor "lift|mix", which feeds evaluation "lift")."""
+    """Whether a parent partition feeds a child partition: either is unpartitioned, or the keys of one are
+    all keys of the other (task "lift" feeds predictor "lift|mix", which feeds evaluation "lift|mix@b0" but not
+    "lift|real@b0")."""
     if parent is None or child is None:
         return True
-    return bool(set(parent.split("|")) & set(child.split("|")))
+    p, c = set(re.split(r"[|@]", parent)), set(re.split(r"[|@]", child))
+    return p <= c or c <= p
 
 
 def stale_partitions(defs: Definitions, instance: DagsterInstance) -> list[tuple[AssetKey, str | None, list[str]]]:

@@ -19,7 +19,7 @@ from dagster import DagsterInstance, RunsFilter
 
 from assets.main import STAGES
 
-STAGE_OF_JOB = {job: stage for stage, job in STAGES.items()}
+STAGE_OF_JOB = {job: stage for stage, jobs in STAGES.items() for job in jobs}
 
 
 def stage_times(instance: DagsterInstance, since: datetime | None = None) -> dict[str, Any]:
@@ -58,7 +58,9 @@ def markdown(times: dict[str, Any]) -> str:
     order = [s for s in STAGES if s in times["stages"]] + [s for s in times["stages"] if s not in STAGES]
     lines += [f"| {stage} | {_minutes(times['stages'][stage])} |" for stage in order]
     lines += ["", "| stage | step | partition | seconds |", "|---|---|---|---|"]
-    lines += [f"| {s['stage']} | {s['step']} | {s['partition'] or '-'} | {s['seconds']:.0f} |" for s in times["steps"]]
+    # multi-partition keys ("lift|mix") hold the table's own separator: escaped, they stay one cell
+    lines += [f"| {s['stage']} | {s['step']} | {(s['partition'] or '-').replace('|', chr(92) + '|')} | "
+              f"{s['seconds']:.0f} |" for s in times["steps"]]
     unfinished = [r for r in times["runs"] if r["status"] != "SUCCESS"]
     if unfinished:
         lines += ["", "Runs that did not succeed:"]

@@ -153,6 +153,11 @@ class ArtifactStore(ConfigurableResource):
         """Yield a fresh version directory; on normal exit (the caller's checks raised nothing inside the
         block) it becomes the artifact with one atomic link switch. On an exception nothing changes."""
         final = artifact_dir(asset, partition, self.root)
+        if final.parent.is_symlink():
+            # the asset was partitioned more coarsely in an older store (closed_loop_eval[lift] before its seed
+            # blocks, now [lift|mix@b0]): drop that link so new partitions are not written into its last
+            # version; the version directory itself stays, hidden, beside it
+            final.parent.unlink()
         final.parent.mkdir(parents=True, exist_ok=True)
         sweep(final)
         version = final.parent / f".{final.name}{TMP_TAG}{uuid.uuid4().hex[:8]}"

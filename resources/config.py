@@ -151,6 +151,10 @@ class SweetConfig(ConfigurableResource):
                                 "held-out episodes); move it to a fresh block to report on seeds nothing was "
                                 "tuned on")
     eval_trials: int = Field(ge=0, default=50, description="closed-loop trials per (variant, target) cell")
+    eval_block_trials: int = Field(ge=0, default=25, description="seeds per seed block: the closed loop is "
+                                   "partitioned by task x (variant, block), so blocks run as separate steps an "
+                                   "executor can spread, and more trials add blocks instead of redoing them; 0 = one "
+                                   "block of every trial")
     eval_workers: int = Field(ge=1, le=256, default=2, description="parallel trial processes (one per core)")
     data_workers: int = Field(ge=1, le=64, default=1, description="task partitions whose data stage `make run` "
                               "runs at once, each in its own process (rendering uses about one core a process; "
@@ -212,6 +216,19 @@ class SweetConfig(ConfigurableResource):
         """The task's ``PredictorTrainConfig``: predictor_training with ``task_predictor_training[task]``."""
         return _with_overrides(self.predictor_training, self.task_predictor_training, task, "task_predictor_training")
 
+    def eval_blocks(self) -> int:
+        """Seed blocks of the closed loop (its partitions per task and variant): eval_trials in blocks of
+        eval_block_trials, the last one shorter; at least one."""
+        if not self.eval_block_trials:
+            return 1
+        return max(1, -(-self.eval_trials // self.eval_block_trials))
+
+    def block_slice(self, block: int) -> slice:
+        """The positions in the evaluation's seed list that seed block ``block`` holds."""
+        if not self.eval_block_trials:
+            return slice(0, self.eval_trials)
+        return slice(block * self.eval_block_trials, min(self.eval_trials, (block + 1) * self.eval_block_trials))
+
     def episodes_for(self, task: str) -> int:
         """Training demonstrations kept for ``task``."""
         return self.task_episodes.get(task, self.episodes_per_task)
@@ -269,10 +286,12 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "mixed_dataset": ("chunk_stride", "edited_goal_sources"),
     "trained_predictor": ("device", "predictor", "predictor_training", "task_predictor", "task_predictor_training",
                           "predictor_snapshot_steps", "predictor_snapshot_variants"),
-    "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_videos",
-                         "eval_feedback", "eval_scene_cues", "eval_curve_trials", "predictor_training",
+    "evaluation_plans": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_scene_cues",
+                         "episode_sources"),
+    "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_block_trials",
+                         "eval_videos", "eval_feedback", "eval_scene_cues", "eval_curve_trials", "predictor_training",
                          "task_predictor_training", "episode_sources"),
-    "evaluation_report": ("predictor_tasks",),
+    "evaluation_report": ("predictor_tasks", "eval_trials", "eval_block_trials"),
 }
 
 

@@ -46,12 +46,18 @@ def executor_for(settings: dict[str, Any]) -> ExecutorDefinition:
 
 
 def pool_safe_dask_executor() -> ExecutorDefinition:
-    """dagster-dask's executor, with one fix. dagster-dask 0.29.27 hands the whole DagsterRun to
-    ``client.submit``, and dask walks every NamedTuple inside it. A run whose steps name a concurrency pool
-    (ours all do) carries a ``RunOpConcurrency`` record that refuses iteration, so the run failed before
-    any step ("Iteration is not allowed on `@record` RunOpConcurrency"; dask 2024.10 to 2026.11). That
-    record feeds the run queue's pool checks, which are over by the time steps execute, and dask workers
-    do not enforce pools anyway (dask's own resources do). So the run handed to dask leaves it out."""
+    """dagster-dask's executor, with two fixes.
+
+    - dagster-dask 0.29.27 hands the whole DagsterRun to ``client.submit``, and dask walks every NamedTuple
+      inside it. A run whose steps name a concurrency pool (ours all do) carries a ``RunOpConcurrency``
+      record that refuses iteration, so the run failed before any step ("Iteration is not allowed on
+      `@record` RunOpConcurrency"; dask 2024.10 to 2026.11). That record feeds the run queue's pool checks,
+      which are over by the time steps execute, and dask workers do not enforce pools anyway (dask's own
+      resources do). So the run handed to dask leaves it out.
+    - It names each dask task ``<job>.<step>``. On a shared (``existing``) cluster, two runs of one job at
+      once, e.g. two partitions of the closed loop, submit the same key; dask takes the second for the
+      first, so the second run "succeeds" without executing its step (measured: RUN_SUCCESS, no
+      STEP_START). Here the job name dask sees carries the run id, so every run's tasks are its own."""
     import copy
 
     from dagster import executor, multiple_process_executor_requirements
@@ -61,10 +67,11 @@ def pool_safe_dask_executor() -> ExecutorDefinition:
     class PoolSafeDaskExecutor(DaskExecutor):
         def execute(self, plan_context, execution_plan):
             run = plan_context.dagster_run
+            plan_context = copy.copy(plan_context)
             if run.run_op_concurrency is not None:
-                plan_context = copy.copy(plan_context)
                 plan_context._plan_data = plan_context._plan_data._replace(  # noqa: SLF001
                     dagster_run=copy_record(run, run_op_concurrency=None))
+            plan_context.__class__ = _run_scoped(type(plan_context), run.run_id)
             return super().execute(plan_context, execution_plan)
 
     @executor(name="dask", config_schema=dask_executor.config_schema,
@@ -74,3 +81,14 @@ def pool_safe_dask_executor() -> ExecutorDefinition:
         return PoolSafeDaskExecutor(cluster_type, cluster_configuration)
 
     return sweet_dask_executor
+
+
+def _run_scoped(context_class: type, run_id: str) -> type:
+    """``context_class`` whose ``job_name`` carries ``run_id``: dagster-dask keys its tasks by it."""
+
+    class RunScopedContext(context_class):
+        @property
+        def job_name(self) -> str:
+            return f"{self.dagster_run.job_name}.{run_id}"
+
+    return RunScopedContext

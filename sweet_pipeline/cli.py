@@ -411,8 +411,10 @@ def _lineage(args: argparse.Namespace) -> int:
     print(f"{args.field} in {path} (report run {report.get('run_id')}, profile {report.get('profile')}):")
     print(f"  {values}")
     print("computed from:")
-    for line in format_tree(lineage_tree(report, row["source"], args.home, variant=row.get("variant"))):
-        print(f"  {line}")
+    sources = row["source"] if isinstance(row["source"], list) else [row["source"]]
+    for source in sources:  # a Table 2 cell merges its seed blocks: one chain each (shared parts marked "above")
+        for line in format_tree(lineage_tree(report, source, args.home, variant=row.get("variant"))):
+            print(f"  {line}")
     return 0
 
 

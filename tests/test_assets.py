@@ -116,15 +116,16 @@ def test_the_report_refuses_while_a_declared_input_is_missing(tmp_path):
     from resources import ArtifactStore
 
     store = ArtifactStore(root=str(tmp_path))
-    inputs = declared_inputs(["lift"])
-    assert ("closed_loop_eval", "lift") in inputs and ("closed_loop_eval", "can") not in inputs
+    inputs = declared_inputs(["lift"], blocks=2)
+    assert ("closed_loop_eval", "lift|mix@b1") in inputs and ("evaluation_plans", "lift") in inputs
+    assert not any(n == "closed_loop_eval" and p.startswith("can") for n, p in inputs)
     assert ("trained_predictor", "lift|mix") in inputs and ("video_baseline", "square") in inputs
     for name, partition in inputs:
         if (name, partition) != ("filtered_edits", "can"):
             with store.write(name, partition) as tmp:
                 (tmp / "x").write_text("1")
     with pytest.raises(Failure, match=r"1 were never materialised: filtered_edits\[can\]"):
-        _require_inputs(store, ["lift"])
+        _require_inputs(store, ["lift"], 2)
     with store.write("filtered_edits", "can") as tmp:
         (tmp / "x").write_text("1")
-    _require_inputs(store, ["lift"])
+    _require_inputs(store, ["lift"], 2)

@@ -7,6 +7,7 @@ import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
+import pytest
 import yaml
 from dagster import AssetKey, DagsterRunStatus, build_schedule_context, instance_for_test
 
@@ -15,7 +16,7 @@ from assets.main import HOST_TAG, IN_PROCESS, LAUNCHER_TAG, PID_TAG, launcher_ta
 from resources.pools import INFERENCE_POOL, POOLS, SIMULATION_POOL, TRAINING_POOL
 
 SHIPPED_INSTANCE = Path(__file__).resolve().parents[1] / "resources" / "dagster.yaml"
-POOL_OF = {"raw_episodes": SIMULATION_POOL, "closed_loop_eval": SIMULATION_POOL,
+POOL_OF = {"raw_episodes": SIMULATION_POOL, "closed_loop_eval": SIMULATION_POOL, "evaluation_plans": SIMULATION_POOL,
            "planner_base": TRAINING_POOL, "planner_lora": TRAINING_POOL, "task_state_probe": SIMULATION_POOL,
            "video_baseline_model": TRAINING_POOL, "trained_predictor": TRAINING_POOL,
            "edited_targets": INFERENCE_POOL, "video_baseline": INFERENCE_POOL, "cue_controllability": INFERENCE_POOL}
@@ -170,3 +171,20 @@ def test_the_data_stage_runs_two_task_partitions_at_once(tmp_path):
     runs = DagsterInstance.from_config(str(home)).get_runs()
     assert sorted(r.tags["dagster/partition"] for r in runs) == ["can", "lift", "square"]
     assert all(r.status == DagsterRunStatus.SUCCESS for r in runs)
+
+
+def test_evaluation_partitions_name_a_variant_and_a_seed_block():
+    """The closed loop's keys, the seeds each block holds, and which parent partitions feed which."""
+    from assets.stale import _related
+    from resources.config import load_profile
+    from resources.partitions import cell_key, evaluation_cells, parse_cell
+
+    assert evaluation_cells(2) == ["real@b0", "real@b1", "gen@b0", "gen@b1", "mix@b0", "mix@b1"]
+    assert parse_cell(cell_key("can", "mix", 3)) == ("can", "mix", 3)
+    with pytest.raises(ValueError, match="not an evaluation partition"):
+        parse_cell("lift|mix")
+    config = load_profile("cpu", {"eval_trials": 60, "eval_block_trials": 25})
+    assert config.eval_blocks() == 3 and config.block_slice(2) == slice(50, 60)
+    assert load_profile("cpu", {"eval_trials": 60, "eval_block_trials": 0}).eval_blocks() == 1
+    assert _related("lift|mix", "lift|mix@b0") and not _related("lift|real", "lift|mix@b0")
+    assert _related("lift", "lift|gen@b1") and not _related("can", "lift|gen@b1")

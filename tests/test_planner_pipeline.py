@@ -12,7 +12,9 @@ from safetensors.numpy import load_file
 
 from assets.definitions import build_definitions
 from assets.main import run_pipeline
+from assets.report import merged_curve, merged_success_rows
 from resources import ArtifactStore
+from sweet_pipeline.evaluation.closed_loop import load_seed_plans
 from sweet_pipeline.planner.exemplars import ExemplarBank
 
 
@@ -85,18 +87,31 @@ def test_predictor_variants_and_closed_loop_table(pipeline):
     size = json.loads((store.path("trained_predictor", "lift|mix") / "sweet_predictor.json").read_text())[
         "settings"]["image_size"]
     assert strip is not None and strip.shape[1] == 3 * 2 * size and strip.shape[0] % (2 * size) == 0
-    eval_dir = store.path("closed_loop_eval", "lift")
-    table = json.loads((eval_dir / "success_rates.json").read_text())
-    cells = {(r["variant"], r["target"], r["mode"], r["cues"]) for r in table}
-    # every Mix/generated cell also with cues from the scene: what a user without an expert gets
-    assert cells == {(v, t, "one-shot", "expert") for v in ("real", "gen", "mix") for t in ("generated", "real")} | {
-        ("mix", "generated", "feedback", "expert"), ("mix", "generated", "one-shot", "scene")}
-    assert all(r["trials"] == 1 and 0 <= r["success_rate"] <= 1 for r in table)
-    trials = json.loads((eval_dir / "trials.json").read_text())
-    videos = [eval_dir / t["video"] for t in trials if t.get("video")]
-    assert videos and all(v.stat().st_size > 0 for v in videos)
-    manifest = store.manifest("closed_loop_eval", "lift")
-    assert manifest["inputs"]["trained_predictor[lift|mix]"] == store.data_version("trained_predictor", "lift|mix")
+    # one partition per variant x seed block (tiny: two blocks of one seed), each with its own cells
+    plans = load_seed_plans(store.path("evaluation_plans", "lift"))
+    assert sorted(plans) == [910_000, 910_001] and all(set(p.plans) == {"expert", "scene"} for p in plans.values())
+    for variant in ("real", "gen", "mix"):
+        for block, seed in enumerate(sorted(plans)):
+            eval_dir = store.path("closed_loop_eval", f"lift|{variant}@b{block}")
+            table = json.loads((eval_dir / "success_rates.json").read_text())
+            cells = {(r["variant"], r["target"], r["mode"], r["cues"]) for r in table}
+            # every Mix/generated cell also with cues from the scene: what a user without an expert gets
+            assert cells == {(variant, t, "one-shot", "expert") for t in ("generated", "real")} | ({
+                ("mix", "generated", "feedback", "expert"), ("mix", "generated", "one-shot", "scene")}
+                if variant == "mix" else set())
+            trials = json.loads((eval_dir / "trials.json").read_text())
+            assert {t["seed"] for t in trials} == {seed}
+            videos = [eval_dir / t["video"] for t in trials if t.get("video")]
+            assert all(v.stat().st_size > 0 for v in videos) and bool(videos) == (block == 0)  # eval_videos = 1
+            manifest = store.manifest("closed_loop_eval", f"lift|{variant}@b{block}")
+            assert manifest["inputs"][f"trained_predictor[lift|{variant}]"] == store.data_version(
+                "trained_predictor", f"lift|{variant}")
+            assert manifest["inputs"]["evaluation_plans[lift]"] == store.data_version("evaluation_plans", "lift")
+    # Table 2 merges the blocks: two trials a cell
+    merged = merged_success_rows(store, "lift", 2)
+    assert len(merged) == 8 and all(r["trials"] == 2 and 0 <= r["success_rate"] <= 1 for r in merged)
+    assert next(r for r in merged if r["variant"] == "gen")["source"] == [
+        "closed_loop_eval[lift|gen@b0]", "closed_loop_eval[lift|gen@b1]"]
     # the profile runs the predictor stage on lift only
     assert not store.path("trained_predictor", "can|mix").exists()
 
@@ -126,8 +141,11 @@ def test_success_curve_from_snapshots(pipeline):
     snapshot = store.path("trained_predictor", "lift|mix") / "snapshots" / "step-000002"
     assert (snapshot / "model.safetensors").exists()
     assert not (store.path("trained_predictor", "lift|real") / "snapshots").exists()
-    curve = json.loads((store.path("closed_loop_eval", "lift") / "success_curve.json").read_text())
+    # eval_curve_trials = 1: the first seed only, which is block 0's
+    curve = json.loads((store.path("closed_loop_eval", "lift|mix@b0") / "success_curve.json").read_text())
     assert [c["step"] for c in curve] == [2, 3] and all(c["trials"] == 1 for c in curve)
+    assert not (store.path("closed_loop_eval", "lift|mix@b1") / "success_curve.json").exists()
+    assert [(c["step"], c["trials"]) for c in merged_curve(store, "lift", 2)] == [(2, 1), (3, 1)]
 
 
 def test_report_json_has_every_table_and_lineage(pipeline):
@@ -157,9 +175,12 @@ def test_report_json_has_every_table_and_lineage(pipeline):
                for r in control.values())
     lineage = report["lineage"]
     assert lineage["trained_predictor[lift|mix]"]["data_version"] == store.data_version("trained_predictor", "lift|mix")
-    assert lineage["closed_loop_eval[lift]"]["run_id"]  # the Dagster run that produced Table 2
-    for row in kf + sr + report["latency"] + report["controllability"]:
-        assert row["source"] in lineage, row["source"]  # every number is traceable
+    assert all(lineage[f"closed_loop_eval[lift|{v}@b{b}]"]["run_id"]  # the Dagster runs that produced Table 2
+               for v in ("real", "gen", "mix") for b in (0, 1))
+    assert lineage["evaluation_plans[lift]"]["data_version"] == store.data_version("evaluation_plans", "lift")
+    for row in kf + sr + report["latency"] + report["controllability"] + report["cost"]:
+        sources = row["source"] if isinstance(row["source"], list) else [row["source"]]
+        assert sources and all(s in lineage for s in sources), row["source"]  # every number is traceable
 
 
 def test_report_opens_in_headless_chromium(pipeline, tmp_path):
@@ -218,7 +239,10 @@ def test_a_filter_threshold_marks_the_filter_and_its_downstream_stale(pipeline):
 
 
 def test_an_evaluation_setting_marks_only_the_evaluation_and_report_stale(pipeline):
-    assert _stale_after(pipeline, {"eval_seed_base": 920_000}) == {"closed_loop_eval", "evaluation_report"}
+    assert _stale_after(pipeline, {"eval_seed_base": 920_000}) == {"evaluation_plans", "closed_loop_eval",
+                                                                    "evaluation_report"}
+    # a trial-only setting leaves the plans alone
+    assert _stale_after(pipeline, {"eval_videos": 0}) == {"closed_loop_eval", "evaluation_report"}
 
 
 def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
@@ -236,32 +260,44 @@ def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
         instance=instance, run_config={"ops": {"rebuild_stale_stages": {"config": {"refresh_data": False}}}})
     assert result.success
     stage_runs = instance.get_runs(RunsFilter(tags={RETRAINING_RUN_TAG: result.run_id}))
-    assert sorted(r.job_name for r in stage_runs) == ["sweet_evaluation", "sweet_report"]
+    # one run for the task's plans, one per variant x seed block, one for the report
+    assert sorted(r.job_name for r in stage_runs) == ["sweet_evaluation"] * 6 + ["sweet_evaluation_plans",
+                                                                                 "sweet_report"]
     assert all(r.status == DagsterRunStatus.SUCCESS for r in stage_runs)
     assert {k: store.data_version(*k) for k in kept} == kept
     assert _stale_after(pipeline, {"eval_seed_base": 921_000}) == set()
 
 
 def test_more_trials_run_only_the_new_seeds(pipeline):
-    """An evaluation-only change that keeps the predictors and planner: the closed loop reuses the trials it
-    already ran (same seeds, same cells) and runs only the new seed's, and writes them in one order."""
+    """An evaluation-only change that keeps the predictors and planner: more trials add a seed block; the
+    blocks already run reuse their trials (same seeds, same cells) and keep their data versions, the plans
+    reuse theirs, and only the new block's seed runs."""
+    from dagster import AssetRecordsFilter
+
     store, instance = pipeline
     settings = {"eval_seed_base": 921_000}
     assert run_pipeline(build_definitions("tiny", store.root, overrides=settings), instance, ["lift"],
                         stages=["evaluation"])
-    before = json.loads((store.path("closed_loop_eval", "lift") / "trials.json").read_text())
-    assert {r["seed"] for r in before} == {921_000}
-    assert run_pipeline(build_definitions("tiny", store.root, overrides={**settings, "eval_trials": 2}), instance,
+    blocks = [f"lift|{v}@b{b}" for v in ("real", "gen", "mix") for b in (0, 1)]
+    before = {p: json.loads((store.path("closed_loop_eval", p) / "trials.json").read_text()) for p in blocks}
+    versions = {p: store.data_version("closed_loop_eval", p) for p in blocks}
+    assert {r["seed"] for r in before["lift|mix@b1"]} == {921_001}
+    assert run_pipeline(build_definitions("tiny", store.root, overrides={**settings, "eval_trials": 3}), instance,
                         ["lift"], stages=["evaluation"])
-    after = json.loads((store.path("closed_loop_eval", "lift") / "trials.json").read_text())
-    assert {r["seed"] for r in after} == {921_000, 921_001}
-    assert [r for r in after if r["seed"] == 921_000] == before  # reused as they were, seconds and all
-    assert len(after) == 2 * len(before)
-    for r in after:
+    assert {p: store.data_version("closed_loop_eval", p) for p in blocks} == versions
+    for p in blocks:
+        assert json.loads((store.path("closed_loop_eval", p) / "trials.json").read_text()) == before[p]
+    new = json.loads((store.path("closed_loop_eval", "lift|mix@b2") / "trials.json").read_text())
+    assert {r["seed"] for r in new} == {921_002} and len(new) == len(before["lift|mix@b1"])
+    plans = instance.fetch_materializations(AssetRecordsFilter(asset_key=AssetKey("evaluation_plans"),
+                                                               asset_partitions=["lift"]), limit=1).records[0]
+    assert plans.asset_materialization.metadata["reused_seeds"].value == 2
+    mix = instance.fetch_materializations(AssetRecordsFilter(asset_key=AssetKey("closed_loop_eval"),
+                                                             asset_partitions=["lift|mix@b1"]), limit=1).records[0]
+    assert mix.asset_materialization.metadata["reused_trials"].value == len(before["lift|mix@b1"])
+    for r in before["lift|mix@b0"]:
         if r.get("video"):  # a reused trial's video came along with it
-            assert (store.path("closed_loop_eval", "lift") / r["video"]).exists()
-    materialisation = instance.get_latest_materialization_event(AssetKey("closed_loop_eval"))
-    assert materialisation.asset_materialization.metadata["reused_trials"].value == len(before)
+            assert (store.path("closed_loop_eval", "lift|mix@b0") / r["video"]).exists()
 
 
 # --- the whole graph again on the GPU backends, built from tiny random local components, on the CPU --------
@@ -299,7 +335,7 @@ def test_gpu_backends_run_through_the_whole_graph(gpu_backends_pipeline):
         "wan2.2-ti2v"
     records = json.loads((store.path("edited_targets", "lift") / "edits.json").read_text())["single_step"]
     assert {r["backend"] for r in records} == {"flux-kontext"}
-    manifest = store.manifest("closed_loop_eval", "lift")
+    manifest = store.manifest("closed_loop_eval", "lift|mix@b0")
     assert manifest["inputs"]["planner_lora"] == store.data_version("planner_lora", None)
     report = json.loads((Path(store.root) / "reports" / "latest" / "report.json").read_text())
     methods = {r["method"] for r in report["keyframe_metrics"]}
@@ -317,7 +353,8 @@ def test_sweet_lineage_traces_a_table_2_number_down_to_the_episodes(pipeline, ca
     store, _ = pipeline
     assert sweet(["lineage", "success_rates.lift.mix.generated", "--home", store.root]) == 0
     out = capsys.readouterr().out
-    chain = ["closed_loop_eval[lift]", "trained_predictor[lift|mix]", "mixed_dataset[lift]", "filtered_edits[lift]",
+    chain = ["closed_loop_eval[lift|mix@b0]", "closed_loop_eval[lift|mix@b1]", "evaluation_plans[lift]",
+             "trained_predictor[lift|mix]", "mixed_dataset[lift]", "filtered_edits[lift]",
              "edited_targets[lift]", "planner_lora", "planner_base", "raw_episodes[lift]"]
     for key in chain:
         assert f"{key}  data {store.data_version(*_split(key))}" in out, key
@@ -400,4 +437,58 @@ def test_stage_times_account_for_every_run_and_step_of_the_main_job(pipeline):
     assert steps >= {"raw_episodes", "planner_base", "closed_loop_eval", "evaluation_report"}
     assert 0 < max(times["stages"].values()) <= times["span_seconds"]
     table = markdown(times)
-    assert "| data |" in table and "| evaluation | closed_loop_eval | lift |" in table
+    assert "| data |" in table and "| evaluation | closed_loop_eval | lift\\|mix@b0 |" in table
+
+
+def test_evaluation_partitions_spread_over_a_shared_dask_cluster(pipeline, tmp_path, monkeypatch):
+    """Scale-out of Table 2: two evaluation partitions (Lift's Mix predictor on seed blocks 0 and 1) launched as
+    two runs at once against one existing dask cluster of two single-threaded worker processes, as a user points
+    the executor at their cluster's scheduler. Each partition's step runs on a worker, not in its launcher,
+    and the two run on different workers. Read back from the runs' own step events."""
+    import os
+    import subprocess
+    import sys
+
+    from dagster import DagsterEventType, DagsterRunStatus
+    from dask.distributed import Client, LocalCluster
+
+    store, instance = pipeline
+    seeds = {"eval_seed_base": 922_000}  # seeds no other test ran: the trials run, none is reused
+    defs = build_definitions("tiny", store.root, overrides=seeds)
+    assert defs.resolve_job_def("sweet_evaluation_plans").execute_in_process(
+        instance=instance, partition_key="lift").success
+    (tmp_path / "dagster").mkdir()
+    (tmp_path / "dagster" / "dagster.yaml").write_text("")
+    # the launches share this instance: made here first, else both create its schema at once and one fails
+    DagsterInstance.from_config(str(tmp_path / "dagster")).get_runs()
+    # the workers' environment, as on a cluster: the same profile, configuration, store and instance
+    env = {"DAGSTER_HOME": str(tmp_path / "dagster"), "SWEET_HOME": store.root, "SWEET_PROFILE": "tiny",
+           "SWEET_CONFIG": str(tmp_path / "dask.toml"), "SWEET_TORCH_THREADS": "1"}
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        workers = set(client.run(os.getpid).values())
+        (tmp_path / "dask.toml").write_text(f'eval_seed_base = {seeds["eval_seed_base"]}\n[executor]\nkind = "dask"\n'
+                                            f'cluster = {{existing = {{address = "{cluster.scheduler_address}"}}}}\n')
+        env = dict(os.environ)
+        launches = [subprocess.Popen(
+            [sys.executable, "-m", "dagster", "job", "execute", "-m", "assets.definitions", "-a", "defs", "-j",
+             "sweet_evaluation", "--tags", json.dumps({"dagster/partition": f"lift|mix@b{b}"})], env=env,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).resolve().parents[1])
+            for b in (0, 1)]
+        outputs = [p.communicate(timeout=900)[0] for p in launches]
+        assert all(p.returncode == 0 for p in launches), [o[-3000:] for o in outputs]
+    other = DagsterInstance.from_config(str(tmp_path / "dagster"))
+    runs = other.get_runs()
+    assert sorted(r.tags["dagster/partition"] for r in runs) == ["lift|mix@b0", "lift|mix@b1"]
+    assert all(r.status == DagsterRunStatus.SUCCESS for r in runs)
+    pids = {r.run_id: e.dagster_event.pid for r in runs
+            for e in other.all_logs(r.run_id, of_type=DagsterEventType.STEP_START)}
+    # both runs executed their step (plain dagster-dask keys a task by job and step only, so the second run
+    # of the same job on a shared cluster took the first's result and ran nothing)
+    assert len(pids) == 2 and set(pids.values()) <= workers, (pids, workers)
+    assert len(set(pids.values())) == 2, pids  # one partition per worker: they ran side by side
+    for b, seed in ((0, 922_000), (1, 922_001)):
+        trials = json.loads((store.path("closed_loop_eval", f"lift|mix@b{b}") / "trials.json").read_text())
+        assert {t["seed"] for t in trials} == {seed}

@@ -282,6 +282,45 @@ def test_evaluate_starts_trials_from_a_datasets_held_out_demos(dataset, lift_epi
     assert [(r["seed"], r["target"]) for r in results] == [(1, "real")] and "excluded" not in results[0]
 
 
+def test_seed_plans_round_trip_and_feed_the_trials(dataset, tmp_path):
+    """What evaluation_plans stores and every closed-loop partition reads: a seed's reference survives the
+    round trip exactly, trials run from it, a generated target without its plan is refused, and a damaged
+    index names the file, the seed and the field."""
+    import json
+
+    from sweet_pipeline.errors import InputError
+    from sweet_pipeline.evaluation.closed_loop import (
+        TrialSpec,
+        evaluate,
+        load_seed_plans,
+        prepare_plans,
+        save_seed_plans,
+    )
+
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(TINY, dataset.stats())
+    save_predictor(tmp_path / "p", policy, pre, post, TINY)
+    prepared = prepare_plans("lift", 64, [910_000], [], None, workers=1)
+    (tmp_path / "plans").mkdir()
+    save_seed_plans(tmp_path / "plans", prepared)
+    loaded = load_seed_plans(tmp_path / "plans")
+    a, b = prepared[910_000].reference, loaded[910_000].reference
+    assert np.array_equal(a.keyframes, b.keyframes) and np.allclose(a.keyframe_eef, b.keyframe_eef)
+    assert a.annotation == b.annotation and a.expert_success == b.expert_success
+    (result,) = evaluate("lift", 64, {"mix": str(tmp_path / "p")}, [910_000], lambda s: [TrialSpec("mix", "real")],
+                         workers=1, prepared=loaded)
+    assert result["seed"] == 910_000 and len(result["endpoint_sq_errors"]) == 1
+    with pytest.raises(ValueError, match="no one-shot plan with expert cues"):
+        evaluate("lift", 64, {"mix": str(tmp_path / "p")}, [910_000], lambda s: [TrialSpec("mix", "generated")],
+                 workers=1, prepared=loaded)
+    index_path = tmp_path / "plans" / "seed_plans.json"
+    index = json.loads(index_path.read_text())
+    del index[0]["keyframe_eef"]
+    index_path.write_text(json.dumps(index))
+    with pytest.raises(InputError, match=r"seed_plans.json: episode 910000: field .*keyframe_eef"):
+        load_seed_plans(tmp_path / "plans")
+
+
 def test_wilson_interval_and_table():
     lo, hi = wilson_interval(46, 50)
     assert lo == pytest.approx(0.8114, abs=1e-3) and hi == pytest.approx(0.9683, abs=1e-3)

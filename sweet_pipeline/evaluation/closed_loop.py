@@ -18,6 +18,7 @@ transition (the expert's gripper path, standing in for a user's arrow) and the k
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -262,8 +263,20 @@ def _init_worker(task: str, image_size: int, predictors: dict[str, str], planner
                                                                              with_images=False)}
 
 
-def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list[dict]:
-    """Every trial of one seed, sharing its expert reference and its one-shot plan."""
+@dataclass
+class SeedPlan:
+    """What every trial of one seed shares: its ground truth and its one-shot plans k_1..k_M, one per cue source.
+    Made once per seed (the evaluation_plans stage), so every predictor variant, in whichever process or
+    partition it runs, tracks the very same targets: the paired comparison of Table 2."""
+
+    reference: Reference
+    plans: dict[str, np.ndarray] = field(default_factory=dict)  # cue source -> (M, H, W, 3) uint8
+    plan_seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _prepare_seed(seed: int, cue_sources: list[str]) -> SeedPlan | dict:
+    """The seed's reference (the scripted expert's run, or a held-out demo) and its one-shot plan for each cue
+    source; a seed whose reference lacks a phase is excluded (``{"seed", "excluded"}``), which is seeded too."""
     sim, planner, demos = _WORKER["sim"], _WORKER["planner"], _WORKER["demos"]
     initial_state = None
     try:
@@ -273,10 +286,11 @@ def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list
         else:
             reference = expert_reference(sim, seed, _WORKER["expert_noise"])
     except ValueError as err:  # the expert's run lacks a phase: no ground truth for this seed
-        return [{"seed": seed, "excluded": f"no reference: {err}"}]
-    one_shot, plan_seconds = {}, {}  # by cue source: one plan per seed, shared by the trials using it
-    cue_sources = list(dict.fromkeys(t.cues for t in trials if t.target == "generated"))
+        return {"seed": seed, "excluded": f"no reference: {err}"}
+    prepared = SeedPlan(reference)
     if cue_sources:
+        if planner is None:
+            raise ValueError(f"seed {seed}: plans with cues {cue_sources} need a planner (planner_dirs)")
         t0 = time.perf_counter()
         obs = None  # expert and language-only cues need no observation; scene cues and a demo's first frame do
         if demos is not None or "scene" in cue_sources:
@@ -287,18 +301,136 @@ def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None) -> list
         setup_seconds = time.perf_counter() - t0
         for cues in cue_sources:
             t0 = time.perf_counter()
-            one_shot[cues] = plan_targets(planner, first, reference, seed=0,
-                                          steps=cue_steps(sim, obs, reference, cues))
-            plan_seconds[cues] = setup_seconds + time.perf_counter() - t0
+            prepared.plans[cues] = np.stack(plan_targets(planner, first, reference, seed=0,
+                                                         steps=cue_steps(sim, obs, reference, cues)))
+            prepared.plan_seconds[cues] = setup_seconds + time.perf_counter() - t0
+    return prepared
+
+
+def _run_seed(seed: int, trials: list[TrialSpec], video_dir: str | None,
+              prepared: SeedPlan | dict | None = None) -> list[dict]:
+    """Every trial of one seed, sharing its expert reference and its one-shot plans (``prepared``, else made
+    here)."""
+    sim, demos = _WORKER["sim"], _WORKER["demos"]
+    if prepared is None:
+        prepared = _prepare_seed(seed, list(dict.fromkeys(t.cues for t in trials if t.target == "generated")))
+    if isinstance(prepared, dict):  # excluded
+        return [prepared]
+    initial_state = demos[seed].sim_states[0] if demos is not None else None
     out = []
     for t in trials:
+        if t.target == "generated" and t.cues not in prepared.plans:
+            raise ValueError(f"seed {seed}: no one-shot plan with {t.cues} cues was prepared (have "
+                             f"{sorted(prepared.plans)}) for the {t.variant} predictor's generated targets")
         tag = "" if t.cues == "expert" else f"-{t.cues}-cues"
         video = Path(video_dir) / f"{sim.spec.name}-{t.variant}-{t.target}-{t.mode}{tag}-{seed}.mp4" \
             if (t.video and video_dir) else None
-        result = run_trial(sim, _WORKER["policies"][t.variant], seed, t.target, planner, t.mode, reference, video,
-                           plan=one_shot.get(t.cues), plan_seconds=plan_seconds.get(t.cues, 0.0),
-                           cues=t.cues, initial_state=initial_state)
+        plan_ = prepared.plans.get(t.cues) if t.target == "generated" else None
+        result = run_trial(sim, _WORKER["policies"][t.variant], seed, t.target, _WORKER["planner"], t.mode,
+                           prepared.reference, video, plan=None if plan_ is None else list(plan_),
+                           plan_seconds=prepared.plan_seconds.get(t.cues, 0.0), cues=t.cues,
+                           initial_state=initial_state)
         out.append({**result.to_json(), "variant": t.variant})
+    return out
+
+
+def _over_seeds(init: tuple, work, args_of, seeds: list, workers: int, desc: str, log=None, progress=None) -> list:
+    """``work(seed, *args_of(seed))`` for every seed, in order, in ``workers`` spawned processes (each set up by
+    ``_init_worker(*init)``), or here when ``workers`` <= 1; ``progress(done, results)`` may return a log line."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    if workers <= 1:
+        _init_worker(*init)
+        return [work(s, *args_of(s)) for s in tqdm(seeds, desc=desc)]
+    out: dict = {}
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                initargs=init) as pool:
+        futures = {pool.submit(work, s, *args_of(s)): s for s in seeds}
+        for i, fut in enumerate(tqdm(cf.as_completed(futures), total=len(futures), desc=desc)):
+            out[futures[fut]] = fut.result()
+            if log and progress and (i + 1) % 10 == 0:
+                log(progress(i + 1, list(out.values())))
+    return [out[s] for s in seeds]
+
+
+def prepare_plans(task: str, image_size: int, seeds: list[int], cue_sources: list[str],
+                  planner_dirs: tuple[str, str] | None, workers: int = 2, expert_noise: float = 0.08,
+                  planner_steps: int | None = None, device: str = "cpu", demo_dataset: Path | None = None,
+                  log=None) -> dict[int, SeedPlan | dict]:
+    """Each seed's :class:`SeedPlan` (reference + one-shot plan per cue source), or its exclusion, in
+    ``workers`` processes; what :func:`evaluate` takes as ``prepared``."""
+    for cues in cue_sources:
+        if cues not in CUE_SOURCES:
+            raise ValueError(f"cues must be one of {CUE_SOURCES}; got {cues!r}")
+    init = (task, image_size, {}, planner_dirs, planner_steps, expert_noise, None, None, device,
+            str(demo_dataset) if demo_dataset else None)
+    done = _over_seeds(init, _prepare_seed, lambda s: (list(cue_sources),), seeds, workers, f"{task} plans", log,
+                       lambda n, _: f"{task}: plans for {n}/{len(seeds)} seeds")
+    return dict(zip(seeds, done))
+
+
+SEED_PLANS_INDEX, SEED_PLANS_ARRAYS = "seed_plans.json", "seed_plans.safetensors"
+
+
+def save_seed_plans(directory: Path, prepared: dict[int, SeedPlan | dict]) -> None:
+    """``seed_plans.json`` (annotations, eef positions, timings, exclusions) + ``seed_plans.safetensors``
+    (reference keyframes and plans, uint8) in ``directory``."""
+    from safetensors.numpy import save_file
+
+    index, arrays = [], {}
+    for seed, p in sorted(prepared.items()):
+        if isinstance(p, dict):
+            index.append(p)
+            continue
+        r = p.reference
+        index.append({"seed": seed, "expert_success": bool(r.expert_success), "annotation": r.annotation.to_json(),
+                      "keyframe_eef": np.asarray(r.keyframe_eef, dtype=float).tolist(),
+                      "plan_seconds": p.plan_seconds, "cues": sorted(p.plans)})
+        arrays[f"{seed}/keyframes"] = np.ascontiguousarray(r.keyframes, dtype=np.uint8)
+        for cues, frames in p.plans.items():
+            arrays[f"{seed}/plan/{cues}"] = np.ascontiguousarray(frames, dtype=np.uint8)
+    (Path(directory) / SEED_PLANS_INDEX).write_text(json.dumps(index, indent=1))
+    save_file(arrays, str(Path(directory) / SEED_PLANS_ARRAYS))
+
+
+def load_seed_plans(directory: Path) -> dict[int, SeedPlan | dict]:
+    """What :func:`save_seed_plans` wrote; a missing or inconsistent entry is an InputError naming the file, the
+    seed and the field."""
+    from safetensors.numpy import load_file
+
+    from sweet_pipeline.errors import InputError
+    from sweet_pipeline.keyframes.annotate import Transition
+
+    index_path, arrays_path = Path(directory) / SEED_PLANS_INDEX, Path(directory) / SEED_PLANS_ARRAYS
+    for path in (index_path, arrays_path):
+        if not path.exists():
+            raise InputError(path, "missing: materialise evaluation_plans for this task first")
+    arrays = load_file(str(arrays_path))
+    out: dict[int, SeedPlan | dict] = {}
+    for entry in json.loads(index_path.read_text()):
+        seed = entry.get("seed")
+        if "excluded" in entry:
+            out[seed] = entry
+            continue
+        try:
+            a = dict(entry["annotation"])
+            a["transitions"] = [Transition(**{**t, "start_point": tuple(t["start_point"]),
+                                              "end_point": tuple(t["end_point"])}) for t in a["transitions"]]
+            keyframes = arrays[f"{seed}/keyframes"]
+            plans = {c: arrays[f"{seed}/plan/{c}"] for c in entry["cues"]}
+            eef = np.asarray(entry["keyframe_eef"], dtype=float)
+            plan_seconds = {k: float(v) for k, v in entry["plan_seconds"].items()}
+            annotation = EpisodeAnnotation(**a)
+        except (KeyError, TypeError) as err:
+            raise InputError(index_path, f"entry lacks or garbles {err}", episode=seed, field=str(err)) from err
+        if len(eef) != len(keyframes):
+            raise InputError(index_path, f"{len(eef)} keyframe eef positions for {len(keyframes)} keyframes",
+                             episode=seed, field="keyframe_eef")
+        out[seed] = SeedPlan(Reference(seed, bool(entry.get("expert_success")), annotation, keyframes, eef), plans,
+                             plan_seconds)
     return out
 
 
@@ -307,37 +439,28 @@ def evaluate(task: str, image_size: int, predictors: dict[str, str], seeds: list
              workers: int = 2, video_dir: Path | None = None, expert_noise: float = 0.08,
              sampler: tuple[str, int] | None = None, log=None,
              retrieval_strength: float | None = None, device: str = "cpu",
-             demo_dataset: Path | None = None) -> list[dict]:
+             demo_dataset: Path | None = None, prepared: dict[int, SeedPlan | dict] | None = None) -> list[dict]:
     """Run ``trials_for_seed(seed) -> [TrialSpec]`` for every seed in ``workers`` processes (spawned,
     one GL context and one torch thread each). Every random draw is seeded per seed (reset, expert
     noise, plan, diffusion noise), whatever the worker count; the runs are still not bit-reproducible
     (two identical runs ended the same seed's subgoal 1.9 vs 1.5 cm from the truth, docs/BENCHMARKS.md),
     so seeds near the success threshold can flip between runs. ``retrieval_strength`` overrides the one
     stored with the planner's LoRA (0 = plans sampled from pure noise). With ``demo_dataset`` the "seeds"
-    are episode indices of that dataset's held-out demos, each trial starting from the demo's first state."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    from tqdm import tqdm
-
+    are episode indices of that dataset's held-out demos, each trial starting from the demo's first state.
+    ``prepared`` (from :func:`prepare_plans`) gives each seed's reference and one-shot plans; without it each
+    seed makes its own (then a planner is needed for generated targets)."""
     init = (task, image_size, predictors, planner_dirs, planner_steps, expert_noise, sampler, retrieval_strength,
             device, str(demo_dataset) if demo_dataset else None)
-    results: list[dict] = []
-    if workers <= 1:
-        _init_worker(*init)
-        for seed in tqdm(seeds, desc=f"{task} trials"):
-            results += _run_seed(seed, trials_for_seed(seed), str(video_dir) if video_dir else None)
-        return _ordered(results)
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                initargs=init) as pool:
-        futures = {pool.submit(_run_seed, s, trials_for_seed(s), str(video_dir) if video_dir else None): s
-                   for s in seeds}
-        for i, fut in enumerate(tqdm(cf.as_completed(futures), total=len(futures), desc=f"{task} seeds")):
-            results += fut.result()
-            if log and (i + 1) % 10 == 0:
-                done = [r for r in results if "success" in r]
-                log(f"{task}: {i + 1}/{len(seeds)} seeds, {sum(r['success'] for r in done)}/{len(done)} successes")
-    return _ordered(results)
+    video = str(video_dir) if video_dir else None
+
+    def progress(n: int, done: list[list[dict]]) -> str:
+        flat = [r for rs in done for r in rs if "success" in r]
+        return f"{task}: {n}/{len(seeds)} seeds, {sum(r['success'] for r in flat)}/{len(flat)} successes"
+
+    per_seed = _over_seeds(init, _run_seed, lambda s: (trials_for_seed(s), video,
+                                                       None if prepared is None else prepared[s]),
+                           seeds, workers, f"{task} trials", log, progress)
+    return _ordered([r for rs in per_seed for r in rs])
 
 
 def _ordered(results: list[dict]) -> list[dict]:

@@ -190,9 +190,11 @@ def _table(headers: list[str], rows: list[list], table_id: str) -> str:
     return f'<table id="{table_id}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
-def _source(key: str | None) -> str:
+def _source(key: str | list[str] | None) -> str:
     if not key:
         return ""
+    if isinstance(key, list):  # a row merged from several artifacts (Table 2: the seed blocks)
+        return " ".join(_source(k) for k in key)
     return f'<a href="#lineage-{html.escape(key)}">{html.escape(key)}</a>'
 
 
