@@ -412,8 +412,9 @@ def _lineage(args: argparse.Namespace) -> int:
     print(f"  {values}")
     print("computed from:")
     sources = row["source"] if isinstance(row["source"], list) else [row["source"]]
-    for source in sources:  # a Table 2 cell merges its seed blocks: one chain each (shared parts marked "above")
-        for line in format_tree(lineage_tree(report, source, args.home, variant=row.get("variant"))):
+    shown: set[str] = set()
+    for source in sources:  # a Table 2 cell merges its seed blocks: one chain each, shared links named "(above)"
+        for line in format_tree(lineage_tree(report, source, args.home, variant=row.get("variant")), shown):
             print(f"  {line}")
     return 0
 

@@ -119,7 +119,9 @@ def lineage_tree(report: dict, source: str, home: str | Path | None, variant: st
     return node(source)
 
 
-def format_tree(root: LineageNode) -> list[str]:
+def format_tree(root: LineageNode, shown: set[str] | None = None) -> list[str]:
+    """The chain below ``root``, one line per artifact and one for its path; an artifact already in ``shown``
+    (printed above, in this tree or an earlier one) is named once more, not expanded."""
     lines: list[str] = []
 
     def visit(n: LineageNode, depth: int, shown: set[str]) -> None:
@@ -136,7 +138,7 @@ def format_tree(root: LineageNode) -> list[str]:
         for i in n.inputs:
             visit(i, depth + 1, shown)
 
-    visit(root, 0, set())
+    visit(root, 0, set() if shown is None else shown)
     return lines
 
 
