@@ -40,6 +40,8 @@ from resources.artifacts import (
     TRIALS_FILE,
     planner_dirs,
     predictor_key,
+    same_reuse,
+    write_reuse,
 )
 from resources.metadata import renderer_retry_policy, version_of
 from resources.partitions import CELL_DIMENSION, evaluation_cells, evaluation_partitions, parse_cell
@@ -57,7 +59,6 @@ from sweet_pipeline.tasks import get_task_spec
 
 ASSET = CLOSED_LOOP
 CODE_VERSION = "closed-loop-7"  # 7: one variant x seed block per partition, plans from evaluation_plans
-REUSE_FILE = "reuse.json"  # what the trials depended on: a later evaluation with the same reuses them
 CURVE_TRIALS_FILE = "curve_trials.json"
 DEFAULT_BLOCKS = 2  # the module-level asset's; build_definitions makes the profile's (SweetConfig.eval_blocks)
 
@@ -121,13 +122,10 @@ def _previous_trials(store: ArtifactStore, partition: str, reuse: dict):
     """The last evaluation's trial results and snapshot-curve trials, and its directory, when it depended on
     exactly ``reuse``; otherwise nothing to reuse."""
     root = store.path(ASSET, partition)
-    try:
-        if json.loads((root / REUSE_FILE).read_text()) == json.loads(json.dumps(reuse, sort_keys=True)):
-            curve = root / CURVE_TRIALS_FILE
-            return (json.loads((root / TRIALS_FILE).read_text()),
-                    json.loads(curve.read_text()) if curve.exists() else [], root.resolve())
-    except (OSError, ValueError):  # no last evaluation, or one from before reuse.json
-        pass
+    if same_reuse(root, reuse):
+        curve = root / CURVE_TRIALS_FILE
+        return (json.loads((root / TRIALS_FILE).read_text()),
+                json.loads(curve.read_text()) if curve.exists() else [], root.resolve())
     return [], [], root
 
 
@@ -211,7 +209,7 @@ def closed_loop_asset(blocks: int) -> AssetsDefinition:
             table = success_table(results)
             (tmp / TRIALS_FILE).write_text(json.dumps(results, indent=1))
             (tmp / SUCCESS_TABLE_FILE).write_text(json.dumps(table, indent=1))
-            (tmp / REUSE_FILE).write_text(json.dumps(reuse, indent=1, sort_keys=True))
+            write_reuse(tmp, reuse)
             curve_seeds = [s for s in seeds if index_of[s] < sweet_config.eval_curve_trials]
             curve = success_curve(context, sweet_config, store, task, curve_seeds, results, previous_curve,
                                   prepared, tmp) if variant == "mix" else []

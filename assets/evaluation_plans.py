@@ -11,7 +11,18 @@ import numpy as np
 from dagster import AssetExecutionContext, DataVersion, Failure, MaterializeResult, MetadataValue, asset
 
 from resources import ArtifactStore, SweetConfig
-from resources.artifacts import BASE, DATASET_DIR, EPISODES, LORA, PLANS, load_episodes, planner_dirs
+from resources.artifacts import (
+    BASE,
+    DATASET_DIR,
+    EPISODES,
+    LORA,
+    PLANS,
+    REUSE_FILE,
+    load_episodes,
+    planner_dirs,
+    same_reuse,
+    write_reuse,
+)
 from resources.metadata import preview_metadata, renderer_retry_policy, version_of
 from resources.partitions import task_partitions
 from resources.pools import SIMULATION_POOL
@@ -20,7 +31,6 @@ from sweet_pipeline.keyframes.arrows import keyframe_strip
 
 ASSET = PLANS
 CODE_VERSION = "evaluation-plans-1"
-REUSE_FILE = "reuse.json"  # what the plans depended on: a later materialisation with the same reuses them
 PREVIEW_SEEDS = 3
 
 
@@ -58,16 +68,6 @@ def plans_reuse_key(store: ArtifactStore, task: str) -> dict:
         raise Failure(f"{task}: {path} is unreadable ({err}); materialise {ASSET}[{task}] first") from err
 
 
-def _previous(store: ArtifactStore, task: str, reuse: dict) -> dict:
-    root = store.path(ASSET, task)
-    try:
-        if json.loads((root / REUSE_FILE).read_text()) == json.loads(json.dumps(reuse, sort_keys=True)):
-            return load_seed_plans(root)
-    except (OSError, ValueError):  # nothing materialised yet, or from other inputs
-        pass
-    return {}
-
-
 def _preview(prepared: dict[int, SeedPlan | dict]) -> np.ndarray | None:
     rows = []
     for seed, p in list(prepared.items()):
@@ -100,7 +100,8 @@ def evaluation_plans(context: AssetExecutionContext, sweet_config: SweetConfig, 
               f"{EPISODES}[{task}]": store.data_version(EPISODES, task)}
     reuse = {"code_version": CODE_VERSION, "inputs": inputs, "protocol": "robomimic" if demo_dataset else "seeds",
              "settings": {k: getattr(sweet_config, k) for k in ("device", "image_size", "expert_noise")}}
-    previous = _previous(store, task, reuse)
+    root = store.path(ASSET, task)
+    previous = load_seed_plans(root) if same_reuse(root, reuse) else {}
     kept: dict[int, SeedPlan | dict] = {}
     for seed in seeds:  # a seed is reused when it was excluded, or has every cue source's plan
         p = previous.get(seed)
@@ -123,7 +124,7 @@ def evaluation_plans(context: AssetExecutionContext, sweet_config: SweetConfig, 
     made = [p for p in prepared.values() if not isinstance(p, dict)]
     with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_seed_plans(tmp, prepared)
-        (tmp / REUSE_FILE).write_text(json.dumps(reuse, indent=1, sort_keys=True))
+        write_reuse(tmp, reuse)
         preview = _preview(prepared)
         extra = preview_metadata(preview, tmp / "preview.png") if preview is not None else {}
     per_plan = [p.plan_seconds.get("expert", 0.0) for p in made]

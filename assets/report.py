@@ -116,9 +116,10 @@ def closed_loop_trials(store: ArtifactStore, task: str, blocks: int, name: str =
     return trials
 
 
-def merged_success_rows(store: ArtifactStore, task: str, blocks: int) -> list[dict]:
-    """Table 2's rows of ``task``: each cell's trials over every seed block, with the partitions they came from."""
-    rows = success_table(closed_loop_trials(store, task, blocks))
+def merged_success_rows(trials: list[dict], task: str, blocks: int) -> list[dict]:
+    """Table 2's rows of ``task`` from its ``trials`` over every seed block (``closed_loop_trials``), each with
+    the partitions it came from."""
+    rows = success_table(trials)
     return [{**r, "source": [_key(CLOSED_LOOP, p) for p in closed_loop_partitions(task, blocks, r["variant"])]}
             for r in rows]
 
@@ -213,9 +214,9 @@ def _plan_strips(store: ArtifactStore, task: str, max_episodes: int = 2) -> list
     return figures
 
 
-def _rollout_figures(store: ArtifactStore, task: str, blocks: int) -> list[Figure]:
+def _rollout_figures(store: ArtifactStore, task: str, trials: list[dict]) -> list[Figure]:
     figures, seen = [], set()
-    for trial in closed_loop_trials(store, task, blocks):
+    for trial in trials:
         cell = (trial["variant"], trial["target"], trial["mode"], trial.get("cues", "expert"))
         if not trial.get("video") or cell in seen:
             continue
@@ -268,7 +269,8 @@ def _success_figures(store: ArtifactStore, success_rows: list[dict], predictor_t
     return figures
 
 
-def _cost_rows(store: ArtifactStore, predictor_tasks: list[str], blocks: int) -> list[dict]:
+def _cost_rows(store: ArtifactStore, predictor_tasks: list[str], blocks: int,
+               trials_of: dict[str, list[dict]]) -> list[dict]:
     rows = []
     editor = _backend_name(store, BASE)
     for name, what in ((BASE, f"{editor} base training"), (LORA, f"{editor} LoRA training"),
@@ -283,7 +285,7 @@ def _cost_rows(store: ArtifactStore, predictor_tasks: list[str], blocks: int) ->
             summary = json.loads((store.path(PREDICTOR, key) / TRAINING_FILE).read_text())
             rows.append({"what": f"{task} {v} predictor training ({len(summary['losses'])} steps)",
                          "value": float(summary["seconds"]), "unit": "s", "source": _key(PREDICTOR, key)})
-        trials = [t for t in closed_loop_trials(store, task, blocks) if "seconds" in t]
+        trials = [t for t in trials_of[task] if "seconds" in t]
         if trials:
             rows.append({"what": f"{task} closed-loop trial (mean of {len(trials)})",
                          "value": float(np.mean([t["seconds"] for t in trials])), "unit": "s per trial",
@@ -307,8 +309,9 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
     _require_inputs(store, predictor_tasks, blocks)
     keyframe_rows = _keyframe_rows(store)
     success_rows, latency_rows, filter_rows = [], [], []
+    trials_of = {task: closed_loop_trials(store, task, blocks) for task in predictor_tasks}  # read once
     for task in predictor_tasks:
-        success_rows += merged_success_rows(store, task, blocks)
+        success_rows += merged_success_rows(trials_of[task], task, blocks)
     for task in TASK_NAMES:
         latency_rows += [{**r, "source": _key(VIDEO, task)}
                          for r in json.loads((store.path(VIDEO, task) / LATENCY_FILE).read_text())]
@@ -324,7 +327,7 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
     for task in TASK_NAMES:
         figures += _plan_strips(store, task)
     for task in predictor_tasks:
-        figures += _rollout_figures(store, task, blocks)
+        figures += _rollout_figures(store, task, trials_of[task])
     figures += _loss_curves(store, predictor_tasks) + _success_figures(store, success_rows, predictor_tasks, blocks)
     notes = [f"Tasks without a closed-loop evaluation in this profile: "
              f"{', '.join(t for t in TASK_NAMES if t not in sweet_config.predictor_tasks) or 'none'}."]
@@ -332,8 +335,8 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
         run_id=context.run_id, profile=sweet_config.profile,
         created=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), keyframe_metrics=keyframe_rows,
         success_rates=success_rows, latency=latency_rows, filter_stats=filter_rows,
-        lineage=_lineage(context, store, predictor_tasks, blocks), cost=_cost_rows(store, predictor_tasks, blocks),
-        notes=notes,
+        lineage=_lineage(context, store, predictor_tasks, blocks),
+        cost=_cost_rows(store, predictor_tasks, blocks, trials_of), notes=notes,
         controllability=controllability)
     report_dir = write_report(Path(store.root), content, figures)
     inputs = {k: v["data_version"] for k, v in content.lineage.items()}

@@ -53,14 +53,17 @@ def _minutes(seconds: float | None) -> str:
     return "n/a" if seconds is None else f"{seconds / 60:.1f} min ({seconds:.0f} s)"
 
 
+def _cell(partition: str | None) -> str:
+    # multi-partition keys ("lift|mix") hold the table's own separator: escaped, they stay one cell
+    return (partition or "-").replace("|", "\\|")
+
+
 def markdown(times: dict[str, Any]) -> str:
     lines = ["| stage | wall (first start to last end) |", "|---|---|"]
     order = [s for s in STAGES if s in times["stages"]] + [s for s in times["stages"] if s not in STAGES]
     lines += [f"| {stage} | {_minutes(times['stages'][stage])} |" for stage in order]
     lines += ["", "| stage | step | partition | seconds |", "|---|---|---|---|"]
-    # multi-partition keys ("lift|mix") hold the table's own separator: escaped, they stay one cell
-    lines += [f"| {s['stage']} | {s['step']} | {(s['partition'] or '-').replace('|', chr(92) + '|')} | "
-              f"{s['seconds']:.0f} |" for s in times["steps"]]
+    lines += [f"| {s['stage']} | {s['step']} | {_cell(s['partition'])} | {s['seconds']:.0f} |" for s in times["steps"]]
     unfinished = [r for r in times["runs"] if r["status"] != "SUCCESS"]
     if unfinished:
         lines += ["", "Runs that did not succeed:"]

@@ -56,6 +56,7 @@ SUCCESS_TABLE_FILE = "success_rates.json"
 SUCCESS_CURVE_FILE = "success_curve.json"
 PROBE_FLOOR_FILE = "heldout_real_frames.json"
 CUE_CONTROL_FILE = "cue_control.json"  # cue_controllability: its rows, or why unavailable
+REUSE_FILE = "reuse.json"  # what an artifact's results depended on: a later run with the same reuses them
 
 
 def predictor_key(task: str, variant: str) -> str:
@@ -197,3 +198,16 @@ def load_training_set(store: ArtifactStore, task: str):
         rows.setdefault((g["episode_index"], g["step"]), []).append(g["row"])
     edited = {key: goals[r] for key, r in rows.items()}
     return episodes, [by_index[e.meta["episode_index"]] for e in episodes], edited, index["chunk_stride"]
+
+
+def write_reuse(directory: Path, reuse: dict) -> None:
+    """Record in ``directory`` what its results depended on (``reuse.json``)."""
+    (Path(directory) / REUSE_FILE).write_text(json.dumps(reuse, indent=1, sort_keys=True))
+
+
+def same_reuse(directory: Path, reuse: dict) -> bool:
+    """Whether ``directory``'s results depended on exactly ``reuse`` (False when it has no readable record)."""
+    try:
+        return json.loads((Path(directory) / REUSE_FILE).read_text()) == json.loads(json.dumps(reuse, sort_keys=True))
+    except (OSError, ValueError):
+        return False

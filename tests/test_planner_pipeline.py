@@ -12,7 +12,7 @@ from safetensors.numpy import load_file
 
 from assets.definitions import build_definitions
 from assets.main import run_pipeline
-from assets.report import merged_curve, merged_success_rows
+from assets.report import closed_loop_trials, merged_curve, merged_success_rows
 from resources import ArtifactStore
 from sweet_pipeline.evaluation.closed_loop import load_seed_plans
 from sweet_pipeline.planner.exemplars import ExemplarBank
@@ -108,7 +108,7 @@ def test_predictor_variants_and_closed_loop_table(pipeline):
                 "trained_predictor", f"lift|{variant}")
             assert manifest["inputs"]["evaluation_plans[lift]"] == store.data_version("evaluation_plans", "lift")
     # Table 2 merges the blocks: two trials a cell
-    merged = merged_success_rows(store, "lift", 2)
+    merged = merged_success_rows(closed_loop_trials(store, "lift", 2), "lift", 2)
     assert len(merged) == 8 and all(r["trials"] == 2 and 0 <= r["success_rate"] <= 1 for r in merged)
     assert next(r for r in merged if r["variant"] == "gen")["source"] == [
         "closed_loop_eval[lift|gen@b0]", "closed_loop_eval[lift|gen@b1]"]

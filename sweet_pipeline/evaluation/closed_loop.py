@@ -402,7 +402,6 @@ def load_seed_plans(directory: Path) -> dict[int, SeedPlan | dict]:
     from safetensors.numpy import load_file
 
     from sweet_pipeline.errors import InputError
-    from sweet_pipeline.keyframes.annotate import Transition
 
     index_path, arrays_path = Path(directory) / SEED_PLANS_INDEX, Path(directory) / SEED_PLANS_ARRAYS
     for path in (index_path, arrays_path):
@@ -416,14 +415,11 @@ def load_seed_plans(directory: Path) -> dict[int, SeedPlan | dict]:
             out[seed] = entry
             continue
         try:
-            a = dict(entry["annotation"])
-            a["transitions"] = [Transition(**{**t, "start_point": tuple(t["start_point"]),
-                                              "end_point": tuple(t["end_point"])}) for t in a["transitions"]]
+            annotation = EpisodeAnnotation.from_json(entry["annotation"])
             keyframes = arrays[f"{seed}/keyframes"]
             plans = {c: arrays[f"{seed}/plan/{c}"] for c in entry["cues"]}
             eef = np.asarray(entry["keyframe_eef"], dtype=float)
             plan_seconds = {k: float(v) for k, v in entry["plan_seconds"].items()}
-            annotation = EpisodeAnnotation(**a)
         except (KeyError, TypeError) as err:
             raise InputError(index_path, f"entry lacks or garbles {err}", episode=seed, field=str(err)) from err
         if len(eef) != len(keyframes):

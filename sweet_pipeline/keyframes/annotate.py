@@ -40,6 +40,11 @@ class Transition:
     start_point: tuple[float, float]  # normalised (x, y) of the gripper at start_frame
     end_point: tuple[float, float]
 
+    @classmethod
+    def from_json(cls, d: dict) -> Transition:
+        """The inverse of ``asdict``: JSON's [x, y] lists back to tuples."""
+        return cls(**{**d, "start_point": tuple(d["start_point"]), "end_point": tuple(d["end_point"])})
+
 
 @dataclass
 class EpisodeAnnotation:
@@ -56,6 +61,12 @@ class EpisodeAnnotation:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> EpisodeAnnotation:
+        """The inverse of :meth:`to_json` (no validation: for the project's own artifacts; user files go through
+        ``annotation_io.load_annotations``)."""
+        return cls(**{**d, "transitions": [Transition.from_json(t) for t in d["transitions"]]})
 
 
 def keyframes_from_phases(spec: TaskSpec, phases: np.ndarray, source: str, episode: int) -> list[int]:

@@ -113,8 +113,7 @@ def load_annotations(path: Path, num_frames: dict[int, int] | None = None) -> tu
                 pt = tr[key]
                 _require(isinstance(pt, list | tuple) and len(pt) == 2 and all(_is_number(v) for v in pt), path,
                          idx, f"transitions[{j}].{key}", "must be [x, y] (finite numbers)")
-            transitions.append(Transition(**{**tr, "start_point": tuple(tr["start_point"]),
-                                             "end_point": tuple(tr["end_point"])}))
+            transitions.append(Transition.from_json(tr))
         limit = num_frames.get(idx) if num_frames else ep["num_frames"]
         validate_transitions(path, idx, [(t.start_frame, t.end_frame, t.text) for t in transitions], limit)
         out.append(EpisodeAnnotation(task=payload["task"], episode_index=idx, seed=ep.get("seed", -1),
