@@ -27,8 +27,17 @@ if [ ! -x .venv/bin/python ]; then
 fi
 stamp=.venv/.sweet-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  .venv/bin/pip install -q --upgrade pip
-  .venv/bin/pip install -q -e '.[dev]'
+  # the pinned set is ~11 GB installed (torch's CUDA build and its nvidia libraries); pip unpacks
+  # beside it, so say so before it fails half-way with ENOSPC
+  need_kb=$((12 * 1024 * 1024))
+  free_kb=$(df -Pk . | awk 'NR==2 {print $4}')
+  if [ "$free_kb" -lt "$need_kb" ]; then
+    echo "setup: $(pwd) has $((free_kb / 1024 / 1024)) GB free; installing the Python set needs about 12 GB" >&2
+    exit 1
+  fi
+  # no wheel cache: it would double the footprint of torch on disk
+  .venv/bin/pip install -q --no-cache-dir --upgrade pip
+  .venv/bin/pip install -q --no-cache-dir -e '.[dev]'
   touch "$stamp"
 fi
 mkdir -p .sweet/dagster
