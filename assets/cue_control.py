@@ -25,7 +25,7 @@ from resources.pools import INFERENCE_POOL
 from sweet_pipeline.backends import load_planner
 from sweet_pipeline.evaluation.cue_control import task_controllability
 
-CODE_VERSION = "cue-control-1"
+CODE_VERSION = "cue-control-2"  # 2: the probe's open/closed agreement on real frames
 OFFSETS_PX = (8, 16, 24)  # at 128 px; task_controllability scales them to the frames' side
 DIRECTIONS = 8
 MARGIN_PX = 4.0
@@ -63,6 +63,7 @@ def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfi
         strip = rows.pop("strip")
         rows |= {"planner": planner.name, "cue_retrieval_radius": getattr(planner, "cue_retrieval_radius", 0.0),
                  "probe_gripper_px_on_real_frames": probe_floor(store, task).get("gripper_px"),
+                 "probe_state_agreement_on_real_frames": probe_floor(store, task).get("gripper_state_agreement"),
                  "seconds": round(time.perf_counter() - started, 1)}
         context.log.info(f"{task}: {rows['displaced_cues']} moved cues on {rows['transitions']} held-out transitions: "
                          f"cue following {rows['cue_following_px']:.1f} px, language only "

@@ -56,7 +56,7 @@ from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 # code versions: bump when the code changes what an asset writes; configuration is versioned apart
 # (resources.config.ASSET_SETTINGS, folded in by assets.definitions)
-PROBE_CODE_VERSION = "probe-4"  # 4: marked unavailable for recorded tasks
+PROBE_CODE_VERSION = "probe-5"  # 5: open/closed from the command, read where the gripper is
 BASE_CODE_VERSION = "base-2"
 LORA_CODE_VERSION = "lora-4"
 EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable for recorded tasks

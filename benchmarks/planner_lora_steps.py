@@ -9,6 +9,8 @@ held-out transitions: MSE / PSNR / SSIM and the task-state probe's errors, besid
     python -m benchmarks.planner_lora_steps --out /tmp/rebalanced --base-steps 350 --lora-steps 250,600
     python -m benchmarks.planner_lora_steps --out /tmp/aware --lora-steps 250 --retrieval-strength 0.3 \
         --retrieval-fraction 0.5   # retrieval-aware LoRA, scored with retrieval-initialised edits
+    python -m benchmarks.planner_lora_steps --out /tmp/cf --lora-steps 500 --retrieval-strength 0.3 \
+        --retrieval-fraction 0.5 --cue-retrieval-px 0.5 --counterfactuals 1   # + counterfactual keyframes
 
 ``--base-steps N`` first trains a fresh base editor for N steps, as the ``planner_base`` asset does
 (the profile's backend and settings, frame pairs of every task's training episodes, lr 1e-3, the
@@ -58,6 +60,32 @@ def score_held_out(planner, held_out: dict, seed: int) -> tuple[list[dict], np.n
     return rows, np.concatenate(pictures)
 
 
+def counterfactuals_of(store, task: str, out: Path, args) -> tuple:
+    """The task's counterfactual keyframes: made once in the simulator, then read from <out>/cf-<task>."""
+    from sweet_pipeline.keyframes.triplets import load_triplets, save_triplets
+    from sweet_pipeline.sim.counterfactual import CounterfactualConfig, counterfactual_triplets
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.tasks import get_task_spec
+
+    directory = out / f"cf-{task}"
+    if (directory / "triplets.json").exists():
+        return load_triplets(directory)
+    meta = load_dataset_meta(store, task)
+    sim = make_env(get_task_spec(task), meta["image_size"])
+    t0 = time.perf_counter()
+    cfg = CounterfactualConfig(per_transition=args.counterfactuals, flip_fraction=args.counterfactual_flip,
+                               max_offset_px=args.counterfactual_max_px, seed=args.seed)
+    arrays, infos = counterfactual_triplets(sim, load_episodes(store, task), load_task_annotations(store, task),
+                                            np.asarray(meta["camera_matrix"]), cfg)
+    sim.close()
+    print(f"{task}: {len(infos)} counterfactual keyframes in {time.perf_counter() - t0:.0f} s", flush=True)
+    tmp = out / f".cf-{task}.tmp"
+    tmp.mkdir(parents=True, exist_ok=True)
+    save_triplets(tmp, arrays, infos)
+    tmp.rename(directory)
+    return arrays, infos
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--home", default=None, help="SWEET_HOME of the materialised run (default $SWEET_HOME)")
@@ -82,6 +110,13 @@ def main() -> None:
     p.add_argument("--cue-retrieval-px", type=float, default=0.0, help="cue-aware retrieval radius in pixels at the "
                    "planner's side: the retrieval-aware samples' neighbours and the saved planner's retrieval both "
                    "pick by the cue's end point (default 0: by the frame only)")
+    p.add_argument("--counterfactuals", type=int, default=0, help="counterfactual keyframes per training "
+                   "transition, rendered in the simulator with the gripper sent to a displaced end point "
+                   "(sweet_pipeline.sim.counterfactual; cached under --out; default 0: none)")
+    p.add_argument("--counterfactual-flip", type=float, default=0.25, help="fraction of counterfactual keyframes "
+                   "ending in the other gripper state (default 0.25)")
+    p.add_argument("--counterfactual-max-px", type=float, default=28.0, help="largest displacement of a "
+                   "counterfactual end point, pixels at 128 px (default 28)")
     args = p.parse_args()
     if args.cue_retrieval_px and not args.retrieval_strength:
         p.error("--cue-retrieval-px retrieves for retrieval-initialised edits: give --retrieval-strength too")
@@ -116,10 +151,13 @@ def main() -> None:
         p.error(f"--retrieval-strength: backend {backend.name!r} samples every edit from noise")
     triplets = [load_task_triplets(store, t) for t in TASK_NAMES]
     cue_radius = args.cue_retrieval_px / config.planner_image_size
+    counterfactuals = [counterfactuals_of(store, t, out, args) if args.counterfactuals else None
+                       for t in TASK_NAMES]
     sampler = MixedSampler([TransitionSampler(*t, arrow_dropout=args.arrow_dropout,
                                               retrieval_fraction=args.retrieval_fraction,
                                               retrieval_strength=args.retrieval_strength,
-                                              cue_retrieval_radius=cue_radius) for t in triplets])
+                                              cue_retrieval_radius=cue_radius, counterfactuals=cf)
+                            for t, cf in zip(triplets, counterfactuals)])
     bank = ExemplarBank.concatenate([ExemplarBank.from_transitions(*t) for t in triplets]) \
         if backend.supports_retrieval else None
     held_out = {t: load_held_out(store, t) for t in TASK_NAMES}

@@ -4,8 +4,14 @@ finger joints), it scores generated keyframes on what pixels metrics miss: is th
 should be, is the object where it should be, is the gripper in the right state.
 
 Architecture: a small conv net keeping a 1/4-resolution map, two keypoint heatmaps read out by a
-spatial soft-argmax (as Diffusion Policy's image encoder does), a closed/open logit from pooled
-features.
+spatial soft-argmax (as Diffusion Policy's image encoder does), and a closed/open logit from the
+features where the gripper heatmap points (``closed_readout = "gripper"``). The fingers are a few
+pixels of a 128 px frame: read from the whole map's mean features, the logit learned only the
+majority class (agreement 0.62-0.67 on real held-out frames: constant output).
+
+Open/closed is labelled from the commanded gripper (the episode's gripper command), which is also
+what a cue's colour encodes, so the probe's reading of an edit is comparable with the cue it was
+drawn with.
 """
 
 from __future__ import annotations
@@ -34,6 +40,13 @@ class ProbeConfig:
     batch_size: int = 32
     lr: float = 2e-3
     seed: int = 0
+    # "gripper": the closed logit from the features pooled by the gripper heatmap; "mean": from the whole
+    # feature map (probes saved before the field existed)
+    closed_readout: str = "gripper"
+
+    def __post_init__(self) -> None:
+        if self.closed_readout not in ("gripper", "mean"):
+            raise ValueError(f"closed_readout must be 'gripper' or 'mean', got {self.closed_readout!r}")
 
 
 class TaskStateProbe(nn.Module):
@@ -61,16 +74,29 @@ class TaskStateProbe(nn.Module):
         ys = (torch.arange(h, dtype=f.dtype) + 0.5) / h
         xs = (torch.arange(w, dtype=f.dtype) + 0.5) / w
         points = torch.stack([(heat.sum(2) * xs).sum(-1), (heat.sum(3) * ys).sum(-1)], dim=-1)
-        return points, self.closed(f.mean((2, 3))).squeeze(-1)
+        if self.cfg.closed_readout == "gripper":
+            # detached: the open/closed loss must not pull the gripper keypoint toward what is easy to classify
+            pooled = (f * heat[:, :1].detach()).sum((2, 3))
+        else:
+            pooled = f.mean((2, 3))
+        return points, self.closed(pooled).squeeze(-1)
 
 
-def probe_labels(episode: Episode, camera_matrix: np.ndarray, image_size: int) -> dict[str, np.ndarray]:
-    """Per-frame labels: gripper and object image points (normalised), gripper closed (0/1)."""
+def probe_labels(episode: Episode, camera_matrix: np.ndarray, image_size: int,
+                 closed_from: str = "command") -> dict[str, np.ndarray]:
+    """Per-frame labels: gripper and object image points (normalised), gripper closed (0/1), from the
+    gripper command (``closed_from="command"``, what cue colours encode) or the finger opening
+    (``"fingers"``, below ``CLOSED_WIDTH``)."""
     grip = project_points(episode.eef_pos, camera_matrix, image_size) / image_size
     obj = project_points(episode.require("object_pos", "the task-state probe"), camera_matrix, image_size) / image_size
-    width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
-    return {"points": np.stack([grip, obj], axis=1).astype(np.float32),
-            "closed": (width < CLOSED_WIDTH).astype(np.float32)}
+    if closed_from == "command":
+        closed = np.asarray(episode.gripper_command) > 0.0  # annotate.gripper_closed's rule, every frame
+    elif closed_from == "fingers":
+        width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
+        closed = width < CLOSED_WIDTH
+    else:
+        raise ValueError(f"closed_from must be 'command' or 'fingers', got {closed_from!r}")
+    return {"points": np.stack([grip, obj], axis=1).astype(np.float32), "closed": np.asarray(closed, np.float32)}
 
 
 def transition_truth(episodes: list[Episode], transitions: list, camera_matrix: np.ndarray,
@@ -177,7 +203,7 @@ def load_probe(directory: Path) -> TaskStateProbe | None:
     if probe_unavailable_reason(directory) is not None:
         return None
 
-    cfg = ProbeConfig(**json.loads((Path(directory) / "probe_config.json").read_text()))
+    cfg = ProbeConfig(**{"closed_readout": "mean", **json.loads((Path(directory) / "probe_config.json").read_text())})
     model = TaskStateProbe(cfg)
     model.load_state_dict(load_file(str(Path(directory) / "probe.safetensors")))
     return model.eval()

@@ -268,21 +268,25 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                      "each edit. Distances in px from the moved end point; language only and the nearest training "
                      "keyframe ignore the cue by construction. Shift response: plan displacement per px of cue "
                      "displacement (1 follows, 0 ignores). Colour: the cue drawn with the other end state; the "
-                     "probe's own agreement on the true keyframes says whether that column can be read.</p>")
+                     "probe's own agreement on the true keyframes says whether that column can be read; its "
+                     "open/closed agreement on all real held-out frames (labelled from the gripper command) beside "
+                     "it.</p>")
         rows = []
         for r in c.controllability:
             if not r.get("available"):
-                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 8 + [_source(r.get("source"))])
+                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 9 + [_source(r.get("source"))])
                 continue
             rows.append([_fmt(r["task"]), _fmt(r["displaced_cues"]), _fmt(r["cue_following_px"], 1),
                          _fmt(r["language_only_px"], 1), _fmt(r["nearest_px"], 1), _fmt(r["shift_response"], 2),
                          _fmt(r["true_cue_gripper_px"], 1), _fmt(r["colour_agreement_flipped"], 2),
                          _fmt(r["probe_agreement_on_true_keyframes"], 2),
-                         _fmt(r.get("probe_gripper_px_on_real_frames"), 1), _source(r.get("source"))])
+                         _fmt(r.get("probe_gripper_px_on_real_frames"), 1),
+                         _fmt(r.get("probe_state_agreement_on_real_frames"), 2), _source(r.get("source"))])
         parts.append(_table(["task", "moved cues", "cue following (px)", "language only (px)",
                              "nearest keyframe (px)", "shift response", "gripper px, true cue",
                              "colour agreement (other colour)", "probe on true keyframes (colour)",
-                             "probe gripper px (real frames)", "from"], rows, "controllability"))
+                             "probe gripper px (real frames)", "probe open/closed (real frames)", "from"], rows,
+                            "controllability"))
     lpips_reasons = sorted({r["lpips_unavailable"] for r in c.keyframe_metrics if r.get("lpips_unavailable")})
     for reason in lpips_reasons:
         parts.append(f"<p class='note'>LPIPS n/a: {html.escape(reason)}</p>")

@@ -44,25 +44,40 @@ class EditBatch:
 class TransitionSampler:
     def __init__(self, arrays: dict[str, np.ndarray], infos: list[TripletInfo], arrow_dropout: float = 0.5,
                  split: str = "train", retrieval_fraction: float = 0.0, retrieval_strength: float = 0.3,
-                 cue_retrieval_radius: float = 0.0) -> None:
+                 cue_retrieval_radius: float = 0.0,
+                 counterfactuals: tuple[dict[str, np.ndarray], list[TripletInfo]] | None = None) -> None:
         """Keyframe transitions of ``split``. With ``retrieval_fraction`` > 0 that fraction of samples starts its
         flow from the transition's retrieved keyframe (leave-one-episode-out), as retrieval-initialised edits
         do; with ``cue_retrieval_radius`` > 0 (normalised) the neighbour is retrieved cue-aware, by the
-        transition's own cue end point, as a planner with that radius retrieves at planning time."""
+        transition's own cue end point, as a planner with that radius retrieves at planning time.
+
+        ``counterfactuals`` (``sim.counterfactual.counterfactual_triplets``): samples whose target was rendered
+        with the gripper sent elsewhere; drawn like the transitions (one pool), their neighbours retrieved
+        from the same bank of real transitions by their own cue's end point, so the cue is the only source of
+        where the target's gripper is."""
         keep = np.array([i.split == split for i in infos])
         if not keep.any():
             raise ValueError(f"no {split} transitions to train on")
         self.arrow, self.plain, self.target = (arrays[k][keep] for k in ("arrow_frames", "source_frames",
                                                                         "target_frames"))
         self.prompts = [i.prompt for i, k in zip(infos, keep) if k]
+        own = [i for i, k in zip(infos, keep) if k]
+        self.counterfactual = np.zeros(len(own), bool)
+        if counterfactuals is not None:
+            cf_arrays, cf_infos = counterfactuals
+            self.arrow, self.plain, self.target = (np.concatenate([a, cf_arrays[k]]) for a, k in zip(
+                (self.arrow, self.plain, self.target), ("arrow_frames", "source_frames", "target_frames")))
+            self.prompts += [i.prompt for i in cf_infos]
+            own += list(cf_infos)
+            self.counterfactual = np.concatenate([self.counterfactual, np.ones(len(cf_infos), bool)])
         self.arrow_dropout = arrow_dropout
         self.retrieval_fraction, self.retrieval_strength = retrieval_fraction, retrieval_strength
         self.neighbours = None
         if retrieval_fraction:
             # what the planner's bank (the same split's transitions) retrieves for each, its own episode left out
             bank = ExemplarBank.from_transitions(arrays, infos, split)
-            self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=bank.episodes.tolist(),
-                                           cue_end_points=[tuple(e) for e in bank.end_points],
+            self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=[i.episode_index for i in own],
+                                           cue_end_points=[tuple(i.end_point) for i in own],
                                            cue_radius=cue_retrieval_radius)
 
     def __len__(self) -> int:
@@ -70,7 +85,8 @@ class TransitionSampler:
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> EditBatch:
         idx = rng.integers(0, len(self), batch_size)
-        drop = rng.random(batch_size) < self.arrow_dropout
+        # a counterfactual target cannot be told from the frame and text: its cue is never dropped
+        drop = (rng.random(batch_size) < self.arrow_dropout) & ~self.counterfactual[idx]
         condition = np.where(drop[:, None, None, None], self.plain[idx], self.arrow[idx])
         batch = EditBatch(condition, self.plain[idx], self.target[idx], [self.prompts[i] for i in idx])
         if self.neighbours is not None:

@@ -1,0 +1,155 @@
+"""Counterfactual keyframe transitions: the same source keyframe, the gripper sent somewhere else.
+
+In a demonstration the end of a subtask is almost determined by the scene and the text (the cube is
+where it is), so an editor trained on demonstrations alone learns to ignore the cue: a user's arrow to
+another place gets the same plan (issue #19). Here, for a training transition, the simulator is
+restored to the source keyframe's state and the arm is driven to the true end point displaced by a
+random image offset (and, for some samples, with the other gripper state at the end); the frame it
+reaches is rendered. The cue drawn for such a sample ends where the arm really ended, so the cue is the
+only source of where the gripper goes, and its colour of what the gripper does.
+
+Driving uses the scripted experts' control law (OSC_POSE deltas toward a position, the orientation of
+the true end keyframe), then holds the end gripper state for a few steps so the fingers settle. Whatever
+the arm does on the way (nudge the object, close on air) is physics, and the frame shows it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotation, gripper_transition
+from sweet_pipeline.keyframes.arrows import draw_cue
+from sweet_pipeline.keyframes.triplets import TripletInfo
+from sweet_pipeline.sim.env import SimEnv, project_points
+from sweet_pipeline.sim.experts import POS_SCALE, ROT_SCALE, _mat_to_axis_angle, _quat_to_mat
+
+COUNTERFACTUAL_SPLIT = "counterfactual"
+
+
+@dataclass
+class CounterfactualConfig:
+    per_transition: int = 1  # counterfactual samples drawn from each training transition
+    min_offset_px: float = 6.0  # image displacement of the end point, pixels at 128 px
+    max_offset_px: float = 28.0
+    flip_fraction: float = 0.25  # samples whose end gripper state is the other one (the cue's colour)
+    max_steps: int = 90  # control steps to reach the displaced point
+    settle_steps: int = 8  # steps holding the end gripper state before the frame is taken
+    tolerance_m: float = 0.006
+    min_height_m: float = 0.01  # above the true end's height minus this: do not push into the table
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_offset_px <= self.max_offset_px:
+            raise ValueError(f"offsets must satisfy 0 < min_offset_px <= max_offset_px, got "
+                             f"{self.min_offset_px}, {self.max_offset_px}")
+        if not 0.0 <= self.flip_fraction <= 1.0:
+            raise ValueError(f"flip_fraction must be in [0, 1], got {self.flip_fraction}")
+        if self.per_transition < 0:
+            raise ValueError(f"per_transition must be >= 0, got {self.per_transition}")
+
+
+def image_jacobian(point: np.ndarray, camera_matrix: np.ndarray, image_size: int, eps: float = 1e-3) -> np.ndarray:
+    """(2, 2): pixels per metre of the image point of ``point`` under world x and y moves."""
+    base = project_points(point[None], camera_matrix, image_size)[0]
+    cols = []
+    for axis in (0, 1):
+        moved = point.copy()
+        moved[axis] += eps
+        cols.append((project_points(moved[None], camera_matrix, image_size)[0] - base) / eps)
+    return np.stack(cols, axis=1)
+
+
+def displaced_world_target(end_pos: np.ndarray, offset_px: np.ndarray, camera_matrix: np.ndarray,
+                           image_size: int, iterations: int = 4) -> np.ndarray:
+    """A world point at the true end's height whose image point is ``offset_px`` away (Newton steps on
+    the camera projection: perspective makes one linear step land ~10 % short)."""
+    end_pos = np.asarray(end_pos, float)
+    wanted = project_points(end_pos[None], camera_matrix, image_size)[0] + np.asarray(offset_px, float)
+    goal = end_pos.copy()
+    for _ in range(iterations):
+        residual = wanted - project_points(goal[None], camera_matrix, image_size)[0]
+        goal[:2] += np.linalg.solve(image_jacobian(goal, camera_matrix, image_size), residual)
+    return goal
+
+
+def drive_to(sim: SimEnv, target: np.ndarray, target_quat: np.ndarray, grip_start: float, grip_end: float,
+             cfg: CounterfactualConfig) -> dict:
+    """From the current sim state, move the eef to ``target`` with the orientation ``target_quat`` (xyzw),
+    holding ``grip_start`` until near, then ``grip_end`` for ``settle_steps``. Returns the final obs."""
+    target_rot = _quat_to_mat(target_quat)
+    obs = sim.observation()
+    grip, settled = grip_start, 0
+    for _ in range(cfg.max_steps + cfg.settle_steps):
+        err = target - np.asarray(obs["robot0_eef_pos"])
+        near = np.linalg.norm(err) < max(cfg.tolerance_m, 0.015)
+        if near or settled:
+            grip = grip_end
+            settled += 1
+        delta = err / POS_SCALE * 0.9
+        speed = np.linalg.norm(delta)
+        if speed > 0.6:
+            delta *= 0.6 / speed
+        rot_err = _mat_to_axis_angle(target_rot @ _quat_to_mat(obs["robot0_eef_quat"]).T)
+        rot = np.clip(rot_err / ROT_SCALE * 0.8, -0.5, 0.5)
+        obs = sim.step(np.concatenate([np.clip(delta, -1, 1), rot, [grip]]))
+        if settled > cfg.settle_steps and np.linalg.norm(err) < cfg.tolerance_m:
+            break
+    return obs
+
+
+def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: list[EpisodeAnnotation],
+                            camera_matrix: np.ndarray, cfg: CounterfactualConfig, progress: bool = True,
+                            log=None) -> tuple[dict[str, np.ndarray], list[TripletInfo]]:
+    """Counterfactual samples of every training episode's transitions, as planner triplets
+    (``keyframes.triplets``: cue frame, plain source, target, infos with split ``"counterfactual"``);
+    the end point and gripper transition in each info are the ones the arm reached."""
+    rng = np.random.default_rng(cfg.seed)
+    size = sim.image_size
+    scale = size / 128
+    by_index = {a.episode_index: a for a in annotations}
+    jobs = [(e, tr) for e in episodes if e.meta.get("split", "train") == "train"
+            for tr in by_index[e.meta["episode_index"]].transitions for _ in range(cfg.per_transition)]
+    arrow, plain, target, infos = [], [], [], []
+    reset_for = None
+    for n, (episode, tr) in enumerate(tqdm(jobs, desc=f"{sim.spec.name}: counterfactual keyframes",
+                                           disable=not progress)):
+        states = episode.require("sim_states", "counterfactual keyframes")
+        if reset_for is not episode:
+            # a reset toggles robosuite's visualisation sites off, as for the demonstrations' own frames
+            # (restoring a state does not touch them; without it a green gripper-site line is drawn)
+            sim.reset(episode.seed)
+            reset_for = episode
+        command = episode.gripper_command
+        start_closed, end_closed = command[tr.start_frame] > 0, command[tr.end_frame] > 0
+        if rng.random() < cfg.flip_fraction:
+            end_closed = not end_closed
+        radius = rng.uniform(cfg.min_offset_px, cfg.max_offset_px) * scale
+        theta = rng.uniform(0, 2 * np.pi)
+        end_pos = np.asarray(episode.eef_pos[tr.end_frame], float)
+        goal = displaced_world_target(end_pos, radius * np.array([np.cos(theta), np.sin(theta)]), camera_matrix, size)
+        goal[2] = max(goal[2], end_pos[2] - cfg.min_height_m)
+        sim.set_flat_state(states[tr.start_frame])
+        obs = drive_to(sim, goal, np.asarray(episode.eef_quat[tr.end_frame], float), 1.0 if start_closed else -1.0,
+                       1.0 if end_closed else -1.0, cfg)
+        frame = sim.render()
+        reached = np.asarray(obs["robot0_eef_pos"], float)
+        start_point = np.asarray(tr.start_point, float)
+        end_point = project_points(reached[None], camera_matrix, size)[0] / size
+        cue = "circle" if np.linalg.norm(end_point - start_point) < CIRCLE_THRESHOLD else "arrow"
+        colour = gripper_transition(bool(start_closed), bool(end_closed))
+        source = episode.images[tr.start_frame]
+        plain.append(source)
+        arrow.append(draw_cue(source, tuple(start_point), tuple(end_point), colour, cue))
+        target.append(frame)
+        infos.append(TripletInfo(int(episode.meta["episode_index"]), int(episode.seed), tr.step, tr.start_frame, -1,
+                                 tr.prompt, colour, cue, (float(start_point[0]), float(start_point[1])),
+                                 (float(end_point[0]), float(end_point[1])), COUNTERFACTUAL_SPLIT))
+        if log and (n + 1) % 50 == 0:
+            log(f"{sim.spec.name}: {n + 1}/{len(jobs)} counterfactual keyframes")
+    if not infos:
+        raise ValueError(f"{sim.spec.name}: no training transitions to draw counterfactual keyframes from")
+    return {"arrow_frames": np.stack(arrow), "source_frames": np.stack(plain), "target_frames": np.stack(target)}, infos

@@ -1,0 +1,80 @@
+"""Counterfactual keyframes (issue #19): the arm really goes where the cue says, and the frame shows it."""
+
+import numpy as np
+import pytest
+
+from sweet_pipeline.keyframes.annotate import annotate_from_phases
+from sweet_pipeline.keyframes.arrows import draw_cue
+from sweet_pipeline.planner.data import TransitionSampler
+from sweet_pipeline.sim.counterfactual import (
+    COUNTERFACTUAL_SPLIT,
+    CounterfactualConfig,
+    counterfactual_triplets,
+    displaced_world_target,
+)
+from sweet_pipeline.sim.env import project_points
+
+
+@pytest.fixture(scope="module")
+def counterfactuals(lift_sim, lift_episodes):
+    for e in lift_episodes:
+        e.meta["split"] = "train"
+    camera = lift_sim.camera_matrix()
+    annotations = [annotate_from_phases(lift_sim.spec, e, i, camera, lift_sim.image_size)
+                   for i, e in enumerate(lift_episodes)]
+    cfg = CounterfactualConfig(per_transition=2, flip_fraction=0.5, seed=3)
+    arrays, infos = counterfactual_triplets(lift_sim, lift_episodes, annotations, camera, cfg, progress=False)
+    return arrays, infos, annotations
+
+
+def test_a_displaced_world_target_lands_on_the_asked_pixel(lift_sim, lift_episodes):
+    camera, size = lift_sim.camera_matrix(), lift_sim.image_size
+    end = lift_episodes[0].eef_pos[-1]
+    for offset in ([6.0, 0.0], [0.0, -8.0], [-5.0, 5.0]):
+        goal = displaced_world_target(end, np.array(offset), camera, size)
+        moved = project_points(goal[None], camera, size)[0] - project_points(end[None], camera, size)[0]
+        assert np.allclose(moved, offset, atol=0.3), (offset, moved)
+
+
+def test_counterfactual_keyframes_show_the_arm_where_their_cue_ends(lift_sim, lift_episodes, counterfactuals):
+    arrays, infos, annotations = counterfactuals
+    transitions = [t for a in annotations for t in a.transitions]
+    assert len(infos) == 2 * len(transitions)
+    assert {i.split for i in infos} == {COUNTERFACTUAL_SPLIT}
+    size = lift_sim.image_size
+    moved = []
+    for k, info in enumerate(infos):
+        true = next(t for t in annotations[info.episode_index].transitions if t.step == info.step)
+        moved.append(np.linalg.norm((np.array(info.end_point) - np.array(true.end_point)) * size))
+        # the cue frame is the plain source with this sample's own cue, and the plain source is the real keyframe
+        episode = lift_episodes[info.episode_index]
+        assert np.array_equal(arrays["source_frames"][k], episode.images[true.start_frame])
+        assert np.array_equal(arrays["arrow_frames"][k], draw_cue(episode.images[true.start_frame], info.start_point,
+                                                                  info.end_point, info.gripper_transition, info.cue))
+        assert not np.array_equal(arrays["target_frames"][k], episode.images[true.end_frame])
+    # the end points were sent 6-28 px (at 128 px; half that at 64) away, and the arm followed most of the way
+    moved = np.array(moved)
+    assert (moved > 1.5).all() and np.median(moved) > 3.0, moved
+    # some samples were flipped to the other gripper state: the colour is part of the counterfactual
+    flipped = [i.gripper_transition != next(t for t in annotations[i.episode_index].transitions
+                                            if t.step == i.step).gripper_transition for i in infos]
+    assert 0 < sum(flipped) < len(infos)
+
+
+def test_counterfactual_samples_keep_their_cue_and_join_the_retrieval_pool(lift_episodes, counterfactuals):
+    from sweet_pipeline.keyframes.triplets import build_triplets
+
+    arrays_cf, infos_cf, annotations = counterfactuals
+    arrays, infos = build_triplets(lift_episodes, annotations)
+    sampler = TransitionSampler(arrays, infos, arrow_dropout=1.0, retrieval_fraction=1.0, retrieval_strength=0.3,
+                                cue_retrieval_radius=0.01, counterfactuals=(arrays_cf, infos_cf))
+    assert len(sampler) == len(infos) + len(infos_cf)
+    batch = sampler.sample(np.random.default_rng(0), 64)
+    # with dropout 1, real samples lose their cue and counterfactual ones keep theirs
+    kept = (batch.condition != batch.source).any(axis=(1, 2, 3))
+    assert kept.any() and not kept.all()
+    cf_frames = arrays_cf["arrow_frames"].reshape(len(infos_cf), -1)
+    for condition, has_cue in zip(batch.condition, kept):
+        if has_cue:
+            assert (cf_frames == condition.reshape(-1)).all(1).any()
+    assert batch.init is not None and batch.init_mask.all()
