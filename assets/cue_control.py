@@ -61,9 +61,10 @@ def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfi
         rows |= task_controllability(held_out, planner, probe, seed=sweet_config.planner_seed,
                                      offsets_px=OFFSETS_PX, directions=DIRECTIONS, margin_px=MARGIN_PX, examples=2)
         strip = rows.pop("strip")
+        floor = probe_floor(store, task)
         rows |= {"planner": planner.name, "cue_retrieval_radius": getattr(planner, "cue_retrieval_radius", 0.0),
-                 "probe_gripper_px_on_real_frames": probe_floor(store, task).get("gripper_px"),
-                 "probe_state_agreement_on_real_frames": probe_floor(store, task).get("gripper_state_agreement"),
+                 "probe_gripper_px_on_real_frames": floor.get("gripper_px"),
+                 "probe_state_agreement_on_real_frames": floor.get("gripper_state_agreement"),
                  "seconds": round(time.perf_counter() - started, 1)}
         context.log.info(f"{task}: {rows['displaced_cues']} moved cues on {rows['transitions']} held-out transitions: "
                          f"cue following {rows['cue_following_px']:.1f} px, language only "

@@ -112,8 +112,9 @@ def _run(args, store, planner, offsets) -> dict:
         rows[task] = task_controllability(held_out, planner, probe, seed=args.seed, offsets_px=offsets,
                                           directions=args.directions, margin_px=args.margin_px,
                                           examples=2 if args.picture else 0)
-        rows[task]["probe_gripper_px_on_real_frames"] = probe_floor(store, task).get("gripper_px")
-        rows[task]["probe_state_agreement_on_real_frames"] = probe_floor(store, task).get("gripper_state_agreement")
+        floor = probe_floor(store, task)
+        rows[task]["probe_gripper_px_on_real_frames"] = floor.get("gripper_px")
+        rows[task]["probe_state_agreement_on_real_frames"] = floor.get("gripper_state_agreement")
         rows[task]["seconds"] = round(time.perf_counter() - started, 1)
         print(f"{task}: {rows[task]['displaced_cues']} displaced cues on {rows[task]['transitions']} transitions, "
               f"{rows[task]['seconds']} s", flush=True)

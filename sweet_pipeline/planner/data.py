@@ -60,16 +60,15 @@ class TransitionSampler:
             raise ValueError(f"no {split} transitions to train on")
         self.arrow, self.plain, self.target = (arrays[k][keep] for k in ("arrow_frames", "source_frames",
                                                                         "target_frames"))
-        self.prompts = [i.prompt for i, k in zip(infos, keep) if k]
         own = [i for i, k in zip(infos, keep) if k]
-        self.counterfactual = np.zeros(len(own), bool)
+        cf_infos = []
         if counterfactuals is not None:
             cf_arrays, cf_infos = counterfactuals
             self.arrow, self.plain, self.target = (np.concatenate([a, cf_arrays[k]]) for a, k in zip(
                 (self.arrow, self.plain, self.target), ("arrow_frames", "source_frames", "target_frames")))
-            self.prompts += [i.prompt for i in cf_infos]
-            own += list(cf_infos)
-            self.counterfactual = np.concatenate([self.counterfactual, np.ones(len(cf_infos), bool)])
+        self.counterfactual = np.arange(len(own) + len(cf_infos)) >= len(own)
+        own += list(cf_infos)
+        self.prompts = [i.prompt for i in own]
         self.arrow_dropout = arrow_dropout
         self.retrieval_fraction, self.retrieval_strength = retrieval_fraction, retrieval_strength
         self.neighbours = None

@@ -25,7 +25,7 @@ from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotatio
 from sweet_pipeline.keyframes.arrows import draw_cue
 from sweet_pipeline.keyframes.triplets import TripletInfo
 from sweet_pipeline.sim.env import SimEnv, project_points
-from sweet_pipeline.sim.experts import POS_SCALE, ROT_SCALE, _mat_to_axis_angle, _quat_to_mat
+from sweet_pipeline.sim.experts import POS_SCALE, PhaseExpert, _quat_to_mat, limit_speed, rotation_action
 
 COUNTERFACTUAL_SPLIT = "counterfactual"
 
@@ -89,12 +89,8 @@ def drive_to(sim: SimEnv, target: np.ndarray, target_quat: np.ndarray, grip_star
         if near or settled:
             grip = grip_end
             settled += 1
-        delta = err / POS_SCALE * 0.9
-        speed = np.linalg.norm(delta)
-        if speed > 0.6:
-            delta *= 0.6 / speed
-        rot_err = _mat_to_axis_angle(target_rot @ _quat_to_mat(obs["robot0_eef_quat"]).T)
-        rot = np.clip(rot_err / ROT_SCALE * 0.8, -0.5, 0.5)
+        delta = limit_speed(err / POS_SCALE * PhaseExpert.gain, PhaseExpert.max_speed)
+        rot = rotation_action(target_rot, obs["robot0_eef_quat"])
         obs = sim.step(np.concatenate([np.clip(delta, -1, 1), rot, [grip]]))
         if settled > cfg.settle_steps and np.linalg.norm(err) < cfg.tolerance_m:
             break

@@ -46,6 +46,18 @@ def _mat_to_axis_angle(r: np.ndarray) -> np.ndarray:
     return axis * angle
 
 
+def limit_speed(delta: np.ndarray, max_speed: float) -> np.ndarray:
+    """An OSC position delta scaled down to at most ``max_speed`` (action units)."""
+    speed = np.linalg.norm(delta)
+    return delta * (max_speed / speed) if speed > max_speed else delta
+
+
+def rotation_action(target_rot: np.ndarray, eef_quat_xyzw: np.ndarray) -> np.ndarray:
+    """The OSC rotation delta that turns the eef toward ``target_rot`` (the experts' law)."""
+    rot_err = _mat_to_axis_angle(target_rot @ _quat_to_mat(eef_quat_xyzw).T)
+    return np.clip(rot_err / ROT_SCALE * 0.8, -0.5, 0.5)
+
+
 def yaw_of(q_xyzw: np.ndarray) -> float:
     """Heading of a body's x-axis in the world xy-plane."""
     m = _quat_to_mat(q_xyzw)
@@ -122,13 +134,9 @@ class PhaseExpert:
         # of the workspace (near the base, at the reach limit) that a pure P-law never removes
         if np.linalg.norm(err) < 0.04:
             self.integral = np.clip(self.integral + err, -0.3, 0.3)
-        delta = err / POS_SCALE * self.gain + self.integral * self.ki / POS_SCALE
-        speed = np.linalg.norm(delta)
-        if speed > self.max_speed:
-            delta *= self.max_speed / speed
+        delta = limit_speed(err / POS_SCALE * self.gain + self.integral * self.ki / POS_SCALE, self.max_speed)
         delta = delta + self.rng.normal(0.0, self.noise_std, size=3)
-        rot_err = _mat_to_axis_angle(self.target_rot @ _quat_to_mat(obs["robot0_eef_quat"]).T)
-        rot = np.clip(rot_err / ROT_SCALE * 0.8, -0.5, 0.5)
+        rot = rotation_action(self.target_rot, obs["robot0_eef_quat"])
         action = np.concatenate([np.clip(delta, -1, 1), rot, [grip]])
         return ExpertStep(action=action.astype(np.float64), phase=phase_now)
 
