@@ -25,13 +25,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stages", default=",".join(STAGES),
                         help=f"comma-separated stages to run, in order (default: all of {','.join(STAGES)})")
     parser.add_argument("--force", action="store_true", help="re-materialise everything, fresh or not")
+    parser.add_argument("--assets", default=None,
+                        help="comma-separated asset names: run only these of the chosen stages' assets (default: "
+                        "all); the data workers run a task's episodes and its task-state probe as two units so")
     args = parser.parse_args(argv)
     from assets.definitions import defs
 
     config = (defs.resources or {}).get("sweet_config")
     ok = run_pipeline(defs, DagsterInstance.get(), args.tasks.split(","), args.stages.split(","), args.force,
                       data_workers=getattr(config, "data_workers", 1),
-                      torch_threads=getattr(config, "torch_threads", 2))
+                      torch_threads=getattr(config, "torch_threads", 2),
+                      only=set(args.assets.split(",")) if args.assets else None)
     return 0 if ok else 1
 
 
@@ -44,14 +48,16 @@ STAGES = {"data": ("sweet_main",), "planner": ("sweet_planner",), "edits": ("swe
 
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                  stages: list[str] | None = None, force: bool = False, tags: dict[str, str] | None = None,
-                 log: Callable[[str], None] | None = None, data_workers: int = 1, torch_threads: int = 2) -> bool:
+                 log: Callable[[str], None] | None = None, data_workers: int = 1, torch_threads: int = 2,
+                 only: set[str] | None = None) -> bool:
     """Per-task data stages for each task, then the planner and video baseline (all tasks), then per-task
     edits, predictors and closed-loop evaluation, then the report.
     Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``. Every run
     gets ``tags`` and this process's launcher tags; runs an earlier, killed launch left STARTED are failed and
     their pool slots freed first. ``data_workers`` > 1 runs that many task partitions of the data stage at
     once, each as `python -m assets.main --stages data --tasks T` (so only for the Definitions that module
-    loads from the environment, on $DAGSTER_HOME's instance), sharing ``torch_threads`` among them."""
+    loads from the environment, on $DAGSTER_HOME's instance), sharing ``torch_threads`` among them. ``only``
+    keeps the chosen stages' assets of these names."""
     log = log or _say
     release_abandoned_runs(instance, log)
     chosen = stages or list(STAGES)
@@ -77,12 +83,15 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
     plan = [(job, partitions_of.get(job, tasks)) for s in STAGES if s in chosen for job in STAGES[s]]
     graph = defs.resolve_asset_graph()
     for job_name, partitions in plan:
-        if job_name == "sweet_main" and data_workers > 1 and len(partitions) > 1:
+        if job_name == "sweet_main" and data_workers > 1 and len(partitions) > 1 and only is None:
             if not data_stage_in_processes(instance, partitions, data_workers, force, log, torch_threads):
                 return False
             continue
         job = defs.resolve_job_def(job_name)
-        job_keys = [k for k in graph.toposorted_asset_keys if k in job.asset_layer.executable_asset_keys]
+        job_keys = [k for k in graph.toposorted_asset_keys if k in job.asset_layer.executable_asset_keys
+                    and (only is None or k.to_user_string() in only)]
+        if not job_keys:
+            continue
         for partition in partitions:
             label = f"{job.name}[{partition}]" if partition else job.name
             keys = job_keys if force else needs_materialisation(defs, instance, job_keys, partition)
@@ -90,7 +99,7 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                 log(f"== {label}: up to date, skipped")
                 continue
             log(f"== materialising {label}: {', '.join(k.to_user_string() for k in keys)}")
-            if set(keys) != set(job_keys):
+            if set(keys) != set(job.asset_layer.executable_asset_keys):
                 job_to_run = job.get_subset(asset_selection=set(keys))
             else:
                 job_to_run = job
@@ -107,14 +116,23 @@ def _say(line: str) -> None:
     print(line, flush=True)
 
 
+# a task's data stage as two units: the probe learns from the episodes, so it waits for them; run apart, a
+# worker that finished one task's episodes trains a probe while the other still renders (docs/BENCHMARKS.md)
+DATA_UNITS = (("episodes", ("raw_episodes", "keyframe_annotations", "arrow_frames")),
+              ("probe", ("task_state_probe",)))
+
+
 def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers: int, force: bool,
                             log: Callable[[str], None], torch_threads: int = 2) -> bool:
-    """The data stage of ``tasks``, ``workers`` task partitions at a time, each in a process of its own:
-    rendering takes about one core a process, so two run side by side at full speed each on 2 cores
-    (docs/BENCHMARKS.md). Each process trains its task-state probe on ``torch_threads // workers`` threads
-    (unless $SWEET_TORCH_THREADS says otherwise), so the probes do not take the renderers' cores. Their
-    output is prefixed with the task."""
+    """The data stage of ``tasks`` on ``workers`` processes at a time: rendering takes about one core a process,
+    so two run side by side at full speed each on 2 cores (docs/BENCHMARKS.md). Each task is two units, its
+    episodes (`python -m assets.main --stages data --tasks T --assets ...`) and then its task-state probe;
+    a free worker takes the next task's episodes first, else a probe whose episodes are done, so no core
+    waits while a task's probe and the next task's episodes could share the machine. Each process trains on
+    ``torch_threads // workers`` threads (unless $SWEET_TORCH_THREADS says otherwise), so a probe does not
+    take a renderer's core. Output lines are prefixed with the task."""
     import subprocess
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     from resources.pools import SIMULATION_POOL
@@ -126,17 +144,44 @@ def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers
     env = dict(os.environ)
     env.setdefault("SWEET_TORCH_THREADS", str(max(1, torch_threads // workers)))
 
-    def data_stage(task: str) -> bool:
-        command = [sys.executable, "-m", "assets.main", "--stages", "data", "--tasks", task] + (
-            ["--force"] if force else [])
+    def run_unit(task: str, assets: tuple[str, ...]) -> bool:
+        command = [sys.executable, "-m", "assets.main", "--stages", "data", "--tasks", task,
+                   "--assets", ",".join(assets)] + (["--force"] if force else [])
         with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) as proc:
             for line in proc.stdout:
                 log(f"[{task}] {line.rstrip()}")
         return proc.returncode == 0
 
-    log(f"== data stage for {', '.join(tasks)}: {workers} task partitions at a time, one process each")
+    pending = [(task, 0) for task in tasks]  # (task, unit index); episodes in task order first
+    ready_probes: list[tuple[str, int]] = []
+    failed: list[str] = []
+    lock = threading.Condition()
+    running = 0
+
+    def worker() -> None:
+        nonlocal running
+        while True:
+            with lock:
+                while not pending and not ready_probes and running:
+                    lock.wait()
+                if not pending and not ready_probes:
+                    return
+                task, unit = pending.pop(0) if pending else ready_probes.pop(0)
+                running += 1
+            ok = run_unit(task, DATA_UNITS[unit][1])
+            with lock:
+                running -= 1
+                if not ok:
+                    failed.append(task)
+                elif unit + 1 < len(DATA_UNITS):
+                    ready_probes.append((task, unit + 1))
+                lock.notify_all()
+
+    log(f"== data stage for {', '.join(tasks)}: {workers} task partitions at a time, one process each "
+        f"(episodes, then the task-state probe)")
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        failed = [task for task, ok in zip(tasks, pool.map(data_stage, tasks)) if not ok]
+        for future in [pool.submit(worker) for _ in range(workers)]:
+            future.result()
     if failed:
         print(f"the data stage failed for {', '.join(failed)} (its lines above, prefixed [task])", file=sys.stderr)
     return not failed

@@ -96,8 +96,9 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
 
     images, points, closed = stack(split["train"])
     context.log.info(f"{task}: task-state probe on {len(images)} frames, {sweet_config.torch_threads} torch thread(s)")
-    model, losses = train_probe(images, points, closed, ProbeConfig(image_size=size, steps=sweet_config.probe_steps),
-                                log=context.log.info)
+    probe_config = ProbeConfig(image_size=size, steps=sweet_config.probe_steps,
+                               input_size=sweet_config.probe_input_size)
+    model, losses = train_probe(images, points, closed, probe_config, log=context.log.info)
     held = stack(split["heldout"] or split["train"])
     floor = task_state_error(model, *held, size)  # the probe's own error on real held-out frames
     with store.write(PROBE, task, inputs=inputs, code_version=version_of(context)) as tmp:

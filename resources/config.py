@@ -121,7 +121,11 @@ class SweetConfig(ConfigurableResource):
                                             "point compete, the nearest frame among them wins, so the plan goes "
                                             "where the cue points; 0 = retrieval by the frame only. Stored with "
                                             "the LoRA (docs/BENCHMARKS.md)")
-    probe_steps: int = Field(ge=1, default=600, description="task-state probe training steps")
+    probe_steps: int = Field(ge=1, default=1200, description="task-state probe training steps (batch 32)")
+    probe_input_size: int = Field(ge=16, le=2048, default=80, description="side in pixels the task-state probe "
+                                  "downsamples larger frames to before reading them (positions are still "
+                                  "reported at image_size); at 80 px its 1,200 steps cost about what 600 cost at "
+                                  "128 px and read open/closed far better (docs/BENCHMARKS.md)")
     torch_threads: int = Field(ge=1, le=256, default=2, description="torch CPU threads for training")
     lpips_weights: str | None = Field(default=None, description="AlexNet state dict for LPIPS; absent = LPIPS "
                                       "reported unavailable")
@@ -271,7 +275,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "keyframe_annotations": ("annotations_dir",),
     "imported_recordings": ("image_size", "drop_folder", "drop_import"),
     "arrow_frames": (),
-    "task_state_probe": ("probe_steps",),
+    "task_state_probe": ("probe_steps", "probe_input_size"),
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
                      "planner_seed"),
     "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from sweet_pipeline.keyframes.annotate import keyframes_from_phases
+from sweet_pipeline.keyframes.phases import derive_phases
 from sweet_pipeline.sim.env import make_env, project_points
 from sweet_pipeline.sim.rollout import run_expert, warm_up
 from sweet_pipeline.tasks import get_task_spec
@@ -46,6 +47,13 @@ def test_pick_place_experts_succeed(task):
             # every subgoal of the demonstration fits the closed loop's budget for it, with slack
             lengths = np.diff(keyframes_from_phases(sim.spec, episode.phases, "expert", seed))
             assert (lengths <= 0.9 * np.asarray(sim.spec.step_budgets(scripted=True))).all(), (seed, lengths)
+            # the release keyframe shows the gripper open, as its command and cue colour say; the
+            # phases derived from recorded signals alone (imported demos) end the release there too
+            width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
+            release = keyframes_from_phases(sim.spec, episode.phases, "expert", seed)[-1]
+            assert width[release] >= 0.075 > width[release - 1], (seed, width[release - 3:release + 1])
+            derived = keyframes_from_phases(sim.spec, derive_phases(sim.spec, episode, "expert", seed), "derived", seed)
+            assert abs(derived[-1] - release) <= 2 and width[derived[-1]] >= 0.07, (seed, derived, release)
     finally:
         sim.close()
 

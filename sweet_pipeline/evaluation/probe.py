@@ -34,9 +34,12 @@ CLOSED_WIDTH = 0.07  # finger opening (m) below which the gripper counts as clos
 @dataclass
 class ProbeConfig:
     image_size: int = 128
-    input_size: int | None = None  # None = native size (the cube is ~3 px wide at 64 px: keep 128)
+    # frames larger than this are area-downsampled to it first; None = native size. At 80 px 1,200 steps
+    # cost about what 600 cost at 128 px and read open/closed at 0.91-0.95 on real held-out frames where
+    # 128 px at 600 steps read 0.82-0.85 (the cube is ~3 px wide at 64 px: not lower; docs/BENCHMARKS.md)
+    input_size: int | None = 80
     channels: int = 32
-    steps: int = 600
+    steps: int = 1200
     batch_size: int = 32
     lr: float = 2e-3
     seed: int = 0
@@ -66,7 +69,7 @@ class TaskStateProbe(nn.Module):
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """images (B, 3, H, W) in [0, 1] -> points (B, 2, 2) normalised (x, y), closed logit (B,)."""
-        if self.cfg.input_size and images.shape[-1] != self.cfg.input_size:
+        if self.cfg.input_size and images.shape[-1] > self.cfg.input_size:
             images = F.interpolate(images, size=(self.cfg.input_size,) * 2, mode="area")
         f = self.features(images)
         b, _, h, w = f.shape
@@ -136,7 +139,7 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
         loss.backward()
         opt.step()
         sched.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
         if log and (step + 1) % 250 == 0:
             log(f"probe step {step + 1}/{cfg.steps}: loss {np.mean(losses[-250:]):.3f}")
     return model.eval(), losses

@@ -1,7 +1,8 @@
 """Phase labels derived from recorded data alone (for imported demos that have no expert labels).
 
 Uses only the gripper command and the object's height, so it works on human teleoperation:
-close command -> grasp; object rises 1 cm -> lift; (pick-and-place) open command -> release.
+close command -> grasp; object rises 1 cm -> lift; (pick-and-place) open command -> release, which
+ends once the fingers are open where finger joints are recorded.
 The phase names come from the task spec; boundaries that matter for keyframes are the ends of
 the keyframe phases (grasp, lift or lower, release).
 """
@@ -14,7 +15,9 @@ from sweet_pipeline.data.schema import Episode, EpisodeFormatError
 from sweet_pipeline.tasks import TaskSpec
 
 LIFT_DELTA = 0.01  # metres the object must rise to count as lifted
-RELEASE_FRAMES = 8  # frames after the open command that form the release
+RELEASE_FRAMES = 8  # frames after the open command that form the release, at least
+RELEASE_WINDOW = 30  # frames after the open command in which the fingers' widest opening is looked for
+RELEASE_OPEN_SHARE = 0.9  # the release ends once the fingers are this share of that widest opening
 
 
 def derive_phases(spec: TaskSpec, episode: Episode, source: str, episode_id: object) -> np.ndarray:
@@ -59,6 +62,13 @@ def derive_phases(spec: TaskSpec, episode: Episode, source: str, episode_id: obj
     if t_down + 1 >= t_open:  # released at carry height: the last carried frame ends the move
         labels[t_open - 1] = idx("lower")
     t_released = min(n - 1, t_open + RELEASE_FRAMES - 1)
+    if episode.gripper_qpos is not None:
+        # the release keyframe must show an open gripper: fingers take ~13 frames to open in robosuite,
+        # so 8 frames after the command still shows them closed on the object
+        width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
+        window = width[t_open : t_open + RELEASE_WINDOW]
+        wide = np.flatnonzero(window >= RELEASE_OPEN_SHARE * window.max()) + t_open
+        t_released = min(n - 1, max(t_released, int(wide[0])))
     labels[t_open : t_released + 1] = idx("release")
     labels[t_released + 1 :] = idx("retreat")
     return labels

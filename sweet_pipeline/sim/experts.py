@@ -190,7 +190,12 @@ class PickPlaceExpert(PhaseExpert):
     hover: float = 0.08
     carry_height: float = 0.12  # above the place target's z
     grasp_steps: int = 8
-    release_steps: int = 8
+    release_steps: int = 8  # at least this many steps, then until the fingers are open (below)
+    # finger opening (m, fully open ~0.08) that ends the release: the release keyframe is the phase's last
+    # frame, and after 9 steps the fingers were at 0.052-0.056 m, an image of a closed gripper under an
+    # "open" command and cue (they pass 0.075 m 5 frames later in every Can and Square episode)
+    release_open_width: float = 0.075
+    release_max_steps: int = 24
     retreat_steps: int = 6
     grasp_offset_z: float = 0.0
     lower_height: float = 0.04
@@ -252,7 +257,11 @@ class PickPlaceExpert(PhaseExpert):
         if name == "release":
             if self.steps_in_phase == 0:
                 self.release_hold = eef.copy()
-            return self.release_hold, GRIPPER_OPEN, self.steps_in_phase >= self.release_steps
+            q = obs["robot0_gripper_qpos"]
+            opened = q[0] - q[1] >= self.release_open_width
+            steps = self.steps_in_phase
+            done = (steps >= self.release_steps and opened) or steps >= self.release_max_steps
+            return self.release_hold, GRIPPER_OPEN, done
         # retreat
         return eef + [0, 0, 0.05], GRIPPER_OPEN, self.steps_in_phase >= self.retreat_steps
 
