@@ -25,6 +25,7 @@ from assets.mixed_dataset import mixed_dataset
 from assets.planner import edited_targets, planner_base, planner_lora, task_state_probe
 from assets.predictor import predictor_partitions, trained_predictor
 from assets.recordings import imported_recordings, recordings_sensor
+from assets.replay_baseline import replay_baseline
 from assets.report import evaluation_report
 from assets.retraining import RETRAIN_CRON, retraining_job, retraining_schedule
 from assets.video_baseline import video_baseline, video_baseline_model
@@ -35,7 +36,7 @@ from resources.partitions import task_partitions
 DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
 ALL_ASSETS = [imported_recordings, *DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets,
               cue_controllability, video_baseline, filtered_edits, mixed_dataset, trained_predictor,
-              evaluation_plans, closed_loop_eval, evaluation_report]
+              evaluation_plans, replay_baseline, closed_loop_eval, evaluation_report]
 ASSET_CHECKS = [filter_keeps_true_keyframes]
 
 # Per-task stages run per partition; the planner learns from every task at once, so it is one
@@ -64,8 +65,10 @@ predictor_job = define_asset_job(
     description="One goal-conditioned predictor for one (task, variant) partition.",
 )
 evaluation_plans_job = define_asset_job(
-    "sweet_evaluation_plans", selection=AssetSelection.assets(evaluation_plans), partitions_def=task_partitions,
-    description="The closed loop's shared inputs for one task partition: each seed's ground truth and one-shot plans.",
+    "sweet_evaluation_plans", selection=AssetSelection.assets(evaluation_plans, replay_baseline),
+    partitions_def=task_partitions,
+    description="The closed loop's shared inputs for one task partition: each seed's ground truth and one-shot "
+    "plans; and Table 2's nearest-demo replay baseline on the same seeds.",
 )
 # partitioned like closed_loop_eval: task x (variant, seed block), the blocks the profile's eval_trials make
 evaluation_job = define_asset_job(
@@ -124,8 +127,8 @@ def automation_condition(asset: str, config: SweetConfig) -> AutomationCondition
 
     if asset in NOT_AUTOMATED:
         return None
-    if asset in ("trained_predictor", "evaluation_plans", "closed_loop_eval") and set(config.predictor_tasks) != set(
-            tasks.get_partition_keys()):
+    per_predictor_task = ("trained_predictor", "evaluation_plans", "replay_baseline", "closed_loop_eval")
+    if asset in per_predictor_task and set(config.predictor_tasks) != set(tasks.get_partition_keys()):
         return None
     return AUTOMATION.get(asset, DOWNSTREAM_AUTOMATION)
 

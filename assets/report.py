@@ -40,6 +40,7 @@ from resources.artifacts import (
     PLANS,
     PREDICTOR,
     PROBE,
+    REPLAY,
     REPORT,
     SUCCESS_CURVE_FILE,
     TRAINING_FILE,
@@ -72,7 +73,7 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import VARIANTS
 from sweet_pipeline.tasks import TASK_NAMES
 
 ASSET = REPORT
-CODE_VERSION = "report-5"  # 5: Table 2 merged over the closed loop's variant x seed-block partitions
+CODE_VERSION = "report-6"  # 6: Table 2 with the nearest-demo replay baseline; 5: merged over seed blocks
 PER_TASK = [EPISODES, ANNOTATIONS, ARROWS, PROBE, EDITS, CUE_CONTROL, VIDEO, FILTER, MIXED]
 SHARED = [BASE, LORA, VIDEO_MODEL]
 
@@ -101,7 +102,7 @@ def declared_inputs(predictor_tasks: list[str], blocks: int = 1) -> list[tuple[s
     the profile's predictor tasks."""
     return ([(n, t) for n in PER_TASK for t in TASK_NAMES] + [(n, None) for n in SHARED]
             + [(PREDICTOR, predictor_key(t, v)) for t in predictor_tasks for v in VARIANTS]
-            + [(PLANS, t) for t in predictor_tasks]
+            + [(PLANS, t) for t in predictor_tasks] + [(REPLAY, t) for t in predictor_tasks]
             + [(CLOSED_LOOP, c) for t in predictor_tasks for c in closed_loop_partitions(t, blocks)])
 
 
@@ -294,7 +295,8 @@ def _cost_rows(store: ArtifactStore, predictor_tasks: list[str], blocks: int,
 
 
 @asset(
-    name=ASSET, deps=[*PER_TASK, *SHARED, PREDICTOR, PLANS, CLOSED_LOOP],  # what declared_inputs() reads, no more
+    # what declared_inputs() reads, no more
+    name=ASSET, deps=[*PER_TASK, *SHARED, PREDICTOR, PLANS, REPLAY, CLOSED_LOOP],
     code_version=CODE_VERSION,
     group_name="evaluation", kinds={"html"},
     description="The evaluation report: Table 1 (keyframe metrics: video baseline, planner with/without cue, "
@@ -312,6 +314,8 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
     trials_of = {task: closed_loop_trials(store, task, blocks) for task in predictor_tasks}  # read once
     for task in predictor_tasks:
         success_rows += merged_success_rows(trials_of[task], task, blocks)
+        replays = json.loads((store.path(REPLAY, task) / TRIALS_FILE).read_text())
+        success_rows += [{**r, "source": [_key(REPLAY, task)]} for r in success_table(replays)]
     for task in TASK_NAMES:
         latency_rows += [{**r, "source": _key(VIDEO, task)}
                          for r in json.loads((store.path(VIDEO, task) / LATENCY_FILE).read_text())]
@@ -349,6 +353,8 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
         if r.get("mode") == "one-shot" and r.get("cues", "expert") == "expert":
             headline[f"success_{r['task']}_{r['variant']}_{r['target']}"] = MetadataValue.float(
                 round(r["success_rate"], 4))
+        elif r.get("mode") == "open-loop replay":
+            headline[f"success_{r['task']}_nearest_demo_replay"] = MetadataValue.float(round(r["success_rate"], 4))
     models = {_backend_name(store, BASE), _backend_name(store, VIDEO_MODEL)}
     for r in keyframe_rows:
         if r["method"] in {f"{m}+arrow" for m in models}:

@@ -34,6 +34,7 @@ MIXED = "mixed_dataset"
 PREDICTOR = "trained_predictor"
 PLANS = "evaluation_plans"
 CLOSED_LOOP = "closed_loop_eval"
+REPLAY = "replay_baseline"
 REPORT = "evaluation_report"
 CUE_CONTROL = "cue_controllability"
 

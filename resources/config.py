@@ -295,6 +295,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "closed_loop_eval": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_block_trials",
                          "eval_videos", "eval_feedback", "eval_scene_cues", "eval_curve_trials", "predictor_training",
                          "task_predictor_training", "episode_sources"),
+    "replay_baseline": ("eval_seed_base", "eval_trials", "episode_sources"),
     "evaluation_report": ("predictor_tasks", "eval_trials", "eval_block_trials"),
 }
 

@@ -118,6 +118,7 @@ def test_the_report_refuses_while_a_declared_input_is_missing(tmp_path):
     store = ArtifactStore(root=str(tmp_path))
     inputs = declared_inputs(["lift"], blocks=2)
     assert ("closed_loop_eval", "lift|mix@b1") in inputs and ("evaluation_plans", "lift") in inputs
+    assert ("replay_baseline", "lift") in inputs and ("replay_baseline", "can") not in inputs
     assert not any(n == "closed_loop_eval" and p.startswith("can") for n, p in inputs)
     assert ("trained_predictor", "lift|mix") in inputs and ("video_baseline", "square") in inputs
     for name, partition in inputs:

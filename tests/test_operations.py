@@ -17,6 +17,7 @@ from resources.pools import INFERENCE_POOL, POOLS, SIMULATION_POOL, TRAINING_POO
 
 SHIPPED_INSTANCE = Path(__file__).resolve().parents[1] / "resources" / "dagster.yaml"
 POOL_OF = {"raw_episodes": SIMULATION_POOL, "closed_loop_eval": SIMULATION_POOL, "evaluation_plans": SIMULATION_POOL,
+           "replay_baseline": SIMULATION_POOL,
            "planner_base": TRAINING_POOL, "planner_lora": TRAINING_POOL, "task_state_probe": SIMULATION_POOL,
            "video_baseline_model": TRAINING_POOL, "trained_predictor": TRAINING_POOL,
            "edited_targets": INFERENCE_POOL, "video_baseline": INFERENCE_POOL, "cue_controllability": INFERENCE_POOL}

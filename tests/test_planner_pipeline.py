@@ -167,6 +167,12 @@ def test_report_json_has_every_table_and_lineage(pipeline):
         (v, t) for v in ("real", "gen", "mix") for t in ("generated", "real")}
     assert all(set(r) >= {"task", "variant", "target", "trials", "successes", "success_rate", "endpoint_mse"}
                for r in sr)
+    # Table 2's simplest baseline on the same seeds: the nearest training demo replayed open loop
+    replay = [r for r in sr if r["variant"] == "nearest-demo replay"]
+    assert [(r["task"], r["trials"], r["source"]) for r in replay] == [("lift", 2, ["replay_baseline[lift]"])]
+    trials = json.loads((store.path("replay_baseline", "lift") / "trials.json").read_text())
+    assert sorted(t["seed"] for t in trials) == sorted({t["seed"] for t in closed_loop_trials(store, "lift", 2)})
+    assert all(t["demo_index"] >= 0 and t["start_distance_m"] >= 0 for t in trials)
     assert {r["method"] for r in report["latency"]} == {"wan-tiny", "kontext-tiny", "kontext-tiny (from noise)"}
     assert all(r["device"] == "cpu" for r in report["latency"])
     control = {r["task"]: r for r in report["controllability"]}
@@ -239,15 +245,16 @@ def test_a_filter_threshold_marks_the_filter_and_its_downstream_stale(pipeline):
 
 
 def test_an_evaluation_setting_marks_only_the_evaluation_and_report_stale(pipeline):
-    assert _stale_after(pipeline, {"eval_seed_base": 920_000}) == {"evaluation_plans", "closed_loop_eval",
-                                                                    "evaluation_report"}
+    assert _stale_after(pipeline, {"eval_seed_base": 920_000}) == {"evaluation_plans", "replay_baseline",
+                                                                    "closed_loop_eval", "evaluation_report"}
     # a trial-only setting leaves the plans alone
     assert _stale_after(pipeline, {"eval_videos": 0}) == {"closed_loop_eval", "evaluation_report"}
 
 
 def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
     """The scheduled retraining run (no data refresh here, to keep the test short) after an evaluation-only
-    change: only the closed loop and the report rebuild, as stage runs tagged with the retraining run."""
+    change: only the evaluation stage (plans, replay baseline, closed loop) and the report rebuild, as stage
+    runs tagged with the retraining run."""
     from dagster import DagsterRunStatus, RunsFilter
 
     from assets.retraining import RETRAINING_RUN_TAG
@@ -255,17 +262,20 @@ def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
     store, instance = pipeline
     kept = {k: store.data_version(*k) for k in (("raw_episodes", "lift"), ("planner_lora", None),
                                                 ("trained_predictor", "lift|mix"))}
-    defs = build_definitions("tiny", store.root, overrides={"eval_seed_base": 921_000})
+    change = {"eval_seed_base": 921_000}
+    replay = store.data_version("replay_baseline", "lift")
+    defs = build_definitions("tiny", store.root, overrides=change)
     result = defs.resolve_job_def("sweet_retraining").execute_in_process(
         instance=instance, run_config={"ops": {"rebuild_stale_stages": {"config": {"refresh_data": False}}}})
     assert result.success
     stage_runs = instance.get_runs(RunsFilter(tags={RETRAINING_RUN_TAG: result.run_id}))
-    # one run for the task's plans, one per variant x seed block, one for the report
+    # one run for the task's plans and replay baseline, one per variant x seed block, one for the report
     assert sorted(r.job_name for r in stage_runs) == ["sweet_evaluation"] * 6 + ["sweet_evaluation_plans",
                                                                                  "sweet_report"]
     assert all(r.status == DagsterRunStatus.SUCCESS for r in stage_runs)
     assert {k: store.data_version(*k) for k in kept} == kept
-    assert _stale_after(pipeline, {"eval_seed_base": 921_000}) == set()
+    assert store.data_version("replay_baseline", "lift") != replay  # its seeds moved with the block
+    assert _stale_after(pipeline, change) == set()
 
 
 def test_more_trials_run_only_the_new_seeds(pipeline):

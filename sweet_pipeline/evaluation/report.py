@@ -148,7 +148,8 @@ def line_plot(curves: dict[str, list[float]], title: str, xlabel: str, ylabel: s
 def bar_plot(rows: list[dict], title: str) -> bytes:
     """Success rate with Wilson 95 % intervals per (variant, target) cell of one task."""
     fig, ax = _axes()
-    labels = [f"{r['variant']}/{r['target'][0].upper()}" + ("+fb" if r.get("mode") == "feedback" else "")
+    labels = [r["variant"] if r.get("mode") == "open-loop replay" else  # the baseline: no target, no cue
+              f"{r['variant']}/{r['target'][0].upper()}" + ("+fb" if r.get("mode") == "feedback" else "")
               + ("" if r.get("cues", "expert") == "expert" else f"+{r['cues']}") for r in rows]
     rates = np.array([100 * r["success_rate"] for r in rows])
     err = np.array([[100 * (r["success_rate"] - r["ci_low"]) for r in rows],
@@ -308,6 +309,10 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                         "success-rates"))
     if not c.success_rates:
         parts.append("<p class='note'>No closed-loop evaluation in this run.</p>")
+    if any(r.get("mode") == "open-loop replay" for r in c.success_rates):
+        parts.append("<p class='note'>nearest-demo replay: on the same seeds, the training demonstration whose "
+                     "object started nearest (position and yaw) replayed open loop, without camera or model; a "
+                     "predictor not above it does no better than repeating the nearest trajectory.</p>")
 
     parts.append("<h2 id='cost'>Cost</h2>")
     rows = [[_fmt(r["method"]), _fmt(r.get("task")), _fmt(r["seconds_per_plan"], 3), _fmt(r.get("keyframes_per_plan")),
