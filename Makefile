@@ -21,7 +21,7 @@ run: setup instance
 	$(PY) -m assets.main
 
 # two pytest-xdist workers, a test file each at a time (its module fixtures, e.g. the tiny pipeline, built once):
-# 748 s on 2 cores for 239 tests (2026-12-18), against ~1,250 s in one process for 219 (docs/BENCHMARKS.md)
+# 924 s on 2 cores for 242 tests (2026-12-18, a slow day; 748 s for 239 the same morning), against ~1,250 s in one process for 219 (docs/BENCHMARKS.md)
 test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25 tests
 
