@@ -316,7 +316,9 @@ def test_more_trials_run_only_the_new_seeds(pipeline):
 def gpu_backends_pipeline(pipeline, tmp_path_factory):
     """The same store and instance, the planner switched to flux-kontext and the video baseline to
     wan2.2-ti2v: the data stages stay fresh (the backends are no setting of theirs), every stage from the
-    planner to the report is rebuilt on the new backends."""
+    planner to the report is rebuilt on the new backends. Without rollout videos: the default backends' run
+    has them, and they are a third of a tiny evaluation's time (the b0 partitions render every frame of a
+    trial for its MP4: 14 / 12 / 27 s against 6 / 5 / 7 s for b1)."""
     from tiny_components import save_tiny_flux_kontext, save_tiny_wan_ti2v
 
     store, instance = pipeline
@@ -325,7 +327,7 @@ def gpu_backends_pipeline(pipeline, tmp_path_factory):
         "planner_backend": "flux-kontext", "planner_retrieval_strength": 0.0,
         "planner_options": {"model_path": str(save_tiny_flux_kontext(weights / "flux")), "dtype": "float32",
                             "max_sequence_length": 32},
-        "video_backend": "wan2.2-ti2v", "video_clip_frames": 5,
+        "video_backend": "wan2.2-ti2v", "video_clip_frames": 5, "eval_videos": 0,
         "video_options": {"model_path": str(save_tiny_wan_ti2v(weights / "wan")), "dtype": "float32",
                           "max_sequence_length": 16, "guidance_scale": 1.0},
     }
