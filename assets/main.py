@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--force", action="store_true", help="re-materialise everything, fresh or not")
     parser.add_argument("--assets", default=None,
                         help="comma-separated asset names: run only these of the chosen stages' assets (default: "
-                        "all); the data workers run a task's episodes and its task-state probe as two units so")
+                        "all); the data workers use it to run a task's episodes and its task-state probe as two units")
     args = parser.parse_args(argv)
     from assets.definitions import defs
 

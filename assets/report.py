@@ -57,6 +57,7 @@ from resources.artifacts import FILTERED as FILTER
 from resources.metadata import version_of
 from resources.partitions import cell_key
 from sweet_pipeline.backends import BACKEND_FILE
+from sweet_pipeline.evaluation.replay_baseline import REPLAY_MODE
 from sweet_pipeline.evaluation.report import (
     Figure,
     ReportContent,
@@ -353,7 +354,7 @@ def evaluation_report(context: AssetExecutionContext, sweet_config: SweetConfig,
         if r.get("mode") == "one-shot" and r.get("cues", "expert") == "expert":
             headline[f"success_{r['task']}_{r['variant']}_{r['target']}"] = MetadataValue.float(
                 round(r["success_rate"], 4))
-        elif r.get("mode") == "open-loop replay":
+        elif r.get("mode") == REPLAY_MODE:
             headline[f"success_{r['task']}_nearest_demo_replay"] = MetadataValue.float(round(r["success_rate"], 4))
     models = {_backend_name(store, BASE), _backend_name(store, VIDEO_MODEL)}
     for r in keyframe_rows:

@@ -19,15 +19,12 @@ import numpy as np
 
 from sweet_pipeline.data.schema import Episode
 from sweet_pipeline.sim.env import SimEnv
+from sweet_pipeline.sim.experts import yaw_of
 from sweet_pipeline.sim.rollout import warm_up
 
 YAW_WEIGHT_M = 0.05  # metres of start-position distance that one radian of object yaw counts as
 REPLAY_VARIANT = "nearest-demo replay"  # its rows' "variant" in Table 2 (where the predictors' name theirs)
-
-
-def _yaw(quat_xyzw: np.ndarray) -> float:
-    x, y, z, w = quat_xyzw
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+REPLAY_MODE = "open-loop replay"  # and their "mode", which tells the report a row is this baseline
 
 
 def start_key(object_pos: np.ndarray, object_quat: np.ndarray | None, with_yaw: bool) -> np.ndarray:
@@ -35,7 +32,7 @@ def start_key(object_pos: np.ndarray, object_quat: np.ndarray | None, with_yaw: 
     by ``YAW_WEIGHT_M`` (a ring's grasp point turns with it; a cube's and a can's barely matter)."""
     key = [float(object_pos[0]), float(object_pos[1])]
     if with_yaw and object_quat is not None:
-        yaw = _yaw(np.asarray(object_quat, dtype=np.float64))
+        yaw = yaw_of(np.asarray(object_quat, dtype=np.float64))
         key += [YAW_WEIGHT_M * np.cos(yaw), YAW_WEIGHT_M * np.sin(yaw)]
     return np.asarray(key)
 
@@ -88,7 +85,7 @@ class NearestDemoReplay:
 
 def as_trial(result: ReplayResult) -> dict:
     """A replay in the closed loop's trial-record form, so Table 2's success table takes it as one more row."""
-    return {**asdict(result), "variant": REPLAY_VARIANT, "target": "none", "mode": "open-loop replay",
+    return {**asdict(result), "variant": REPLAY_VARIANT, "target": "none", "mode": REPLAY_MODE,
             "cues": "none", "endpoint_mse": None}
 
 

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sweet_pipeline.evaluation.replay_baseline import REPLAY_MODE
+
 REPORT_SCHEMA = "sweet-report/1"
 
 # The paper's figures (../shared/REFERENCE.md), shown beside ours for reference only.
@@ -148,7 +150,7 @@ def line_plot(curves: dict[str, list[float]], title: str, xlabel: str, ylabel: s
 def bar_plot(rows: list[dict], title: str) -> bytes:
     """Success rate with Wilson 95 % intervals per (variant, target) cell of one task."""
     fig, ax = _axes()
-    labels = [r["variant"] if r.get("mode") == "open-loop replay" else  # the baseline: no target, no cue
+    labels = [r["variant"] if r.get("mode") == REPLAY_MODE else  # the baseline: no target, no cue
               f"{r['variant']}/{r['target'][0].upper()}" + ("+fb" if r.get("mode") == "feedback" else "")
               + ("" if r.get("cues", "expert") == "expert" else f"+{r['cues']}") for r in rows]
     rates = np.array([100 * r["success_rate"] for r in rows])
@@ -309,7 +311,7 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                         "success-rates"))
     if not c.success_rates:
         parts.append("<p class='note'>No closed-loop evaluation in this run.</p>")
-    if any(r.get("mode") == "open-loop replay" for r in c.success_rates):
+    if any(r.get("mode") == REPLAY_MODE for r in c.success_rates):
         parts.append("<p class='note'>nearest-demo replay: on the same seeds, the training demonstration whose "
                      "object started nearest (position and yaw) replayed open loop, without camera or model; a "
                      "predictor not above it does no better than repeating the nearest trajectory.</p>")
