@@ -1,29 +1,23 @@
 """The whole graph on the tiny profile: data stages for every task, planner (base + LoRA), the video
 baseline, edits, the edit filter and mixed dataset, the three predictor variants, the closed-loop
-table (lift only) and the report, opened in headless Chromium."""
+table (lift only) and the report, opened in headless Chromium. The graph is built once per test session
+(conftest.py's `pipeline`, this module's own copy); test_pipeline_gpu_backends.py and
+test_pipeline_operations.py change copies of their own."""
 
 import json
 from pathlib import Path
 
 import cv2
 import pytest
-from dagster import AssetKey, DagsterInstance
+from dagster import AssetKey
 from safetensors.numpy import load_file
+from tiny_pipeline import stale_after
 
 from assets.definitions import build_definitions
 from assets.main import run_pipeline
 from assets.report import closed_loop_trials, merged_curve, merged_success_rows
-from resources import ArtifactStore
 from sweet_pipeline.evaluation.closed_loop import load_seed_plans
 from sweet_pipeline.planner.exemplars import ExemplarBank
-
-
-@pytest.fixture(scope="module")
-def pipeline(tmp_path_factory):
-    home = tmp_path_factory.mktemp("sweet_home")
-    instance = DagsterInstance.ephemeral()
-    assert run_pipeline(build_definitions("tiny", str(home)), instance, ["lift", "can", "square"])
-    return ArtifactStore(root=str(home)), instance
 
 
 def test_planner_artifacts_and_lineage(pipeline):
@@ -225,30 +219,51 @@ def test_sweet_plan_uses_the_lora_exemplars_and_refuses_unknown_text(pipeline, t
     assert sweet([*new_text, "--retrieval-strength", "0"]) == 0
 
 
+def test_sweet_lineage_traces_a_table_2_number_down_to_the_episodes(pipeline, capsys):
+    from sweet_pipeline.cli import main as sweet
+
+    store, _ = pipeline
+    assert sweet(["lineage", "success_rates.lift.mix.generated", "--home", store.root]) == 0
+    out = capsys.readouterr().out
+    chain = ["closed_loop_eval[lift|mix@b0]", "closed_loop_eval[lift|mix@b1]", "evaluation_plans[lift]",
+             "trained_predictor[lift|mix]", "mixed_dataset[lift]", "filtered_edits[lift]",
+             "edited_targets[lift]", "planner_lora", "planner_base", "raw_episodes[lift]"]
+    for key in chain:
+        assert f"{key}  data {store.data_version(*_split(key))}" in out, key
+    assert "trained_predictor[lift|real]" not in out  # the row is Mix's: the other checkpoints are not its lineage
+    assert sweet(["lineage", "success_rates.lift", "--home", store.root]) == 2  # ambiguous: says so
+    assert "rows match" in capsys.readouterr().err
+    report = json.loads((Path(store.root) / "reports" / "latest" / "report.json").read_text())
+    editor = next(r["method"] for r in report["keyframe_metrics"]
+                  if r["dataset"] == "robomimic-can" and r["method"].endswith("+arrow"))
+    assert sweet(["lineage", f"keyframe_metrics.can.{editor}", "--home", store.root]) == 0
+    out = capsys.readouterr().out  # Table 1 rows come from the video-baseline evaluation, which scored both
+    assert "video_baseline[can]" in out and "planner_lora" in out and "raw_episodes[can]" in out
+    assert sweet(["lineage", f"keyframe_metrics.can.unseen.{editor}", "--home", store.root]) == 0
+
+
+def _split(key: str):
+    from sweet_pipeline.lineage import split_key
+
+    return split_key(key)
+
+
 # --- configuration changes: exactly the assets that read a setting go stale -----------------------------
 
-def _stale_after(pipeline, overrides: dict) -> set[str]:
-    from assets.stale import stale_partitions
-
-    store, instance = pipeline
-    defs = build_definitions("tiny", store.root, overrides=overrides)
-    return {key.to_user_string() for key, _, _ in stale_partitions(defs, instance)}
-
-
 def test_changing_nothing_marks_nothing_stale(pipeline):
-    assert _stale_after(pipeline, {}) == set()
+    assert stale_after(pipeline, {}) == set()
 
 
 def test_a_filter_threshold_marks_the_filter_and_its_downstream_stale(pipeline):
-    assert _stale_after(pipeline, {"edit_filter": {"background_psnr_min": 1.0}}) == {
+    assert stale_after(pipeline, {"edit_filter": {"background_psnr_min": 1.0}}) == {
         "filtered_edits", "mixed_dataset", "trained_predictor", "closed_loop_eval", "evaluation_report"}
 
 
 def test_an_evaluation_setting_marks_only_the_evaluation_and_report_stale(pipeline):
-    assert _stale_after(pipeline, {"eval_seed_base": 920_000}) == {"evaluation_plans", "replay_baseline",
+    assert stale_after(pipeline, {"eval_seed_base": 920_000}) == {"evaluation_plans", "replay_baseline",
                                                                     "closed_loop_eval", "evaluation_report"}
     # a trial-only setting leaves the plans alone
-    assert _stale_after(pipeline, {"eval_videos": 0}) == {"closed_loop_eval", "evaluation_report"}
+    assert stale_after(pipeline, {"eval_videos": 0}) == {"closed_loop_eval", "evaluation_report"}
 
 
 def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
@@ -275,7 +290,7 @@ def test_the_retraining_job_rebuilds_exactly_what_a_change_made_stale(pipeline):
     assert all(r.status == DagsterRunStatus.SUCCESS for r in stage_runs)
     assert {k: store.data_version(*k) for k in kept} == kept
     assert store.data_version("replay_baseline", "lift") != replay  # its seeds moved with the block
-    assert _stale_after(pipeline, change) == set()
+    assert stale_after(pipeline, change) == set()
 
 
 def test_more_trials_run_only_the_new_seeds(pipeline):
@@ -310,135 +325,6 @@ def test_more_trials_run_only_the_new_seeds(pipeline):
             assert (store.path("closed_loop_eval", "lift|mix@b0") / r["video"]).exists()
 
 
-# --- the whole graph again on the GPU backends, built from tiny random local components, on the CPU --------
-
-@pytest.fixture(scope="module")
-def gpu_backends_pipeline(pipeline, tmp_path_factory):
-    """The same store and instance, the planner switched to flux-kontext and the video baseline to
-    wan2.2-ti2v: the data stages stay fresh (the backends are no setting of theirs), every stage from the
-    planner to the report is rebuilt on the new backends. Without rollout videos: the default backends' run
-    has them, and they are a third of a tiny evaluation's time (the b0 partitions render every frame of a
-    trial for its MP4: 14 / 12 / 27 s against 6 / 5 / 7 s for b1)."""
-    from tiny_components import save_tiny_flux_kontext, save_tiny_wan_ti2v
-
-    store, instance = pipeline
-    weights = tmp_path_factory.mktemp("weights")
-    overrides = {
-        "planner_backend": "flux-kontext", "planner_retrieval_strength": 0.0,
-        "planner_options": {"model_path": str(save_tiny_flux_kontext(weights / "flux")), "dtype": "float32",
-                            "max_sequence_length": 32},
-        "video_backend": "wan2.2-ti2v", "video_clip_frames": 5, "eval_videos": 0,
-        "video_options": {"model_path": str(save_tiny_wan_ti2v(weights / "wan")), "dtype": "float32",
-                          "max_sequence_length": 16, "guidance_scale": 1.0},
-    }
-    defs = build_definitions("tiny", store.root, overrides=overrides)
-    assert _stale_after(pipeline, overrides) >= {"planner_base", "planner_lora", "video_baseline_model"}
-    data_versions = {t: store.data_version("raw_episodes", t) for t in ("lift", "can", "square")}
-    assert run_pipeline(defs, instance, ["lift", "can", "square"])
-    assert {t: store.data_version("raw_episodes", t) for t in ("lift", "can", "square")} == data_versions
-    return store
-
-
-def test_gpu_backends_run_through_the_whole_graph(gpu_backends_pipeline):
-    store = gpu_backends_pipeline
-    assert json.loads((store.path("planner_base", None) / "backend.json").read_text())["backend"] == "flux-kontext"
-    assert (store.path("planner_lora", None) / "sweet_planner_lora.safetensors").exists()
-    assert json.loads((store.path("video_baseline_model", None) / "backend.json").read_text())["backend"] == \
-        "wan2.2-ti2v"
-    records = json.loads((store.path("edited_targets", "lift") / "edits.json").read_text())["single_step"]
-    assert {r["backend"] for r in records} == {"flux-kontext"}
-    manifest = store.manifest("closed_loop_eval", "lift|mix@b0")
-    assert manifest["inputs"]["planner_lora"] == store.data_version("planner_lora", None)
-    report = json.loads((Path(store.root) / "reports" / "latest" / "report.json").read_text())
-    methods = {r["method"] for r in report["keyframe_metrics"]}
-    assert {"flux-kontext+arrow", "flux-kontext (language only)", "wan2.2-ti2v+arrow", "identity",
-            "nearest training keyframe"} <= methods
-    assert not any("kontext-tiny" in m or "wan-tiny" in m for m in methods)
-    assert {r["method"] for r in report["latency"]} == {"flux-kontext", "wan2.2-ti2v"}
-    cost = " ".join(r["what"] for r in report["cost"])
-    assert "flux-kontext LoRA training" in cost and "wan2.2-ti2v training" in cost
-
-
-def test_sweet_lineage_traces_a_table_2_number_down_to_the_episodes(pipeline, capsys):
-    from sweet_pipeline.cli import main as sweet
-
-    store, _ = pipeline
-    assert sweet(["lineage", "success_rates.lift.mix.generated", "--home", store.root]) == 0
-    out = capsys.readouterr().out
-    chain = ["closed_loop_eval[lift|mix@b0]", "closed_loop_eval[lift|mix@b1]", "evaluation_plans[lift]",
-             "trained_predictor[lift|mix]", "mixed_dataset[lift]", "filtered_edits[lift]",
-             "edited_targets[lift]", "planner_lora", "planner_base", "raw_episodes[lift]"]
-    for key in chain:
-        assert f"{key}  data {store.data_version(*_split(key))}" in out, key
-    assert "trained_predictor[lift|real]" not in out  # the row is Mix's: the other checkpoints are not its lineage
-    assert sweet(["lineage", "success_rates.lift", "--home", store.root]) == 2  # ambiguous: says so
-    assert "rows match" in capsys.readouterr().err
-    report = json.loads((Path(store.root) / "reports" / "latest" / "report.json").read_text())
-    editor = next(r["method"] for r in report["keyframe_metrics"]  # kontext-tiny, or flux-kontext after that test
-                  if r["dataset"] == "robomimic-can" and r["method"].endswith("+arrow"))
-    assert sweet(["lineage", f"keyframe_metrics.can.{editor}", "--home", store.root]) == 0
-    out = capsys.readouterr().out  # Table 1 rows come from the video-baseline evaluation, which scored both
-    assert "video_baseline[can]" in out and "planner_lora" in out and "raw_episodes[can]" in out
-    assert sweet(["lineage", f"keyframe_metrics.can.unseen.{editor}", "--home", store.root]) == 0
-
-
-def _split(key: str):
-    from sweet_pipeline.lineage import split_key
-
-    return split_key(key)
-
-
-def test_new_episodes_trigger_their_downstream_through_automation(pipeline):
-    """Declarative automation on the materialised graph: once every condition has been evaluated, a new
-    materialisation of Lift's episodes makes the sensor request Lift's annotations, cues, probe and the
-    planner (eager downstream), and no Can or Square partition."""
-    from dagster import AssetKey, evaluate_automation_conditions
-
-    store, instance = pipeline
-    defs = build_definitions("tiny", store.root)
-    settled = evaluate_automation_conditions(defs=defs, instance=instance)
-    settled = evaluate_automation_conditions(defs=defs, instance=instance, cursor=settled.cursor)
-    assert run_pipeline(defs, instance, ["lift"], stages=["data"], force=True)
-    after = evaluate_automation_conditions(defs=defs, instance=instance, cursor=settled.cursor)
-    # the data stage re-ran as one run: its own assets are handled; what reads them is requested
-    assert after.get_num_requested(AssetKey("keyframe_annotations")) == 0
-    assert after.get_num_requested(AssetKey("planner_base")) == 1
-    assert set(after.get_requested_partitions(AssetKey("edited_targets"))) == {"lift"}
-    assert set(after.get_requested_partitions(AssetKey("filtered_edits"))) <= {"lift"}
-
-
-def test_a_launched_run_spreads_its_steps_over_two_dask_workers(pipeline, tmp_path):
-    """The distributed executor on the real graph: one launched run of Lift's edits stage with
-    `executor = {kind = "dask", ...}` (a local cluster of two worker processes); the planner's held-out
-    evaluation, the video baseline's and the controllability measurement are independent steps, so they
-    run side by side on both workers. Read back from the run's own step events."""
-    import os
-    import subprocess
-    import sys
-
-    from dagster import DagsterEventType, DagsterInstance, DagsterRunStatus, EventRecordsFilter
-
-    store, _ = pipeline
-    (tmp_path / "dagster").mkdir()
-    (tmp_path / "dask.toml").write_text(
-        '[executor]\nkind = "dask"\ncluster = {local = {n_workers = 2, threads_per_worker = 1, '
-        'processes = true, dashboard_address = ":0"}}\n')
-    env = {**os.environ, "DAGSTER_HOME": str(tmp_path / "dagster"), "SWEET_HOME": store.root,
-           "SWEET_PROFILE": "tiny", "SWEET_CONFIG": str(tmp_path / "dask.toml"), "SWEET_TORCH_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-m", "dagster", "job", "execute", "-m", "assets.definitions", "-a",
-                           "defs", "-j", "sweet_edits", "--tags", '{"dagster/partition": "lift"}'], env=env,
-                          capture_output=True, text=True, timeout=900, cwd=Path(__file__).resolve().parents[1])
-    assert done.returncode == 0, done.stderr[-3000:]
-    instance = DagsterInstance.from_config(str(tmp_path / "dagster"))
-    [run] = instance.get_runs()
-    assert run.status == DagsterRunStatus.SUCCESS and run.tags["dagster/partition"] == "lift"
-    starts = instance.get_event_records(EventRecordsFilter(event_type=DagsterEventType.STEP_START))
-    pids = {r.event_log_entry.dagster_event.step_key: r.event_log_entry.dagster_event.pid for r in starts}
-    assert set(pids) >= {"edited_targets", "cue_controllability", "video_baseline", "filtered_edits",
-                         "mixed_dataset"}  # and the filter's asset check
-    assert len(set(pids.values())) == 2 and os.getpid() not in pids.values(), pids  # two workers, not here
-
-
 def test_stage_times_account_for_every_run_and_step_of_the_main_job(pipeline):
     from benchmarks.stage_times import markdown, stage_times
 
@@ -452,55 +338,3 @@ def test_stage_times_account_for_every_run_and_step_of_the_main_job(pipeline):
     assert "| data |" in table and "| evaluation | closed_loop_eval | lift\\|mix@b0 |" in table
 
 
-def test_evaluation_partitions_spread_over_a_shared_dask_cluster(pipeline, tmp_path, monkeypatch):
-    """Scale-out of Table 2: two evaluation partitions (Lift's Mix predictor on seed blocks 0 and 1) launched as
-    two runs at once against one existing dask cluster of two single-threaded worker processes, as a user points
-    the executor at their cluster's scheduler. Each partition's step runs on a worker, not in its launcher,
-    and the two run on different workers. Read back from the runs' own step events."""
-    import os
-    import subprocess
-    import sys
-
-    from dagster import DagsterEventType, DagsterRunStatus
-    from dask.distributed import Client, LocalCluster
-
-    store, instance = pipeline
-    seeds = {"eval_seed_base": 922_000}  # seeds no other test ran: the trials run, none is reused
-    defs = build_definitions("tiny", store.root, overrides=seeds)
-    assert defs.resolve_job_def("sweet_evaluation_plans").execute_in_process(
-        instance=instance, partition_key="lift").success
-    (tmp_path / "dagster").mkdir()
-    (tmp_path / "dagster" / "dagster.yaml").write_text("")
-    # the launches share this instance: made here first, else both create its schema at once and one fails
-    DagsterInstance.from_config(str(tmp_path / "dagster")).get_runs()
-    # the workers' environment, as on a cluster: the same profile, configuration, store and instance
-    env = {"DAGSTER_HOME": str(tmp_path / "dagster"), "SWEET_HOME": store.root, "SWEET_PROFILE": "tiny",
-           "SWEET_CONFIG": str(tmp_path / "dask.toml"), "SWEET_TORCH_THREADS": "1"}
-    for name, value in env.items():
-        monkeypatch.setenv(name, value)
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
-            Client(cluster) as client:
-        workers = set(client.run(os.getpid).values())
-        (tmp_path / "dask.toml").write_text(f'eval_seed_base = {seeds["eval_seed_base"]}\n[executor]\nkind = "dask"\n'
-                                            f'cluster = {{existing = {{address = "{cluster.scheduler_address}"}}}}\n')
-        env = dict(os.environ)
-        launches = [subprocess.Popen(
-            [sys.executable, "-m", "dagster", "job", "execute", "-m", "assets.definitions", "-a", "defs", "-j",
-             "sweet_evaluation", "--tags", json.dumps({"dagster/partition": f"lift|mix@b{b}"})], env=env,
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).resolve().parents[1])
-            for b in (0, 1)]
-        outputs = [p.communicate(timeout=900)[0] for p in launches]
-        assert all(p.returncode == 0 for p in launches), [o[-3000:] for o in outputs]
-    other = DagsterInstance.from_config(str(tmp_path / "dagster"))
-    runs = other.get_runs()
-    assert sorted(r.tags["dagster/partition"] for r in runs) == ["lift|mix@b0", "lift|mix@b1"]
-    assert all(r.status == DagsterRunStatus.SUCCESS for r in runs)
-    pids = {r.run_id: e.dagster_event.pid for r in runs
-            for e in other.all_logs(r.run_id, of_type=DagsterEventType.STEP_START)}
-    # both runs executed their step (plain dagster-dask keys a task by job and step only, so the second run
-    # of the same job on a shared cluster took the first's result and ran nothing)
-    assert len(pids) == 2 and set(pids.values()) <= workers, (pids, workers)
-    assert len(set(pids.values())) == 2, pids  # one partition per worker: they ran side by side
-    for b, seed in ((0, 922_000), (1, 922_001)):
-        trials = json.loads((store.path("closed_loop_eval", f"lift|mix@b{b}") / "trials.json").read_text())
-        assert {t["seed"] for t in trials} == {seed}
