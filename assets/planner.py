@@ -170,13 +170,22 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
                          "initialised editing; set both to 0")
     inputs = {BASE: store.data_version(BASE, None), **all_task_inputs(store, [ARROWS])}
     triplets = {t: load_task_triplets(store, t) for t in TASK_NAMES}
-    samplers = [TransitionSampler(*triplets[t], arrow_dropout=sweet_config.arrow_dropout) for t in TASK_NAMES]
+    fraction = sweet_config.planner_retrieval_fraction
+    if fraction and not strength:
+        raise ValueError(f"planner_retrieval_fraction = {fraction} trains for retrieval-initialised edits; it needs "
+                         "planner_retrieval_strength > 0")
+    # retrieval-path samples start from the keyframe retrieval would give them, cue-aware like the planner
+    cue_radius = sweet_config.planner_cue_retrieval_px / sweet_config.planner_image_size
+    samplers = [TransitionSampler(*triplets[t], arrow_dropout=sweet_config.arrow_dropout, retrieval_fraction=fraction,
+                                  retrieval_strength=strength, cue_retrieval_radius=cue_radius) for t in TASK_NAMES]
     cfg = _train_config(sweet_config.planner_lora_steps, sweet_config.planner_batch_size, sweet_config.lora_lr,
                         sweet_config.planner_seed + 1, warmup=20)
-    # the retrieval strength only travels with the LoRA (it changes no weight): a new strength re-saves the
-    # finished run instead of retraining it
+    # without retrieval-path training the retrieval strength and cue radius only travel with the LoRA (they
+    # change no weight): a new one re-saves the finished run instead of retraining it; with it they shape the
+    # training, so they key the run
+    path = (fraction, strength, sweet_config.planner_cue_retrieval_px) if fraction else ()
     ckpt = checkpoints_dir(store, LORA) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr,
-                                                   *_backend_run_settings(sweet_config))
+                                                   *_backend_run_settings(sweet_config), *path)
     summary = backend.train_lora(store.path(BASE, None), MixedSampler(samplers).sample, cfg, ckpt,
                                  log=context.log.info)
     # the exemplar bank = the LoRA's own training transitions, kept for retrieval-initialised edits

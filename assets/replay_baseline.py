@@ -40,7 +40,7 @@ def replay_baseline(context: AssetExecutionContext, sweet_config: SweetConfig, s
     train = [e for e in episodes if e.meta.get("split") == "train"]
     # the robomimic protocol starts each trial from a held-out demo's first state, as the closed loop does
     starts = {e.meta["episode_index"]: e.sim_states[0] for e in episodes} if demo_dataset else {}
-    replay = NearestDemoReplay(train, with_yaw=True)
+    replay = NearestDemoReplay(train, with_yaw=True, source=f"{store.path(EPISODES, task)} (raw_episodes[{task}])")
     context.log.info(f"{task}: nearest-demo replay on {len(seeds)} seeds ({protocol}) from {len(train)} training demos")
     sim = make_env(get_task_spec(task), 64)  # nothing is rendered: the camera's size changes no result
     t0 = time.perf_counter()

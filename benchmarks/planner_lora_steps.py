@@ -43,6 +43,7 @@ from resources.artifacts import (
     planner_dirs,
 )
 from sweet_pipeline.backends import load_planner, make_backend, stored_backend
+from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT
 from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
 from sweet_pipeline.planner.exemplars import ExemplarBank
 from sweet_pipeline.planner.training import TrainConfig
@@ -113,6 +114,10 @@ def main() -> None:
     p.add_argument("--counterfactuals", type=int, default=0, help="counterfactual keyframes per training "
                    "transition, rendered in the simulator with the gripper sent to a displaced end point "
                    "(sweet_pipeline.sim.counterfactual; cached under --out; default 0: none)")
+    p.add_argument("--counterfactual-exemplars", action="store_true", help="put the counterfactual keyframes in "
+                   "the exemplar bank too (training neighbours and the saved planner's retrieval): cue-aware "
+                   "retrieval then finds keyframes ending where no demonstration ends, and in the other gripper "
+                   "state")
     p.add_argument("--counterfactual-flip", type=float, default=0.25, help="fraction of counterfactual keyframes "
                    "ending in the other gripper state (default 0.25)")
     p.add_argument("--counterfactual-max-px", type=float, default=28.0, help="largest displacement of a "
@@ -156,10 +161,15 @@ def main() -> None:
     sampler = MixedSampler([TransitionSampler(*t, arrow_dropout=args.arrow_dropout,
                                               retrieval_fraction=args.retrieval_fraction,
                                               retrieval_strength=args.retrieval_strength,
-                                              cue_retrieval_radius=cue_radius, counterfactuals=cf)
+                                              cue_retrieval_radius=cue_radius, counterfactuals=cf,
+                                              counterfactual_exemplars=args.counterfactual_exemplars)
                             for t, cf in zip(triplets, counterfactuals)])
-    bank = ExemplarBank.concatenate([ExemplarBank.from_transitions(*t) for t in triplets]) \
-        if backend.supports_retrieval else None
+    banks = [ExemplarBank.from_transitions(*t) for t in triplets]
+    if args.counterfactual_exemplars:
+        if not args.counterfactuals:
+            p.error("--counterfactual-exemplars needs --counterfactuals N")
+        banks += [ExemplarBank.from_transitions(*cf, COUNTERFACTUAL_SPLIT) for cf in counterfactuals]
+    bank = ExemplarBank.concatenate(banks) if backend.supports_retrieval else None
     held_out = {t: load_held_out(store, t) for t in TASK_NAMES}
     t_start = time.perf_counter()  # train_seconds count from this process's start (a resume restarts them)
     results_file = out / "lora_steps.json"

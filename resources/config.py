@@ -121,6 +121,11 @@ class SweetConfig(ConfigurableResource):
                                             "point compete, the nearest frame among them wins, so the plan goes "
                                             "where the cue points; 0 = retrieval by the frame only. Stored with "
                                             "the LoRA (docs/BENCHMARKS.md)")
+    planner_retrieval_fraction: float = Field(ge=0, le=1, default=0.0, description="kontext-tiny: fraction of "
+                                              "LoRA training samples that start on the retrieval path, from the "
+                                              "other-episode keyframe retrieval would pick (cue-aware at "
+                                              "planner_cue_retrieval_px) noised below the retrieval strength; 0 = "
+                                              "every sample from its own noised target (docs/BENCHMARKS.md)")
     probe_steps: int = Field(ge=1, default=1200, description="task-state probe training steps (batch 32)")
     probe_input_size: int = Field(ge=16, le=2048, default=80, description="side in pixels the task-state probe "
                                   "downsamples larger frames to before reading them (positions are still "
@@ -279,7 +284,8 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
                      "planner_seed"),
     "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",
-                     "planner_seed", "planner_retrieval_strength", "planner_cue_retrieval_px"),
+                     "planner_seed", "planner_retrieval_strength", "planner_cue_retrieval_px",
+                     "planner_retrieval_fraction"),
     "video_baseline_model": ("device", "video_backend", "video_options", "planner_image_size",
                              "planner_inference_steps", "video_clip_frames", "arrow_dropout", "video_max_steps",
                              "video_batch_size", "planner_lr", "planner_seed", "video_budget_seconds"),

@@ -355,7 +355,13 @@ def _plan(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), strip[:, :, ::-1])
-    print(f"wrote a {len(keyframes) - 1}-keyframe plan for {spec.name} to {out}")
+    if args.keyframes:
+        directory = Path(args.keyframes)
+        directory.mkdir(parents=True, exist_ok=True)
+        for m, keyframe in enumerate(keyframes[1:], start=1):
+            cv2.imwrite(str(directory / f"k{m}.png"), keyframe[:, :, ::-1])
+    print(f"wrote a {len(keyframes) - 1}-keyframe plan for {spec.name} to {out}"
+          + (f" and its keyframes to {args.keyframes}/k1.png..." if args.keyframes else ""))
     return 0
 
 
@@ -584,6 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--text", action="append", default=None, metavar="TEXT",
                     help="replace the subtask text of the next step (repeat for later steps)")
     pl.add_argument("--out", required=True, help="output PNG of the keyframe strip")
+    pl.add_argument("--keyframes", default=None, metavar="DIR", help="also write each planned keyframe at the "
+                    "planner's side as DIR/k1.png, k2.png, ... (e.g. as goals for `sweet rollout`)")
     pl.add_argument("--planner", default=None, help="planner base directory (default: the latest materialised "
                     "planner_base under $SWEET_HOME)")
     pl.add_argument("--device", default="cpu", choices=["cpu", "cuda"],

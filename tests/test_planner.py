@@ -202,6 +202,25 @@ def test_cue_aware_retrieval_follows_the_cue_end_point(tmp_path):
         plain.nearest(frame, ["grasp"], cue_end_points=[(0.2, 0.2)], cue_radius=0.05)
 
 
+def test_cue_aware_retrieval_keeps_the_cue_colour_when_the_bank_has_it(tmp_path):
+    """Exemplars carry their end gripper state: a cue whose colour ends open retrieves among the exemplars
+    that end open (e.g. counterfactual keyframes), closed among those that end closed; a colour no exemplar
+    of the prompt has leaves the choice to the end point and the frame. The states survive save and load."""
+    rng = np.random.default_rng(4)
+    sources = rng.integers(0, 255, (3, 16, 16, 3), dtype=np.uint8)
+    targets = rng.integers(0, 255, (3, 16, 16, 3), dtype=np.uint8)
+    ends = np.array([[0.2, 0.2], [0.22, 0.2], [0.8, 0.8]], np.float32)
+    bank = ExemplarBank(sources, targets, ["grasp", "grasp", "lift"], episodes=[0, 1, 2], end_points=ends,
+                        end_closed=[True, False, True])
+    near = dict(cue_end_points=[(0.2, 0.2)], cue_radius=0.1)
+    assert np.array_equal(bank.nearest(sources[:1], ["grasp"], **near, cue_end_closed=[False])[0], targets[1])
+    assert np.array_equal(bank.nearest(sources[1:2], ["grasp"], **near, cue_end_closed=[True])[0], targets[0])
+    # "lift" has no exemplar ending open: the end point and the frame decide
+    assert np.array_equal(bank.nearest(sources[:1], ["lift"], **near, cue_end_closed=[False])[0], targets[2])
+    bank.save(tmp_path, 0.3, cue_radius=0.1)
+    assert ExemplarBank.load(tmp_path)[0].end_closed.tolist() == [True, False, True]
+
+
 def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder):
     """An untrained model predicts the source (zero residual), so the last Euler step lands on it whatever
     the start; a model with a non-zero residual lands elsewhere when the start changes, and the planner
@@ -233,6 +252,36 @@ def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder
     loaded = KontextTinyPlanner.from_pretrained(base_dir, tmp_path)
     assert loaded.retrieval_strength == 0.5 and len(loaded.exemplars) == 2
     assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path, retrieval_strength=0.0).retrieval_strength == 0.0
+
+
+def test_anchor_on_init_edits_the_retrieved_keyframe_and_travels_with_the_lora(tmp_path, text_encoder):
+    """With ``anchor_on_init`` an untrained model's retrieval-initialised edit returns the retrieved
+    keyframe (a zero change of it), where the source-anchored one returns the source; from noise both
+    return the source. The setting is the LoRA's: saved with it, read back by from_pretrained."""
+    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import save_base
+
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)
+    bank = ExemplarBank(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
+                        rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8), ["a", "b"])
+    anchored = KontextTiny(KontextTinyConfig(**TINY, anchor_on_init=True))
+    planner = KontextTinyPlanner(anchored, text_encoder, exemplars=bank, retrieval_strength=0.3)
+    out = planner.edit_batch(img, ["a", "b"], [None, None])
+    assert np.abs(out.astype(int) - bank.targets.astype(int)).max() <= 1  # float round trip
+    assert np.array_equal(planner.without_retrieval().edit_batch(img, ["a", "b"], [None, None]), img)
+    # training: the anchored samples' loss is the change from the retrieved keyframe
+    from sweet_pipeline.planner.training import to_model_space
+    target, init = to_model_space(img), to_model_space(bank.targets)
+    loss = anchored.loss(target, target, target, *text_encoder(["a", "b"]), generator=torch.Generator().manual_seed(0),
+                         init=init, init_mask=torch.tensor([True, True]), init_t=torch.tensor([0.1, 0.2]))
+    assert torch.isclose(loss, torch.nn.functional.mse_loss(init, target))
+    add_lora(anchored)
+    save_lora(anchored, tmp_path)
+    bank.save(tmp_path, 0.3)
+    base_dir = tmp_path / "base"
+    base_dir.mkdir()
+    save_base(KontextTiny(KontextTinyConfig(**TINY)), base_dir)  # the base editor is source-anchored
+    assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path).model.config.anchor_on_init
 
 
 def test_retrieval_aware_batches_start_from_another_episodes_keyframe(text_encoder):

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 from dagster import AssetKey
 from safetensors.numpy import load_file
@@ -26,8 +27,11 @@ def test_planner_artifacts_and_lineage(pipeline):
     assert lora["inputs"]["planner_base"] == store.data_version("planner_base", None)
     assert set(lora["inputs"]) >= {"arrow_frames[lift]", "arrow_frames[can]", "arrow_frames[square]"}
     assert (store.path("planner_lora", None) / "kontext_tiny_lora.safetensors").exists()
-    bank, strength, _ = ExemplarBank.load(store.path("planner_lora", None))
+    bank, strength, cue_radius = ExemplarBank.load(store.path("planner_lora", None))
     assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2  # the training transitions of every task
+    # the cue-following planner: cue-aware retrieval (0.5 px at 64 px), edits anchored on the retrieved keyframe
+    assert cue_radius == 0.5 / 64
+    assert json.loads((store.path("planner_lora", None) / "config.json").read_text())["anchor_on_init"] is True
     assert store.manifest("edited_targets", "can")["inputs"]["planner_lora"] == lora["data_version"]
 
 
@@ -246,6 +250,38 @@ def _split(key: str):
     from sweet_pipeline.lineage import split_key
 
     return split_key(key)
+
+
+def test_two_user_arrows_on_one_frame_plan_keyframes_that_follow_them(pipeline, tmp_path):
+    """`sweet plan --arrow` on one Lift frame with two arrows that end past one or the other training
+    grasp keyframe's gripper: each plan's keyframe is built from the keyframe its arrow points at (the
+    cue-aware, anchored planner), so the two planned grippers differ in the arrows' direction."""
+    from sweet_pipeline.cli import main as sweet
+    from sweet_pipeline.keyframes.triplets import load_triplets
+
+    store, _ = pipeline
+    bank, _, _ = ExemplarBank.load(store.path("planner_lora", None))
+    from sweet_pipeline.tasks import get_task_spec
+
+    grasp = get_task_spec("lift").subtask_prompt(1)
+    a, b = [k for k, p in enumerate(bank.prompts) if p == grasp]  # the tiny profile's two training episodes
+    ends = bank.end_points[[a, b]] * 64
+    away = (ends[0] - ends[1]) / max(np.linalg.norm(ends[0] - ends[1]), 1e-6)
+    arrays, infos = load_triplets(store.path("arrow_frames", "lift"))
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), arrays["source_frames"][0][:, :, ::-1])
+    start = np.array(infos[0].start_point) * 64
+    dirs = ["--planner", str(store.path("planner_base", None)), "--lora", str(store.path("planner_lora", None))]
+    planned = []
+    for end in (ends[0] + 2 * away, ends[1] - 2 * away):  # past a, past b, along the line through both
+        arrow = ",".join(f"{v:.2f}" for v in (*start, *np.clip(end, 0, 64)))
+        assert sweet(["plan", "--image", str(image), "--task", "lift", "--arrow", arrow, "--out",
+                      str(tmp_path / "plan.png"), "--keyframes", str(tmp_path / arrow), *dirs]) == 0
+        planned.append(cv2.imread(str(tmp_path / arrow / "k1.png"))[:, :, ::-1].astype(float))
+    exemplars = bank.targets[[a, b]].astype(float)
+    for k, keyframe in enumerate(planned):  # each plan is nearer the keyframe its arrow points at
+        distance = [np.abs(keyframe - e).mean() for e in exemplars]
+        assert distance[k] < distance[1 - k], (k, distance)
 
 
 # --- configuration changes: exactly the assets that read a setting go stale -----------------------------

@@ -30,5 +30,13 @@ def test_yaw_counts_only_when_asked():
     assert len(start_key(pos, turned, with_yaw=False)) == 2
     key = start_key(pos, turned, with_yaw=True)
     assert np.arctan2(key[3], key[2]) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="no episode"):
+    with pytest.raises(ValueError, match="none of the 0 training episodes of the given episodes"):
         NearestDemoReplay([])
+
+
+def test_episodes_without_actions_are_refused_naming_the_dataset_and_field(lift_episodes):
+    from dataclasses import replace
+
+    bare = [replace(e, actions=None) for e in lift_episodes]
+    with pytest.raises(ValueError, match=r"2 training episodes of store/lift has .* \(fields missing: actions\)"):
+        NearestDemoReplay(bare, source="store/lift")

@@ -28,6 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from sweet_pipeline.evaluation.probe import TaskStateProbe, read_task_state
+from sweet_pipeline.keyframes.annotate import ends_closed
 from sweet_pipeline.planner.base import ArrowCue
 
 # the other gripper colour: same start state, the other end state
@@ -35,9 +36,7 @@ OTHER_END_STATE = {"open->closed": "open->open", "open->open": "open->closed",
                    "closed->closed": "closed->open", "closed->open": "closed->closed"}
 
 
-def end_closed(gripper_transition: str) -> bool:
-    """Whether a cue colour asks for a closed gripper at the end of the subtask."""
-    return gripper_transition.split("->")[1] == "closed"
+end_closed = ends_closed  # whether a cue colour asks for a closed gripper at the end of the subtask
 
 
 @dataclass(frozen=True)
@@ -148,7 +147,8 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
     radius = getattr(planner, "cue_retrieval_radius", 0.0)
     if radius and getattr(planner, "retrieval_strength", 0.0):
         retrieved = planner.exemplars.nearest(held_out.sources[idx], [held_out.prompts[i] for i in idx],
-                                              cue_end_points=[m.cue.end_point for m in moved], cue_radius=radius)
+                                              cue_end_points=[m.cue.end_point for m in moved], cue_radius=radius,
+                                              cue_end_closed=[ends_closed(m.cue.gripper_transition) for m in moved])
         retrieved_px = float(dist(_gripper_px(probe, retrieved)[0]).mean())
 
     shift = grip_moved - grip_true_cue[idx]

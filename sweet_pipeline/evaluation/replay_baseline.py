@@ -52,10 +52,15 @@ class ReplayResult:
 class NearestDemoReplay:
     """Replays, from a trial's initial state, the actions of the training demo that started nearest."""
 
-    def __init__(self, episodes: list[Episode], with_yaw: bool = False) -> None:
+    def __init__(self, episodes: list[Episode], with_yaw: bool = False, source: str = "the given episodes") -> None:
+        """``source`` names the dataset in errors (e.g. the raw_episodes partition it was read from)."""
         usable = [e for e in episodes if e.object_pos is not None and e.actions is not None and len(e)]
         if not usable:
-            raise ValueError("nearest-demo replay: no episode has object positions and actions to replay")
+            fields = {"object_pos": [e.object_pos for e in episodes], "actions": [e.actions for e in episodes]}
+            missing = [name for name, values in fields.items() if any(v is None for v in values)]
+            raise ValueError(f"nearest-demo replay: none of the {len(episodes)} training episodes of {source} has "
+                             "object positions and actions to replay"
+                             + (f" (fields missing: {', '.join(missing)})" if missing else ""))
         self.episodes = usable
         self.with_yaw = with_yaw
         self.keys = np.stack([start_key(e.object_pos[0], None if e.object_quat is None else e.object_quat[0],

@@ -28,6 +28,11 @@ def gripper_transition(closed_start: bool, closed_end: bool) -> str:
     return f"{'closed' if closed_start else 'open'}->{'closed' if closed_end else 'open'}"
 
 
+def ends_closed(transition: str) -> bool:
+    """Whether a gripper transition (a cue's colour, e.g. "open->closed") ends with the gripper closed."""
+    return transition.split("->")[1] == "closed"
+
+
 @dataclass
 class Transition:
     step: int  # 1-based subtask number m (k_{m-1} -> k_m)

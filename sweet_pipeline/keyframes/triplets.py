@@ -17,6 +17,10 @@ TRIPLETS_FILE = "triplets.safetensors"
 INDEX_FILE = "triplets.json"
 
 
+# the split of counterfactual keyframe transitions (sim.counterfactual): rendered, not demonstrated
+COUNTERFACTUAL_SPLIT = "counterfactual"
+
+
 @dataclass
 class TripletInfo:
     episode_index: int

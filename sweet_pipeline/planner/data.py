@@ -19,12 +19,13 @@ from sweet_pipeline.data.schema import Episode
 from sweet_pipeline.keyframes.annotate import (
     CIRCLE_THRESHOLD,
     EpisodeAnnotation,
+    ends_closed,
     gripper_closed,
     gripper_image_points,
     gripper_transition,
 )
 from sweet_pipeline.keyframes.arrows import draw_cue, draw_transition
-from sweet_pipeline.keyframes.triplets import TripletInfo
+from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT, TripletInfo
 from sweet_pipeline.planner.exemplars import ExemplarBank
 
 
@@ -45,7 +46,8 @@ class TransitionSampler:
     def __init__(self, arrays: dict[str, np.ndarray], infos: list[TripletInfo], arrow_dropout: float = 0.5,
                  split: str = "train", retrieval_fraction: float = 0.0, retrieval_strength: float = 0.3,
                  cue_retrieval_radius: float = 0.0,
-                 counterfactuals: tuple[dict[str, np.ndarray], list[TripletInfo]] | None = None) -> None:
+                 counterfactuals: tuple[dict[str, np.ndarray], list[TripletInfo]] | None = None,
+                 counterfactual_exemplars: bool = False) -> None:
         """Keyframe transitions of ``split``. With ``retrieval_fraction`` > 0 that fraction of samples starts its
         flow from the transition's retrieved keyframe (leave-one-episode-out), as retrieval-initialised edits
         do; with ``cue_retrieval_radius`` > 0 (normalised) the neighbour is retrieved cue-aware, by the
@@ -54,7 +56,8 @@ class TransitionSampler:
         ``counterfactuals`` (``sim.counterfactual.counterfactual_triplets``): samples whose target was rendered
         with the gripper sent elsewhere; drawn like the transitions (one pool), their neighbours retrieved
         from the same bank of real transitions by their own cue's end point, so the cue is the only source of
-        where the target's gripper is."""
+        where the target's gripper is; with ``counterfactual_exemplars`` the bank holds them too, as a planner
+        whose exemplar bank has them retrieves."""
         keep = np.array([i.split == split for i in infos])
         if not keep.any():
             raise ValueError(f"no {split} transitions to train on")
@@ -73,11 +76,16 @@ class TransitionSampler:
         self.retrieval_fraction, self.retrieval_strength = retrieval_fraction, retrieval_strength
         self.neighbours = None
         if retrieval_fraction:
-            # what the planner's bank (the same split's transitions) retrieves for each, its own episode left out
+            # what the planner's bank (the same split's transitions, and the counterfactual keyframes when
+            # ``counterfactual_exemplars``) retrieves for each, its own episode left out
             bank = ExemplarBank.from_transitions(arrays, infos, split)
+            if counterfactual_exemplars and counterfactuals is not None:
+                bank = ExemplarBank.concatenate([bank, ExemplarBank.from_transitions(*counterfactuals,
+                                                                                     COUNTERFACTUAL_SPLIT)])
             self.neighbours = bank.nearest(self.plain, self.prompts, exclude_episodes=[i.episode_index for i in own],
                                            cue_end_points=[tuple(i.end_point) for i in own],
-                                           cue_radius=cue_retrieval_radius)
+                                           cue_radius=cue_retrieval_radius,
+                                           cue_end_closed=[ends_closed(i.gripper_transition) for i in own])
 
     def __len__(self) -> int:
         return len(self.prompts)

@@ -23,11 +23,9 @@ from tqdm import tqdm
 from sweet_pipeline.data.schema import Episode
 from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotation, gripper_transition
 from sweet_pipeline.keyframes.arrows import draw_cue
-from sweet_pipeline.keyframes.triplets import TripletInfo
+from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT, TripletInfo
 from sweet_pipeline.sim.env import SimEnv, project_points
 from sweet_pipeline.sim.experts import POS_SCALE, PhaseExpert, _quat_to_mat, limit_speed, rotation_action
-
-COUNTERFACTUAL_SPLIT = "counterfactual"
 
 
 @dataclass

@@ -52,6 +52,7 @@ class KontextTinyBackend(PlannerBackend):
     def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None,
                    on_step=None) -> dict:
         self.module = load_base(base_dir)
+        self.module.config.anchor_on_init = self.model_config.anchor_on_init  # a LoRA-time setting
         add_lora(self.module)
         return self._train(sample_batch, train_config, checkpoint_dir, log, on_step)
 

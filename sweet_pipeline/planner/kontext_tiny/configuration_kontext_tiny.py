@@ -26,6 +26,11 @@ class KontextTinyConfig:
     # decoded by a linear layer leave 16 px blocks, which SSIM punishes; the head smooths across them
     # and gates the change per pixel.
     refine_channels: int = 16
+    # Retrieval-initialised edits as a change of the retrieved keyframe, x0 = init + delta, instead of a
+    # change of the source frame (issue #19): the edit starts from an exemplar chosen by the cue, and a
+    # residual to the source lets the bottleneck of 16 px patches pull its arm back to the source pose.
+    # A LoRA-time setting (stored with the LoRA); samples without a retrieved keyframe keep the source.
+    anchor_on_init: bool = False
     change_gate: bool = True
     num_inference_steps: int = 8
     # Latent mode (FLUX's design: the DiT edits VAE latents): 0 = pixel patches; > 0 = the channels of

@@ -108,17 +108,19 @@ class KontextTiny(nn.Module):
 
     # --- prediction -----------------------------------------------------------------------------
     def predict_x0(self, x_t: torch.Tensor, t: torch.Tensor, condition: torch.Tensor, source: torch.Tensor,
-                   text_tokens: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
+                   text_tokens: torch.Tensor, pooled: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """Clean target estimate. Images in [-1, 1], (B, 3, S, S), or their latents in latent mode;
-        t in [0, 1] (1 = pure noise)."""
+        t in [0, 1] (1 = pure noise). ``anchor``: the image the change is added to (default the source;
+        the retrieved keyframe with ``anchor_on_init``)."""
+        anchor = source if anchor is None else anchor
         n = self.config.tokens_per_image
         tokens = torch.cat([self.patchify(x_t), self.patchify(condition)], dim=1)
         out = self.transformer(
             hidden_states=tokens, encoder_hidden_states=text_tokens, pooled_projections=pooled,
             timestep=t, img_ids=self.img_ids, txt_ids=self.txt_ids, return_dict=False,
         )[0][:, :n]
-        delta = apply_change_head(self.refine, self.unpatchify(out), source, self.config.change_gate)
-        return source + delta if self.config.residual_to_source else delta
+        delta = apply_change_head(self.refine, self.unpatchify(out), anchor, self.config.change_gate)
+        return anchor + delta if self.config.residual_to_source else delta
 
     def loss(self, target: torch.Tensor, condition: torch.Tensor, source: torch.Tensor, text_tokens: torch.Tensor,
              pooled: torch.Tensor, generator: torch.Generator | None = None, init: torch.Tensor | None = None,
@@ -131,12 +133,14 @@ class KontextTiny(nn.Module):
         b = target.shape[0]
         t = training_times(b, generator)
         noise = torch.randn(target.shape, generator=generator)
-        start = target
+        start, anchor = target, None
         if init is not None:
             mask = init_mask.view(b)
             t = torch.where(mask, init_t, t)
             start = torch.where(mask.view(b, 1, 1, 1), self.to_latent(init), target)
-        x0 = self.predict_x0(noised(start, noise, t), t, condition, source, text_tokens, pooled)
+            if self.config.anchor_on_init:
+                anchor = torch.where(mask.view(b, 1, 1, 1), start, source)
+        x0 = self.predict_x0(noised(start, noise, t), t, condition, source, text_tokens, pooled, anchor)
         return F.mse_loss(x0, target)
 
     @torch.no_grad()
@@ -151,8 +155,9 @@ class KontextTiny(nn.Module):
         gen = torch.Generator().manual_seed(seed)
         source_image = source
         condition, source = self.to_latent(condition), self.to_latent(source)
-        x = euler_sample(lambda x_t, t: self.predict_x0(x_t, t, condition, source, text_tokens, pooled),
+        init = self.to_latent(init) if init is not None and strength < 1.0 else None
+        anchor = init if self.config.anchor_on_init else None
+        x = euler_sample(lambda x_t, t: self.predict_x0(x_t, t, condition, source, text_tokens, pooled, anchor),
                          torch.randn(condition.shape, generator=gen), num_steps or self.config.num_inference_steps,
-                         init=self.to_latent(init) if init is not None and strength < 1.0 else None,
-                         strength=strength)
+                         init=init, strength=strength)
         return self.to_image(x, source_image, source).clamp(-1, 1)

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from sweet_pipeline.keyframes.annotate import ends_closed
 from sweet_pipeline.planner.base import ArrowCue, cue_frames
 from sweet_pipeline.planner.exemplars import ExemplarBank
 from sweet_pipeline.planner.kontext_tiny.configuration_kontext_tiny import KontextTinyConfig
@@ -56,8 +57,11 @@ def save_lora(model: KontextTiny, directory: Path) -> None:
 
 
 def load_lora(model: KontextTiny, directory: Path) -> KontextTiny:
+    """The LoRA's weights, and its LoRA-time setting ``anchor_on_init`` (False for LoRAs saved before it)."""
     from peft.utils import set_peft_model_state_dict
 
+    stored = json.loads((Path(directory) / CONFIG).read_text()) if (Path(directory) / CONFIG).exists() else {}
+    model.config.anchor_on_init = bool(stored.get("anchor_on_init", False))
     add_lora(model)
     result = set_peft_model_state_dict(model.transformer, load_file(str(Path(directory) / LORA_WEIGHTS)))
     if getattr(result, "unexpected_keys", None):
@@ -142,8 +146,9 @@ class KontextTinyPlanner:
         retrieved = None
         if self.retrieval_strength:
             cue_ends = [None if a is None else a.end_point for a in arrows]
+            cue_states = [None if a is None else ends_closed(a.gripper_transition) for a in arrows]
             retrieved = self.exemplars.nearest(images, prompts, exclude_episodes, cue_end_points=cue_ends,
-                                               cue_radius=self.cue_retrieval_radius)
+                                               cue_radius=self.cue_retrieval_radius, cue_end_closed=cue_states)
         out = []
         for i in range(0, len(images), self.batch_size):
             sl = slice(i, i + self.batch_size)
