@@ -20,8 +20,8 @@ instance:
 run: setup instance
 	$(PY) -m assets.main
 
-# two pytest-xdist workers, a test file each at a time (its module fixtures, e.g. the tiny pipeline, built once):
-# 924 s on 2 cores for 242 tests (2026-12-18, a slow day; 748 s for 239 the same morning), against ~1,250 s in one process for 219 (docs/BENCHMARKS.md)
+# two pytest-xdist workers, a test file each at a time; the whole tiny graph is built once per session (conftest.py) and copied per module:
+# 700 s on 2 cores for 246 tests (2026-12-18, twenty-first session; 877-935 s before the tiny graph was built once and copied per module), against ~1,250 s in one process for 219 (docs/BENCHMARKS.md)
 test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25 tests
 
