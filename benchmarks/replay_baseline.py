@@ -21,7 +21,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from resources import ArtifactStore
-from resources.artifacts import load_episodes
+from resources.artifacts import EPISODES, load_episodes
 from sweet_pipeline.evaluation.replay_baseline import NearestDemoReplay, summarise
 from sweet_pipeline.paths import sweet_home
 from sweet_pipeline.sim.env import make_env
@@ -39,7 +39,7 @@ def main() -> None:
     args = p.parse_args()
     store = ArtifactStore(root=args.store or str(sweet_home()))
     episodes = [e for e in load_episodes(store, args.task, with_images=False) if e.meta.get("split") == "train"]
-    replay = NearestDemoReplay(episodes, with_yaw=args.with_yaw)
+    replay = NearestDemoReplay(episodes, with_yaw=args.with_yaw, source=str(store.path(EPISODES, args.task)))
     sim = make_env(get_task_spec(args.task), 64)
     t0 = time.perf_counter()
     try:

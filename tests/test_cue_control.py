@@ -11,9 +11,9 @@ from sweet_pipeline.evaluation.cue_control import (
     OTHER_END_STATE,
     controllability,
     displaced_cues,
-    end_closed,
     subtask_workspaces,
 )
+from sweet_pipeline.keyframes.annotate import ends_closed
 from sweet_pipeline.planner.base import ArrowCue
 
 SIZE = 64
@@ -44,7 +44,7 @@ class CueFollower:
     name = "follower"
 
     def edit_batch(self, images, prompts, arrows, seed=0):
-        return np.stack([_dot((0.5, 0.5) if a is None else a.end_point, end_closed(a.gripper_transition)
+        return np.stack([_dot((0.5, 0.5) if a is None else a.end_point, ends_closed(a.gripper_transition)
                               if a else False) for a in arrows])
 
 
@@ -87,7 +87,7 @@ def test_displaced_cues_stay_in_their_workspace():
     assert all(m.cue.start_point == cue.start_point for m in moved)  # an arrow keeps its start
     circle = ArrowCue((0.5, 0.5), (0.5, 0.5), "closed->open", cue="circle")
     assert all(m.cue.start_point == m.cue.end_point for m in displaced_cues([circle], 100, [box], (5,), 4))
-    assert OTHER_END_STATE["open->closed"] == "open->open" and end_closed("closed->closed")
+    assert OTHER_END_STATE["open->closed"] == "open->open" and ends_closed("closed->closed")
 
 
 def test_a_cue_following_planner_scores_near_zero_and_an_ignoring_one_does_not():

@@ -27,6 +27,13 @@ class EpisodeFormatError(InputError):
         self.source, self.field_name = source, field_name
 
 
+def finger_opening(gripper_qpos: np.ndarray) -> np.ndarray:
+    """Opening between the two fingers (m; ~0.08 fully open on the Panda) from robosuite's finger joint
+    positions (..., 2): the left joint minus the right one."""
+    gripper_qpos = np.asarray(gripper_qpos)
+    return gripper_qpos[..., 0] - gripper_qpos[..., 1]
+
+
 @dataclass
 class Episode:
     """One demonstration. Step t holds the observation before action t (T frames, T actions)."""

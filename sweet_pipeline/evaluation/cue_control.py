@@ -36,9 +36,6 @@ OTHER_END_STATE = {"open->closed": "open->open", "open->open": "open->closed",
                    "closed->closed": "closed->open", "closed->open": "closed->closed"}
 
 
-end_closed = ends_closed  # whether a cue colour asks for a closed gripper at the end of the subtask
-
-
 @dataclass(frozen=True)
 class DisplacedCue:
     transition: int  # index into the held-out set
@@ -161,8 +158,8 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
                                    "language_only_px": float(dist(grip_language[idx])[sel].mean()),
                                    "nearest_px": float(dist(grip_nearest[idx])[sel].mean()),
                                    "shift_response": float(response[sel].mean())}
-    wanted_closed = np.array([end_closed(c.gripper_transition) for c in flipped_cues])
-    true_closed = np.array([end_closed(c.gripper_transition) for c in held_out.cues])
+    wanted_closed = np.array([ends_closed(c.gripper_transition) for c in flipped_cues])
+    true_closed = np.array([ends_closed(c.gripper_transition) for c in held_out.cues])
     out = {
         "transitions": n, "displaced_cues": len(moved), "offsets_px": list(offsets_px), "directions": directions,
         "cue_following_px": float(dist(grip_moved).mean()),

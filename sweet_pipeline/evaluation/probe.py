@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.data.schema import Episode, finger_opening
 from sweet_pipeline.sim.env import project_points
 
 CLOSED_WIDTH = 0.07  # finger opening (m) below which the gripper counts as closed (open ~0.08)
@@ -95,8 +95,7 @@ def probe_labels(episode: Episode, camera_matrix: np.ndarray, image_size: int,
     if closed_from == "command":
         closed = np.asarray(episode.gripper_command) > 0.0  # annotate.gripper_closed's rule, every frame
     elif closed_from == "fingers":
-        width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
-        closed = width < CLOSED_WIDTH
+        closed = finger_opening(episode.gripper_qpos) < CLOSED_WIDTH
     else:
         raise ValueError(f"closed_from must be 'command' or 'fingers', got {closed_from!r}")
     return {"points": np.stack([grip, obj], axis=1).astype(np.float32), "closed": np.asarray(closed, np.float32)}

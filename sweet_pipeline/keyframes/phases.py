@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sweet_pipeline.data.schema import Episode, EpisodeFormatError
+from sweet_pipeline.data.schema import Episode, EpisodeFormatError, finger_opening
 from sweet_pipeline.tasks import TaskSpec
 
 LIFT_DELTA = 0.01  # metres the object must rise to count as lifted
@@ -65,8 +65,7 @@ def derive_phases(spec: TaskSpec, episode: Episode, source: str, episode_id: obj
     if episode.gripper_qpos is not None:
         # the release keyframe must show an open gripper: fingers take ~13 frames to open in robosuite,
         # so 8 frames after the command still shows them closed on the object
-        width = episode.gripper_qpos[:, 0] - episode.gripper_qpos[:, 1]
-        window = width[t_open : t_open + RELEASE_WINDOW]
+        window = finger_opening(episode.gripper_qpos)[t_open : t_open + RELEASE_WINDOW]
         wide = np.flatnonzero(window >= RELEASE_OPEN_SHARE * window.max()) + t_open
         t_released = min(n - 1, max(t_released, int(wide[0])))
     labels[t_open : t_released + 1] = idx("release")

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sweet_pipeline.data.schema import finger_opening
 from sweet_pipeline.sim.env import SimEnv
 
 POS_SCALE = 0.05  # metres per unit of position action (robosuite OSC_POSE output_max)
@@ -257,8 +258,7 @@ class PickPlaceExpert(PhaseExpert):
         if name == "release":
             if self.steps_in_phase == 0:
                 self.release_hold = eef.copy()
-            q = obs["robot0_gripper_qpos"]
-            opened = q[0] - q[1] >= self.release_open_width
+            opened = finger_opening(obs["robot0_gripper_qpos"]) >= self.release_open_width
             steps = self.steps_in_phase
             done = (steps >= self.release_steps and opened) or steps >= self.release_max_steps
             return self.release_hold, GRIPPER_OPEN, done
