@@ -1,6 +1,7 @@
 """Stage 5b: does the cue steer the plan? The controllability rows of the materialised planner on each
 task's held-out transitions (``sweet_pipeline.evaluation.cue_control``): moved cue end points, the
-gripper read from the edits by the task-state probe, against language only and retrieval."""
+gripper read from the edits by the task-state probe, against language only and retrieval; and whether
+the moved object appears once in the held-out episodes' successive plans (edited_targets' plans)."""
 
 import json
 import time
@@ -12,10 +13,15 @@ from resources.artifacts import (
     ARROWS,
     CUE_CONTROL,
     CUE_CONTROL_FILE,
+    EDITS,
     EPISODES,
     LORA,
     PROBE,
+    camera_matrix_of,
+    load_edits,
     load_held_out,
+    load_task_data,
+    plan_episode_order,
     planner_dirs,
     probe_floor,
 )
@@ -23,27 +29,30 @@ from resources.metadata import preview_metadata, version_of
 from resources.partitions import task_partitions
 from resources.pools import INFERENCE_POOL
 from sweet_pipeline.backends import load_planner
-from sweet_pipeline.evaluation.cue_control import task_controllability
+from sweet_pipeline.evaluation.cue_control import held_out_plan_presence, task_controllability
 
-CODE_VERSION = "cue-control-2"  # 2: the probe's open/closed agreement on real frames
+# 2: the probe's open/closed agreement on real frames; 3: object presence in the held-out plans
+CODE_VERSION = "cue-control-3"
 OFFSETS_PX = (8, 16, 24)  # at 128 px; task_controllability scales them to the frames' side
 DIRECTIONS = 8
 MARGIN_PX = 4.0
 
 
 @asset(
-    name=CUE_CONTROL, pool=INFERENCE_POOL, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE],
+    name=CUE_CONTROL, pool=INFERENCE_POOL, partitions_def=task_partitions, deps=[LORA, ARROWS, EPISODES, PROBE, EDITS],
     code_version=CODE_VERSION, group_name="planner", kinds={"pytorch"},
     description="Controllability of the planner on held-out transitions: each cue's end point moved by 8/16/24 px "
     "(at 128 px) in 8 directions inside where the same subtask's training keyframes end; the gripper read from "
     "each edit by the task-state probe; cue-following error vs language only and the nearest training keyframe, "
-    "shift response (1 = the plan moves with the cue, 0 = ignores it), colour agreement. Unavailable (with the "
+    "shift response (1 = the plan moves with the cue, 0 = ignores it), colour agreement; in the held-out "
+    "episodes' successive plans, whether the moved object appears once (not left at its start, present where "
+    "it went) or is duplicated. Unavailable (with the "
     "reason) where the task has no probe or no held-out transition.",
 )
 def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
     sweet_config = sweet_config.reads(CUE_CONTROL)
-    inputs = {LORA: store.data_version(LORA, None), **store.input_versions([ARROWS, EPISODES, PROBE], task)}
+    inputs = {LORA: store.data_version(LORA, None), **store.input_versions([ARROWS, EPISODES, PROBE, EDITS], task)}
     held_out, probe = load_held_out(store, task)
     reason = None
     if probe is None or held_out.true_points is None:
@@ -66,17 +75,36 @@ def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfi
                  "probe_gripper_px_on_real_frames": floor.get("gripper_px"),
                  "probe_state_agreement_on_real_frames": floor.get("gripper_state_agreement"),
                  "seconds": round(time.perf_counter() - started, 1)}
+        rows["plan_objects"] = _plan_objects(store, task, probe)
         context.log.info(f"{task}: {rows['displaced_cues']} moved cues on {rows['transitions']} held-out transitions: "
                          f"cue following {rows['cue_following_px']:.1f} px, language only "
                          f"{rows['language_only_px']:.1f} px, shift response {rows['shift_response']:.2f}")
+        for split, p in rows["plan_objects"].items():
+            context.log.info(f"{task}: {split} plans: the moved object appears once in {p['counts']['once']} of "
+                             f"{p['keyframes']} keyframes, duplicated in {p['counts']['duplicated']}")
     else:
         context.log.info(f"{task}: controllability unavailable: {reason}")
     with store.write(CUE_CONTROL, task, inputs=inputs, code_version=version_of(context)) as tmp:
         (tmp / CUE_CONTROL_FILE).write_text(json.dumps(rows, indent=1))
         preview = preview_metadata(strip, tmp / "preview.png") if strip is not None else {}
+    objects = rows.get("plan_objects", {}).get("heldout", {})
+    if objects.get("once_share") is not None:
+        numbers_objects = {"plan_object_once_share": MetadataValue.float(round(objects["once_share"], 3))}
+    else:
+        numbers_objects = {}
     numbers = {k: MetadataValue.float(round(float(rows[k]), 3)) for k in
                ("cue_following_px", "language_only_px", "nearest_px", "shift_response", "colour_agreement_flipped")
                if rows.get(k) is not None}
     return MaterializeResult(data_version=DataVersion(store.data_version(CUE_CONTROL, task)),
                              metadata={"available": rows["available"], **({"reason": reason} if reason else {}),
-                                       **numbers, "inputs": MetadataValue.json(inputs), **preview})
+                                       **numbers, **numbers_objects, "inputs": MetadataValue.json(inputs), **preview})
+
+
+def _plan_objects(store: ArtifactStore, task: str, probe) -> dict:
+    """``held_out_plan_presence`` per held-out split that has episodes, from edited_targets' plans."""
+    episodes, annotations, meta = load_task_data(store, task)
+    edits, index = load_edits(store, task)
+    plans, order = edits["plans"], plan_episode_order(index)
+    splits = [s for s in ("heldout", "unseen") if any(e.meta["split"] == s for e in episodes)]
+    return {s: held_out_plan_presence(episodes, annotations, plans, order, camera_matrix_of(meta), meta["image_size"],
+                                      probe, split=s) for s in splits}

@@ -121,3 +121,40 @@ def test_two_arrows_on_one_frame_move_a_cue_aware_retrieval_plan_their_way():
         x_left = probe(torch.from_numpy(left).permute(0, 3, 1, 2).float() / 255)[0][0, 0, 0]
         x_right = probe(torch.from_numpy(right).permute(0, 3, 1, 2).float() / 255)[0][0, 0, 0]
     assert x_right - x_left > 0.3
+
+
+def _scene(objects: list[tuple[tuple[float, float], float]], size: int = 128) -> np.ndarray:
+    """A flat grey table with a checkered 10 px object at each (xy normalised, opacity)."""
+    img = np.full((size, size, 3), 120, np.uint8)
+    pattern = np.kron((np.indices((5, 5)).sum(0) % 2), np.ones((2, 2)))  # 10 x 10 checkerboard
+    patch = np.where(pattern[..., None] > 0, [200, 40, 40], [30, 30, 160]).astype(np.float32)
+    for xy, alpha in objects:
+        x, y = (np.asarray(xy) * (size - 1)).round().astype(int)
+        region = img[y - 5:y + 5, x - 5:x + 5].astype(np.float32)
+        img[y - 5:y + 5, x - 5:x + 5] = (alpha * patch + (1 - alpha) * region).round().astype(np.uint8)
+    return img
+
+
+def test_plan_object_presence_tells_once_from_duplicated_left_behind_and_elsewhere():
+    from sweet_pipeline.evaluation.cue_control import plan_object_presence
+
+    start, end = np.array([0.3, 0.5]), np.array([0.7, 0.4])
+    first = _scene([(start, 1.0)])
+    frames = np.stack([np.stack([first, _scene(objs)]) for objs in (
+        [(end, 1.0)],  # moved: once
+        [(start, 1.0), (end, 1.0)],  # left and copied: duplicated
+        [(start, 0.35), (end, 1.0)],  # a faint ghost left at the start is still a duplicate
+        [(start, 1.0)],  # never moved: left behind
+        [],  # gone: elsewhere (the probe reads it at neither place)
+    )])
+    points = np.tile(np.stack([start, end])[None], (len(frames), 1, 1))
+    read = points.copy()
+    read[3, 1] = start  # the probe reads the object where it stayed
+    read[4, 1] = [0.5, 0.95]
+    out = plan_object_presence(frames, points, read, half_px=5)
+    assert [r["presence"] for r in out["rows"]] == ["once", "duplicated", "duplicated", "left_behind", "elsewhere"]
+    assert out["counts"] == {"once": 1, "duplicated": 2, "left_behind": 1, "elsewhere": 1}
+    assert out["once_share"] == pytest.approx(0.2)
+    # a keyframe where the object has not left its start patch is not counted
+    near = np.tile(np.stack([start, start + [0.05, 0.0]])[None], (len(frames), 1, 1))
+    assert plan_object_presence(frames, near, near, half_px=5)["keyframes"] == 0

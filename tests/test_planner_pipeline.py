@@ -177,6 +177,11 @@ def test_report_json_has_every_table_and_lineage(pipeline):
     assert set(control) == {"lift", "can", "square"} and all(r["available"] for r in control.values())
     assert all(r["displaced_cues"] > 0 and r["cue_following_px"] >= 0 and -5 < r["shift_response"] < 5
                for r in control.values())
+    # the held-out plans' object check ran on every split with episodes, and on the true keyframes beside it
+    for r in control.values():
+        for split, objects in r["plan_objects"].items():
+            assert split in ("heldout", "unseen") and objects["episodes"] > 0
+            assert sum(objects["counts"].values()) == objects["keyframes"] == objects["true_keyframes"]["keyframes"]
     lineage = report["lineage"]
     assert lineage["trained_predictor[lift|mix]"]["data_version"] == store.data_version("trained_predictor", "lift|mix")
     assert all(lineage[f"closed_loop_eval[lift|{v}@b{b}]"]["run_id"]  # the Dagster runs that produced Table 2

@@ -204,3 +204,97 @@ def _example_strip(held_out, moved, idx, targets, displaced, language_only, retr
         labels = ["cue moved"] + (["retrieved"] if retrieved is not None else []) + ["edit", "no cue"]
         lines.append(keyframe_strip(tiles, labels))
     return np.concatenate(lines)
+
+
+# --- duplicated objects in plans ---------------------------------------------------------------------------
+PRESENCE_CLASSES = ("once", "duplicated", "left_behind", "elsewhere")
+
+
+def object_match_at(image: np.ndarray, first_frame: np.ndarray, xy: np.ndarray, half: int, slack: int) -> float:
+    """Best normalised cross-correlation (OpenCV TM_CCOEFF_NORMED) of the first frame's object patch (half side
+    ``half`` px around ``xy``, normalised) within ``slack`` px of the same place in ``image``. It ignores
+    brightness and contrast, so a faint ghost of the object still scores high; NaN for a flat patch."""
+    size = first_frame.shape[0]
+    cx, cy = (np.clip(np.asarray(xy, float), 0, 1) * (size - 1)).round().astype(int)
+
+    def crop(img: np.ndarray, h: int) -> np.ndarray:
+        return img[max(0, cy - h):cy + h + 1, max(0, cx - h):cx + h + 1]
+
+    template, region = crop(first_frame, half), crop(image, half + slack)
+    if template.std() < 1e-3 or region.shape[0] < template.shape[0] or region.shape[1] < template.shape[1]:
+        return float("nan")
+    import cv2
+
+    return float(cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED).max())
+
+
+def plan_object_presence(frames: np.ndarray, object_points: np.ndarray, read_points: np.ndarray, half_px: int,
+                         slack_px: int = 3, match_min: float = 0.5) -> dict:
+    """Does the moved object appear once in each planned keyframe (issue #19's duplicated-object bar)?
+
+    ``frames`` (E, M+1, H, W, 3): keyframes k_0..k_M of E episodes, k_0 the true first frame (a plan, or the
+    true keyframes as a check of the measure); ``object_points`` (E, M+1, 2): the object's true image position
+    (normalised) at each true keyframe; ``read_points`` (E, M+1, 2): where the task-state probe reads the
+    object in ``frames``. A keyframe counts where the object has left its start patch (moved more than
+    2 ``half_px`` + ``slack_px`` px). There:
+
+    - left at the start: the first frame's object patch is still found where the object started
+      (``object_match_at`` >= ``match_min``, the edit filter's object-match floor);
+    - where it went: the probe reads the object nearer its true end position than its start.
+
+    Both is a duplicate (the object stays put while a copy rides in the arm), only the second ``once``.
+    The end is read by the probe and not by template matching: the carried object is occluded by the
+    fingers and its template scores 0.2-0.5 on the true keyframes themselves."""
+    frames, points, read = np.asarray(frames), np.asarray(object_points, float), np.asarray(read_points, float)
+    size = frames.shape[2]
+    rows = []
+    for e in range(len(frames)):
+        for m in range(1, frames.shape[1]):
+            moved_px = float(np.linalg.norm(points[e, m] - points[e, 0]) * size)
+            if moved_px <= 2 * half_px + slack_px:
+                continue
+            match = object_match_at(frames[e, m], frames[e, 0], points[e, 0], half_px, slack_px)
+            left = bool(match >= match_min)
+            went = bool(np.linalg.norm(read[e, m] - points[e, m]) < np.linalg.norm(read[e, m] - points[e, 0]))
+            kind = ("duplicated" if went else "left_behind") if left else ("once" if went else "elsewhere")
+            rows.append({"episode": e, "keyframe": m, "moved_px": round(moved_px, 1),
+                         "start_match": None if np.isnan(match) else round(match, 3), "presence": kind})
+    counts = {k: sum(r["presence"] == k for r in rows) for k in PRESENCE_CLASSES}
+    n = len(rows)
+    return {"keyframes": n, "counts": counts, "once_share": counts["once"] / n if n else None,
+            "duplicated_share": counts["duplicated"] / n if n else None, "half_px": half_px,
+            "slack_px": slack_px, "match_min": match_min, "rows": rows}
+
+
+def held_out_plan_presence(episodes: list, annotations: list, plans: np.ndarray, plan_episodes: list[int],
+                           camera_matrix: np.ndarray, image_size: int, probe: TaskStateProbe, split: str = "heldout",
+                           half_fraction: float = 0.04) -> dict:
+    """``plan_object_presence`` of the successive plans (``plans``: one row per entry of ``plan_episodes``,
+    the episode index of each) of the ``split`` episodes (simulated, with images), with object patches of half
+    side ``half_fraction`` of the image side (the edit filter's object patch). ``true_keyframes`` is the same
+    measure on the episodes' true keyframes: what a plan that gets the object right scores."""
+    from sweet_pipeline.evaluation.probe import probe_labels
+
+    by_index = {e.meta["episode_index"]: e for e in episodes}
+    row_of = {ep: r for r, ep in enumerate(plan_episodes)}
+    chosen = [a for a in annotations if by_index[a.episode_index].meta["split"] == split]
+    missing = sorted(a.episode_index for a in chosen if a.episode_index not in row_of)
+    if missing:
+        raise ValueError(f"no plan for {split} episode(s) {missing[:5]}: re-materialise edited_targets")
+    if not chosen:
+        raise ValueError(f"no {split} episode to measure plans on")
+    truths = np.stack([by_index[a.episode_index].images[a.keyframe_indices] for a in chosen])
+    points = np.stack([probe_labels(by_index[a.episode_index], camera_matrix, image_size)["points"]
+                       [a.keyframe_indices, 1] for a in chosen])
+    planned = plans[[row_of[a.episode_index] for a in chosen]].copy()
+    planned[:, 0] = truths[:, 0]  # a plan's k_0 is the episode's first frame
+
+    def presence(frames: np.ndarray) -> dict:
+        read = read_task_state(probe, frames.reshape(-1, *frames.shape[2:]))["points"][:, 1]
+        out = plan_object_presence(frames, points, read.reshape(*frames.shape[:2], 2),
+                                   max(2, int(round(half_fraction * image_size))))
+        for r in out["rows"]:
+            r["episode"] = chosen[r["episode"]].episode_index
+        return out
+
+    return {"split": split, "episodes": len(chosen), **presence(planned), "true_keyframes": presence(truths)}

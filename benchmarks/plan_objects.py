@@ -1,0 +1,60 @@
+"""Benchmark: does the moved object appear once in the held-out plans? (issue #19's duplicated-object bar)
+
+Reads a materialised store's ``edited_targets`` (each held-out episode's successive plan from its first
+frame) and ``task_state_probe``, and runs ``sweet_pipeline.evaluation.cue_control.held_out_plan_presence``,
+the measure the ``cue_controllability`` asset stores: on each keyframe where the object has moved off its
+start patch, is the first frame's object patch still found at its start (left behind), and does the probe
+read the object nearer where it went (present)? The same measure on the true keyframes is printed
+beside it as the check of the measure.
+
+    SWEET_HOME=/tmp/fresh21/.sweet python -m benchmarks.plan_objects [--tasks lift,can,square] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from resources import ArtifactStore
+from resources.artifacts import (
+    camera_matrix_of,
+    load_edits,
+    load_held_out,
+    load_task_data,
+    plan_episode_order,
+)
+from sweet_pipeline.evaluation.cue_control import held_out_plan_presence
+from sweet_pipeline.paths import sweet_home
+from sweet_pipeline.tasks import TASK_NAMES
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--store", default=None, help="artifact store root (default $SWEET_HOME, else ./.sweet)")
+    p.add_argument("--tasks", default=",".join(TASK_NAMES), help="comma-separated tasks (default: all)")
+    p.add_argument("--splits", default="heldout,unseen", help="comma-separated held-out splits (default both)")
+    p.add_argument("--json", type=Path, default=None, help="also write every keyframe's row here")
+    args = p.parse_args(argv)
+    store = ArtifactStore(root=args.store or str(sweet_home()))
+    out = {}
+    for task in args.tasks.split(","):
+        episodes, annotations, meta = load_task_data(store, task)
+        edits, index = load_edits(store, task)
+        probe = load_held_out(store, task)[1]
+        for split in args.splits.split(","):
+            if not any(e.meta["split"] == split for e in episodes):
+                continue
+            r = held_out_plan_presence(episodes, annotations, edits["plans"], plan_episode_order(index),
+                                       camera_matrix_of(meta), meta["image_size"], probe, split=split)
+            out[f"{task}/{split}"] = r
+            t = r["true_keyframes"]
+            print(f"{task:7s} {split:8s} {r['episodes']} episodes, {r['keyframes']} keyframes with the object moved: "
+                  f"plans {r['counts']} | true keyframes {t['counts']}")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
