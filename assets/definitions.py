@@ -17,6 +17,7 @@ from dagster import (
 from assets.annotations import keyframe_annotations
 from assets.arrow_frames import arrow_frames
 from assets.closed_loop import closed_loop_asset, closed_loop_eval
+from assets.counterfactuals import counterfactual_exemplars
 from assets.cue_control import cue_controllability
 from assets.episodes import raw_episodes
 from assets.evaluation_plans import evaluation_plans
@@ -33,7 +34,7 @@ from resources import SweetConfig, resources_for_deployment
 from resources.executors import executor_for
 from resources.partitions import task_partitions
 
-DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe]
+DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_probe, counterfactual_exemplars]
 ALL_ASSETS = [imported_recordings, *DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets,
               cue_controllability, video_baseline, filtered_edits, mixed_dataset, trained_predictor,
               evaluation_plans, replay_baseline, closed_loop_eval, evaluation_report]
@@ -45,7 +46,8 @@ main_job = define_asset_job(
     "sweet_main",
     selection=AssetSelection.assets(*DATA_ASSETS),
     partitions_def=task_partitions,
-    description="Per-task data stages for one task partition: episodes, keyframes, cues, task-state probe.",
+    description="Per-task data stages for one task partition: episodes, keyframes, cues, task-state probe, "
+    "counterfactual exemplars.",
 )
 planner_job = define_asset_job(
     "sweet_planner", selection=AssetSelection.assets(planner_base, planner_lora, video_baseline_model),

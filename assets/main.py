@@ -116,19 +116,21 @@ def _say(line: str) -> None:
     print(line, flush=True)
 
 
-# a task's data stage as two units: the probe learns from the episodes, so it waits for them; run apart, a
-# worker that finished one task's episodes trains a probe while the other still renders (docs/BENCHMARKS.md)
+# a task's data stage as units: the probe and the counterfactual exemplars need the episodes, so they wait for
+# them; run apart, a worker that finished one task's episodes trains a probe or re-simulates counterfactuals
+# while the other still renders (docs/BENCHMARKS.md)
 DATA_UNITS = (("episodes", ("raw_episodes", "keyframe_annotations", "arrow_frames")),
-              ("probe", ("task_state_probe",)))
+              ("probe", ("task_state_probe",)),
+              ("counterfactuals", ("counterfactual_exemplars",)))
 
 
 def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers: int, force: bool,
                             log: Callable[[str], None], torch_threads: int = 2) -> bool:
     """The data stage of ``tasks`` on ``workers`` processes at a time: rendering takes about one core a process,
-    so two run side by side at full speed each on 2 cores (docs/BENCHMARKS.md). Each task is two units, its
-    episodes (`python -m assets.main --stages data --tasks T --assets ...`) and then its task-state probe;
-    a free worker takes the next task's episodes first, else a probe whose episodes are done, so no core
-    waits while a task's probe and the next task's episodes could share the machine. Each process trains on
+    so two run side by side at full speed each on 2 cores (docs/BENCHMARKS.md). Each task is ``DATA_UNITS``: its
+    episodes (`python -m assets.main --stages data --tasks T --assets ...`), then its task-state probe and its
+    counterfactual exemplars; a free worker takes the next task's episodes first, else a unit whose episodes
+    are done, so no core waits while those and the next task's episodes could share the machine. Each process trains on
     ``torch_threads // workers`` threads (unless $SWEET_TORCH_THREADS says otherwise), so a probe does not
     take a renderer's core. Output lines are prefixed with the task."""
     import subprocess
@@ -153,7 +155,7 @@ def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers
         return proc.returncode == 0
 
     pending = [(task, 0) for task in tasks]  # (task, unit index); episodes in task order first
-    ready_probes: list[tuple[str, int]] = []
+    ready_units: list[tuple[str, int]] = []
     failed: list[str] = []
     lock = threading.Condition()
     running = 0
@@ -162,23 +164,23 @@ def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers
         nonlocal running
         while True:
             with lock:
-                while not pending and not ready_probes and running:
+                while not pending and not ready_units and running:
                     lock.wait()
-                if not pending and not ready_probes:
+                if not pending and not ready_units:
                     return
-                task, unit = pending.pop(0) if pending else ready_probes.pop(0)
+                task, unit = pending.pop(0) if pending else ready_units.pop(0)
                 running += 1
             ok = run_unit(task, DATA_UNITS[unit][1])
             with lock:
                 running -= 1
                 if not ok:
                     failed.append(task)
-                elif unit + 1 < len(DATA_UNITS):
-                    ready_probes.append((task, unit + 1))
+                elif unit == 0:  # every later unit needs only the episodes
+                    ready_units.extend((task, later) for later in range(1, len(DATA_UNITS)))
                 lock.notify_all()
 
     log(f"== data stage for {', '.join(tasks)}: {workers} task partitions at a time, one process each "
-        f"(episodes, then the task-state probe)")
+        f"(episodes, then the task-state probe and the counterfactual exemplars)")
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for future in [pool.submit(worker) for _ in range(workers)]:
             future.result()

@@ -12,6 +12,7 @@ from resources.artifacts import (
     ANNOTATIONS,
     ARROWS,
     BASE,
+    COUNTERFACTUALS,
     EDITS,
     EDITS_FILE,
     EDITS_INDEX_FILE,
@@ -23,6 +24,7 @@ from resources.artifacts import (
     all_task_inputs,
     backend_run_settings,
     checkpoints_dir,
+    counterfactual_count,
     exemplar_bank,
     load_dataset_meta,
     load_episodes,
@@ -153,15 +155,17 @@ def _backend_run_settings(sweet_config) -> tuple:
 
 @asset(
     name=LORA, pool=TRAINING_POOL,
-    deps=[BASE, ARROWS], code_version=LORA_CODE_VERSION, group_name="planner", kinds={"pytorch", "peft"},
+    deps=[BASE, ARROWS, COUNTERFACTUALS], code_version=LORA_CODE_VERSION, group_name="planner",
+    kinds={"pytorch", "peft"},
     description="Planner LoRA (peft, rank 32, DiT attention and MLP projections) fine-tuned on the annotated "
     "keyframe transitions of all tasks with arrow dropout; kontext-tiny also keeps the exemplar bank of those "
-    "transitions and the retrieval strength its edits start from.",
+    "transitions (plus the counterfactual exemplars, which it does not train on) and the retrieval strength its "
+    "edits start from.",
 )
 def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     sweet_config = sweet_config.reads(LORA)
     torch.set_num_threads(sweet_config.torch_threads)
-    backend = make_backend("planner", sweet_config.planner_backend, sweet_config.planner_backend_settings())
+    backend = make_backend("planner", sweet_config.planner_backend, sweet_config.planner_backend_settings(lora=True))
     backend.check_weights()
     strength = sweet_config.planner_retrieval_strength
     if (strength or sweet_config.planner_cue_retrieval_px) and not backend.supports_retrieval:
@@ -169,6 +173,9 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
                          f"{sweet_config.planner_cue_retrieval_px}: backend {backend.name} has no retrieval-"
                          "initialised editing; set both to 0")
     inputs = {BASE: store.data_version(BASE, None), **all_task_inputs(store, [ARROWS])}
+    # the counterfactual exemplars join the bank only (no weight depends on them), so they are the artifact's
+    # inputs but not its training run's: new ones re-save the finished run with the new bank
+    bank_inputs = all_task_inputs(store, [COUNTERFACTUALS]) if backend.supports_retrieval else {}
     triplets = {t: load_task_triplets(store, t) for t in TASK_NAMES}
     fraction = sweet_config.planner_retrieval_fraction
     if fraction and not strength:
@@ -184,6 +191,8 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     # change no weight): a new one re-saves the finished run instead of retraining it; with it they shape the
     # training, so they key the run
     path = (fraction, strength, sweet_config.planner_cue_retrieval_px) if fraction else ()
+    lora_options = sweet_config.planner_lora_options
+    path += (json.dumps(lora_options, sort_keys=True),) if lora_options else ()
     ckpt = checkpoints_dir(store, LORA) / run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr,
                                                    *_backend_run_settings(sweet_config), *path)
     summary = backend.train_lora(store.path(BASE, None), MixedSampler(samplers).sample, cfg, ckpt,
@@ -191,7 +200,9 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     # the exemplar bank = the LoRA's own training transitions, kept for retrieval-initialised edits
     bank = exemplar_bank(store) if backend.supports_retrieval else None
     if bank is not None:
-        context.log.info(f"exemplar bank: {len(bank)} training transitions, retrieval strength {strength}")
+        counterfactuals = sum(counterfactual_count(store, t) for t in TASK_NAMES)
+        context.log.info(f"exemplar bank: {len(bank) - counterfactuals} training transitions + {counterfactuals} "
+                         f"counterfactual exemplars, retrieval strength {strength}")
 
     # cue-aware retrieval, like the strength, changes no weight and travels with the LoRA
     radius = sweet_config.planner_cue_retrieval_px / sweet_config.planner_image_size if bank is not None else 0.0
@@ -199,7 +210,8 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     def save(directory) -> None:
         backend.save_lora(directory, bank, strength, radius)
 
-    return training_result(context, store, LORA, None, inputs, summary, save, backend.parameter_counts(),
+    return training_result(context, store, LORA, None, {**inputs, **bank_inputs}, summary, save,
+                           backend.parameter_counts(),
                            extra_metadata={"backend": backend.name, "retrieval_strength": strength,
                                            "cue_retrieval_px": sweet_config.planner_cue_retrieval_px,
                                            **({"exemplars": len(bank)} if bank is not None else {})})

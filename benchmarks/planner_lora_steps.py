@@ -135,7 +135,7 @@ def main() -> None:
     config = load_profile(args.profile)
     base_dir, _ = planner_dirs(store)
     if args.base_steps:
-        backend = make_backend("planner", config.planner_backend, config.planner_backend_settings())
+        backend = make_backend("planner", config.planner_backend, config.planner_backend_settings(lora=True))
         pairs = []
         for task in TASK_NAMES:
             pairs.append(FramePairSampler(load_episodes(store, task), load_task_annotations(store, task),
@@ -151,7 +151,7 @@ def main() -> None:
         backend.save_base(base_dir)
     else:
         stored = stored_backend(base_dir, "planner")["backend"]
-        backend = make_backend("planner", stored, config.planner_backend_settings())
+        backend = make_backend("planner", stored, config.planner_backend_settings(lora=True))
     if args.retrieval_strength and not backend.supports_retrieval:
         p.error(f"--retrieval-strength: backend {backend.name!r} samples every edit from noise")
     triplets = [load_task_triplets(store, t) for t in TASK_NAMES]

@@ -37,6 +37,7 @@ CLOSED_LOOP = "closed_loop_eval"
 REPLAY = "replay_baseline"
 REPORT = "evaluation_report"
 CUE_CONTROL = "cue_controllability"
+COUNTERFACTUALS = "counterfactual_exemplars"
 
 # files inside artifact directories
 DATASET_DIR = "dataset"  # raw_episodes: the LeRobotDataset
@@ -57,6 +58,7 @@ SUCCESS_TABLE_FILE = "success_rates.json"
 SUCCESS_CURVE_FILE = "success_curve.json"
 PROBE_FLOOR_FILE = "heldout_real_frames.json"
 CUE_CONTROL_FILE = "cue_control.json"  # cue_controllability: its rows, or why unavailable
+COUNTERFACTUALS_FILE = "counterfactuals.json"  # counterfactual_exemplars: how many, how made, or why none
 REUSE_FILE = "reuse.json"  # what an artifact's results depended on: a later run with the same reuses them
 
 
@@ -138,13 +140,29 @@ def load_held_out(store: ArtifactStore, task: str, with_images: bool = False):
     return held_out, load_probe(store.path(PROBE, task))
 
 
-def exemplar_bank(store: ArtifactStore):
+def exemplar_bank(store: ArtifactStore, counterfactuals: bool = True):
     """The planner LoRA's exemplar bank: every task's training transitions, in task order, with their cue
-    end points (what planner_lora stores; benchmarks rebuild it for banks saved without end points)."""
+    end points and end gripper states, then (``counterfactuals``) every task's counterfactual exemplars
+    where that asset made any (what planner_lora stores; benchmarks rebuild it for banks saved without end
+    points)."""
+    from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT, load_triplets
     from sweet_pipeline.planner.exemplars import ExemplarBank
     from sweet_pipeline.tasks import TASK_NAMES
 
-    return ExemplarBank.concatenate([ExemplarBank.from_transitions(*load_task_triplets(store, t)) for t in TASK_NAMES])
+    banks = [ExemplarBank.from_transitions(*load_task_triplets(store, t)) for t in TASK_NAMES]
+    if counterfactuals:
+        for task in TASK_NAMES:
+            if counterfactual_count(store, task):
+                banks.append(ExemplarBank.from_transitions(*load_triplets(store.path(COUNTERFACTUALS, task)),
+                                                           COUNTERFACTUAL_SPLIT))
+    return ExemplarBank.concatenate(banks)
+
+
+def counterfactual_count(store: ArtifactStore, task: str) -> int:
+    """How many counterfactual exemplars the task's ``counterfactual_exemplars`` artifact holds (0 when it made
+    none, or has not been materialised: stores from before it)."""
+    path = store.path(COUNTERFACTUALS, task) / COUNTERFACTUALS_FILE
+    return int(json.loads(path.read_text())["exemplars"]) if path.exists() else 0
 
 
 def probe_floor(store: ArtifactStore, task: str) -> dict:

@@ -100,6 +100,15 @@ class SweetConfig(ConfigurableResource):
     planner_options: dict[str, Any] = Field(default={}, description="the planner backend's own configuration "
                                             "fields (its configuration dataclass, e.g. FluxKontextConfig: "
                                             "model_path, dtype, lora_rank, steps ...), passed through unchanged")
+    planner_counterfactual_exemplars: int = Field(ge=0, default=0, description="per task: training transitions "
+                                                  "re-simulated with the arm sent to a displaced end point, "
+                                                  "ending in the other gripper state, and added to the planner's "
+                                                  "exemplar bank (not its training), so a cue drawn in the other "
+                                                  "colour finds an exemplar in that state; 0 = none")
+    planner_lora_options: dict[str, Any] = Field(default={}, description="the planner backend's options that only "
+                                                 "the LoRA stage reads, so changing one retrains the LoRA and not "
+                                                 "the base editor (kontext-tiny: anchor_on_init; flux-kontext: "
+                                                 "none)")
     planner_image_size: int = Field(ge=16, le=2048, default=128,
                                     description="side the planner edits at (frames are resized)")
     planner_base_steps: int = Field(ge=0, default=700, description="base editor training steps (frame pairs)")
@@ -243,11 +252,13 @@ class SweetConfig(ConfigurableResource):
         return self.task_episodes.get(task, self.episodes_per_task)
 
     # --- the library's configuration objects, built from these fields in one place -------------------
-    def planner_backend_settings(self):
+    def planner_backend_settings(self, lora: bool = False):
+        """The planner backend's settings; ``lora``: with the LoRA-only options (what planner_lora reads)."""
         from sweet_pipeline.backends import BackendSettings
 
         return BackendSettings(image_size=self.planner_image_size, inference_steps=self.planner_inference_steps,
-                               device=self.device, options=dict(self.planner_options))
+                               device=self.device, options=dict(self.planner_options),
+                               lora_options=dict(self.planner_lora_options) if lora else {})
 
     def video_backend_settings(self):
         from sweet_pipeline.backends import BackendSettings
@@ -281,11 +292,12 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "imported_recordings": ("image_size", "drop_folder", "drop_import"),
     "arrow_frames": (),
     "task_state_probe": ("probe_steps", "probe_input_size"),
+    "counterfactual_exemplars": ("planner_counterfactual_exemplars", "planner_seed"),
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
                      "planner_seed"),
     "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",
                      "planner_seed", "planner_retrieval_strength", "planner_cue_retrieval_px",
-                     "planner_retrieval_fraction"),
+                     "planner_retrieval_fraction", "planner_lora_options"),
     "video_baseline_model": ("device", "video_backend", "video_options", "planner_image_size",
                              "planner_inference_steps", "video_clip_frames", "arrow_dropout", "video_max_steps",
                              "video_batch_size", "planner_lr", "planner_seed", "video_budget_seconds"),

@@ -44,6 +44,8 @@ class BackendSettings:
     device: str = "cpu"
     clip_frames: int = 0  # video backends: frames per clip, condition frame included
     options: dict[str, Any] = field(default_factory=dict)  # the backend's own config fields, one hop
+    # options only the LoRA stage reads (kontext-tiny: anchor_on_init): changing one retrains the LoRA, not the base
+    lora_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.device not in DEVICES:

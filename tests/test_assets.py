@@ -25,7 +25,8 @@ def test_graph_materialises_with_checks_metadata_and_versions(materialised):
     checks = {c.check_name: c.passed for c in result.get_asset_check_evaluations()}
     assert checks == {"episode_integrity": True, "annotation_integrity": True}
     events = {e.asset_key.to_user_string(): e.materialization for e in result.get_asset_materialization_events()}
-    assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames", "task_state_probe"}
+    assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames", "task_state_probe",
+                           "counterfactual_exemplars"}
     meta = events["raw_episodes"].metadata
     assert meta["episodes"].value == 4 and meta["heldout_episodes"].value == 1 and meta["unseen_episodes"].value == 1
     assert meta["unseen_scene"].value == "unseen-tinted"
@@ -57,7 +58,8 @@ def test_code_version_change_marks_only_it_and_downstream_stale(materialised):
     defs2 = build_definitions("tiny", str(home), assets=[changed if a is annotations else a for a in ALL_ASSETS])
     stale = {(k.to_user_string(), p): causes for k, p, causes in stale_partitions(defs2, instance)}
     # task_state_probe depends on raw_episodes only: not stale
-    assert set(stale) == {("keyframe_annotations", "lift"), ("arrow_frames", "lift")}
+    assert set(stale) == {("keyframe_annotations", "lift"), ("arrow_frames", "lift"),
+                          ("counterfactual_exemplars", "lift")}
     assert any("code version" in c for c in stale[("keyframe_annotations", "lift")])
 
     # rebuilding exactly those leaves nothing stale and does not re-run the episodes

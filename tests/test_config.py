@@ -126,3 +126,26 @@ def test_a_task_overrides_predictor_fields_and_a_bad_override_is_named_at_load()
         load_profile("cpu", {"task_predictor_training": {"can": {"steps": 0}}})
     with pytest.raises(ValueError, match=r"task_predictor\.stack: not a task"):
         load_profile("cpu", {"task_predictor": {"stack": {"image_size": 96}}})
+
+
+def test_lora_only_options_reach_the_lora_stage_and_not_the_base():
+    """planner_lora_options: read by planner_lora alone, so changing one leaves the base editor's version (and
+    run) alone; kontext-tiny takes anchor_on_init from it, and refuses what it does not know; flux-kontext has
+    none."""
+    from sweet_pipeline.backends import make_backend
+
+    config = load_profile("tiny")
+    assert config.planner_lora_options == {"anchor_on_init": True} and config.planner_options == {}
+    changed = load_profile("tiny", {"planner_lora_options": {}})
+    assert config.settings_hash("planner_base") == changed.settings_hash("planner_base")
+    assert config.settings_hash("planner_lora") != changed.settings_hash("planner_lora")
+    assert config.planner_backend_settings().lora_options == {}
+    settings = config.planner_backend_settings(lora=True)
+    assert make_backend("planner", "kontext-tiny", settings).lora_settings["anchor_on_init"] is True
+    unanchored = make_backend("planner", "kontext-tiny", changed.planner_backend_settings(lora=True))
+    assert unanchored.lora_settings["anchor_on_init"] is False
+    misspelt = load_profile("tiny", {"planner_lora_options": {"anchor": True}})
+    with pytest.raises(ValueError, match="anchor_on_init"):
+        make_backend("planner", "kontext-tiny", misspelt.planner_backend_settings(lora=True))
+    with pytest.raises(ValueError, match="no LoRA-only options"):
+        make_backend("planner", "flux-kontext", settings)

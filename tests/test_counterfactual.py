@@ -78,3 +78,18 @@ def test_counterfactual_samples_keep_their_cue_and_join_the_retrieval_pool(lift_
         if has_cue:
             assert (cf_frames == condition.reshape(-1)).all(1).any()
     assert batch.init is not None and batch.init_mask.all()
+
+
+def test_max_samples_draws_a_seeded_subset_in_episode_order(lift_sim, lift_episodes, counterfactuals):
+    _, _, annotations = counterfactuals
+    cfg = CounterfactualConfig(per_transition=1, flip_fraction=1.0, max_samples=3, seed=5)
+    _, infos = counterfactual_triplets(lift_sim, lift_episodes, annotations, lift_sim.camera_matrix(), cfg,
+                                       progress=False)
+    assert len(infos) == 3
+    assert [i.episode_index for i in infos] == sorted(i.episode_index for i in infos)
+    # flip 1.0: every sample ends in the other gripper state than its demonstration's
+    for info in infos:
+        true = next(t for t in annotations[info.episode_index].transitions if t.step == info.step)
+        assert info.gripper_transition.split("->")[1] != true.gripper_transition.split("->")[1]
+    with pytest.raises(ValueError, match="max_samples"):
+        CounterfactualConfig(max_samples=-1)

@@ -17,7 +17,7 @@ from resources.pools import INFERENCE_POOL, POOLS, SIMULATION_POOL, TRAINING_POO
 
 SHIPPED_INSTANCE = Path(__file__).resolve().parents[1] / "resources" / "dagster.yaml"
 POOL_OF = {"raw_episodes": SIMULATION_POOL, "closed_loop_eval": SIMULATION_POOL, "evaluation_plans": SIMULATION_POOL,
-           "replay_baseline": SIMULATION_POOL,
+           "replay_baseline": SIMULATION_POOL, "counterfactual_exemplars": SIMULATION_POOL,
            "planner_base": TRAINING_POOL, "planner_lora": TRAINING_POOL, "task_state_probe": SIMULATION_POOL,
            "video_baseline_model": TRAINING_POOL, "trained_predictor": TRAINING_POOL,
            "edited_targets": INFERENCE_POOL, "video_baseline": INFERENCE_POOL, "cue_controllability": INFERENCE_POOL}
@@ -172,15 +172,18 @@ def test_the_data_stage_runs_two_task_partitions_at_once(tmp_path):
     assert all(store.data_version("arrow_frames", t) for t in ("lift", "can", "square"))
     instance = DagsterInstance.from_config(str(home))
     runs = instance.get_runs()
-    assert sorted(r.tags["dagster/partition"] for r in runs) == ["can", "can", "lift", "lift", "square", "square"]
+    assert sorted(r.tags["dagster/partition"] for r in runs) == sorted(3 * ["can", "lift", "square"])
     assert all(r.status == DagsterRunStatus.SUCCESS for r in runs)
     for task in ("lift", "can", "square"):
         made = {name: instance.fetch_materializations(AssetRecordsFilter(asset_key=AssetKey(name),
                                                                          asset_partitions=[task]), limit=1).records[0]
-                for name in ("raw_episodes", "arrow_frames", "task_state_probe")}
-        # the episodes (with their cue frames) are one run, the probe another, after them
+                for name in ("raw_episodes", "arrow_frames", "task_state_probe", "counterfactual_exemplars")}
+        # the episodes (with their cue frames) are one run, the probe and the counterfactuals others, after them
         assert made["raw_episodes"].run_id == made["arrow_frames"].run_id != made["task_state_probe"].run_id
+        assert made["counterfactual_exemplars"].run_id not in (made["raw_episodes"].run_id,
+                                                               made["task_state_probe"].run_id)
         assert made["task_state_probe"].timestamp > made["raw_episodes"].timestamp
+        assert made["counterfactual_exemplars"].timestamp > made["raw_episodes"].timestamp
 
 
 def test_evaluation_partitions_name_a_variant_and_a_seed_block():

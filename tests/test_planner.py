@@ -356,3 +356,35 @@ def test_flow_matching_euler_recovers_the_prediction_and_sdedit_runs_part_of_the
     t = training_times(1000, torch.Generator().manual_seed(0))
     assert 0 < float(t.min()) and float(t.max()) < 1 and abs(float(t.mean()) - 0.5) < 0.05
     assert torch.equal(noised(x0, torch.ones_like(x0), torch.zeros(2)), x0)
+
+
+def test_a_lora_that_trains_the_change_head_saves_it_and_loads_it_back(tmp_path, text_encoder):
+    """``lora_trains_change_head`` (a LoRA-time option): add_lora leaves the full-resolution change head
+    trainable, save_lora writes it beside the LoRA and from_pretrained puts it back over the base's head; a
+    LoRA saved without it keeps the base's head frozen."""
+    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import CHANGE_HEAD_WEIGHTS, save_base
+
+    base_dir = tmp_path / "base"
+    base_dir.mkdir()
+    save_base(KontextTiny(KontextTinyConfig(**TINY)), base_dir)
+    model = KontextTiny(KontextTinyConfig(**TINY, lora_trains_change_head=True))
+    model.load_state_dict(KontextTinyPlanner.from_pretrained(base_dir).model.state_dict())
+    add_lora(model)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert any(n.startswith("refine.") for n in trainable) and any("lora_" in n for n in trainable)
+    with torch.no_grad():
+        for p in model.refine.parameters():
+            p.add_(0.5)
+    lora_dir = tmp_path / "lora"
+    lora_dir.mkdir()
+    save_lora(model, lora_dir)
+    assert (lora_dir / CHANGE_HEAD_WEIGHTS).exists()
+    loaded = KontextTinyPlanner.from_pretrained(base_dir, lora_dir).model
+    for a, b in zip(loaded.refine.parameters(), model.refine.parameters()):
+        assert torch.equal(a, b)
+    plain = KontextTiny(KontextTinyConfig(**TINY))
+    add_lora(plain)
+    assert not any(n.startswith("refine.") for n, p in plain.named_parameters() if p.requires_grad)
+    (lora_dir / CHANGE_HEAD_WEIGHTS).unlink()
+    with pytest.raises(FileNotFoundError, match="change head"):
+        KontextTinyPlanner.from_pretrained(base_dir, lora_dir)

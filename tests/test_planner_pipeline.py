@@ -18,6 +18,8 @@ from assets.definitions import build_definitions
 from assets.main import run_pipeline
 from assets.report import closed_loop_trials, merged_curve, merged_success_rows
 from sweet_pipeline.evaluation.closed_loop import load_seed_plans
+from sweet_pipeline.keyframes.annotate import ends_closed
+from sweet_pipeline.keyframes.triplets import load_triplets
 from sweet_pipeline.planner.exemplars import ExemplarBank
 
 
@@ -28,7 +30,16 @@ def test_planner_artifacts_and_lineage(pipeline):
     assert set(lora["inputs"]) >= {"arrow_frames[lift]", "arrow_frames[can]", "arrow_frames[square]"}
     assert (store.path("planner_lora", None) / "kontext_tiny_lora.safetensors").exists()
     bank, strength, cue_radius = ExemplarBank.load(store.path("planner_lora", None))
-    assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2  # the training transitions of every task
+    # the training transitions of every task, then 4 counterfactual exemplars a task (tiny profile)
+    assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2 + 3 * 4
+    assert set(lora["inputs"]) >= {f"counterfactual_exemplars[{t}]" for t in ("lift", "can", "square")}
+    for task in ("lift", "can", "square"):
+        summary = json.loads((store.path("counterfactual_exemplars", task) / "counterfactuals.json").read_text())
+        _, infos = load_triplets(store.path("counterfactual_exemplars", task))
+        assert summary["exemplars"] == len(infos) == 4 and summary["config"]["flip_fraction"] == 1.0
+        # each ends in the other gripper state than its transition's demonstrations
+        demo = {i.step: i.gripper_transition for i in load_triplets(store.path("arrow_frames", task))[1]}
+        assert all(ends_closed(i.gripper_transition) != ends_closed(demo[i.step]) for i in infos)
     # the cue-following planner: cue-aware retrieval (0.5 px at 64 px), edits anchored on the retrieved keyframe
     assert cue_radius == 0.5 / 64
     assert json.loads((store.path("planner_lora", None) / "config.json").read_text())["anchor_on_init"] is True

@@ -38,6 +38,7 @@ class CounterfactualConfig:
     settle_steps: int = 8  # steps holding the end gripper state before the frame is taken
     tolerance_m: float = 0.006
     min_height_m: float = 0.01  # above the true end's height minus this: do not push into the table
+    max_samples: int = 0  # > 0: a random subset of that many (transition, sample) jobs; 0 = all
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -48,6 +49,8 @@ class CounterfactualConfig:
             raise ValueError(f"flip_fraction must be in [0, 1], got {self.flip_fraction}")
         if self.per_transition < 0:
             raise ValueError(f"per_transition must be >= 0, got {self.per_transition}")
+        if self.max_samples < 0:
+            raise ValueError(f"max_samples must be >= 0 (0 = all), got {self.max_samples}")
 
 
 def image_jacobian(point: np.ndarray, camera_matrix: np.ndarray, image_size: int, eps: float = 1e-3) -> np.ndarray:
@@ -107,6 +110,8 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
     by_index = {a.episode_index: a for a in annotations}
     jobs = [(e, tr) for e in episodes if e.meta.get("split", "train") == "train"
             for tr in by_index[e.meta["episode_index"]].transitions for _ in range(cfg.per_transition)]
+    if cfg.max_samples and len(jobs) > cfg.max_samples:  # in episode order, so each episode resets once
+        jobs = [jobs[k] for k in np.sort(rng.choice(len(jobs), cfg.max_samples, replace=False))]
     arrow, plain, target, infos = [], [], [], []
     reset_for = None
     for n, (episode, tr) in enumerate(tqdm(jobs, desc=f"{sim.spec.name}: counterfactual keyframes",

@@ -23,6 +23,9 @@ class FluxKontextBackend(LocalDiffusersLora, PlannerBackend):
 
     def __init__(self, settings: BackendSettings) -> None:
         super().__init__(settings)
+        if settings.lora_options:
+            raise ValueError(f"flux-kontext has no LoRA-only options (planner_lora_options): got "
+                             f"{sorted(settings.lora_options)}; its LoRA settings (lora_rank ...) are planner_options")
         self.config = FluxKontextConfig(**{"image_size": settings.image_size,
                                            "num_inference_steps": settings.inference_steps, **settings.options})
         self.planner: FluxKontextPlanner | None = None

@@ -19,6 +19,9 @@ from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import (
 from sweet_pipeline.planner.text_encoder import MiniLMTextEncoder
 from sweet_pipeline.planner.training import train_editor
 
+# KontextTinyConfig fields only the LoRA stage sets (planner_lora_options)
+LORA_OPTIONS = ("anchor_on_init", "lora_trains_change_head")
+
 
 class KontextTinyBackend(PlannerBackend):
     name = "kontext-tiny"
@@ -38,6 +41,13 @@ class KontextTinyBackend(PlannerBackend):
         # options override any field
         self.model_config = KontextTinyConfig(**{"image_size": size, "patch_size": tiny_patch_size(size),
                                                  "num_inference_steps": settings.inference_steps, **options})
+        unknown = sorted(set(settings.lora_options) - set(LORA_OPTIONS))
+        if unknown:
+            raise ValueError(f"kontext-tiny LoRA options {unknown} (planner_lora_options): it knows "
+                             f"{', '.join(LORA_OPTIONS)}")
+        # LoRA-time settings, stored with the LoRA; read from ``options`` too (profiles written before them)
+        self.lora_settings = {k: bool(settings.lora_options.get(k, getattr(self.model_config, k)))
+                              for k in LORA_OPTIONS}
 
     def train_base(self, sample_batch, train_config, checkpoint_dir: Path, log=None, on_step=None) -> dict:
         self.module = KontextTiny(self.model_config)
@@ -52,7 +62,8 @@ class KontextTinyBackend(PlannerBackend):
     def train_lora(self, base_dir: Path, sample_batch, train_config, checkpoint_dir: Path, log=None,
                    on_step=None) -> dict:
         self.module = load_base(base_dir)
-        self.module.config.anchor_on_init = self.model_config.anchor_on_init  # a LoRA-time setting
+        for name, value in self.lora_settings.items():
+            setattr(self.module.config, name, value)
         add_lora(self.module)
         return self._train(sample_batch, train_config, checkpoint_dir, log, on_step)
 

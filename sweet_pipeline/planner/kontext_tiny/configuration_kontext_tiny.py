@@ -31,6 +31,9 @@ class KontextTinyConfig:
     # residual to the source lets the bottleneck of 16 px patches pull its arm back to the source pose.
     # A LoRA-time setting (stored with the LoRA); samples without a retrieved keyframe keep the source.
     anchor_on_init: bool = False
+    # The LoRA stage also trains the full-resolution change head (refine_channels), saved with the LoRA: the
+    # head that gates each pixel's change was fitted to source-anchored edits in the base stage. LoRA-time.
+    lora_trains_change_head: bool = False
     change_gate: bool = True
     num_inference_steps: int = 8
     # Latent mode (FLUX's design: the DiT edits VAE latents): 0 = pixel patches; > 0 = the channels of

@@ -19,6 +19,7 @@ from sweet_pipeline.planner.training import from_model_space, to_model_space
 
 BASE_WEIGHTS = "kontext_tiny.safetensors"
 LORA_WEIGHTS = "kontext_tiny_lora.safetensors"
+CHANGE_HEAD_WEIGHTS = "kontext_tiny_change_head.safetensors"  # with lora_trains_change_head
 CONFIG = "config.json"
 
 
@@ -32,7 +33,7 @@ def add_lora(model: KontextTiny) -> None:
     model.transformer.add_adapter(LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_rank,
                                              target_modules=cfg.lora_targets, init_lora_weights="gaussian"))
     for name, p in model.named_parameters():
-        p.requires_grad_("lora_" in name)
+        p.requires_grad_("lora_" in name or (cfg.lora_trains_change_head and name.startswith("refine.")))
 
 
 def save_base(model: KontextTiny, directory: Path) -> None:
@@ -53,19 +54,29 @@ def save_lora(model: KontextTiny, directory: Path) -> None:
 
     state = get_peft_model_state_dict(model.transformer)
     save_file({k: v.contiguous() for k, v in state.items()}, str(Path(directory) / LORA_WEIGHTS))
+    if model.config.lora_trains_change_head and model.refine is not None:
+        save_file({k: v.contiguous() for k, v in model.refine.state_dict().items()},
+                  str(Path(directory) / CHANGE_HEAD_WEIGHTS))
     (Path(directory) / CONFIG).write_text(json.dumps(model.config.to_dict(), indent=1))
 
 
 def load_lora(model: KontextTiny, directory: Path) -> KontextTiny:
-    """The LoRA's weights, and its LoRA-time setting ``anchor_on_init`` (False for LoRAs saved before it)."""
+    """The LoRA's weights, its LoRA-time settings ``anchor_on_init`` and ``lora_trains_change_head`` (False
+    for LoRAs saved before them) and, with the second, the change head it trained."""
     from peft.utils import set_peft_model_state_dict
 
     stored = json.loads((Path(directory) / CONFIG).read_text()) if (Path(directory) / CONFIG).exists() else {}
     model.config.anchor_on_init = bool(stored.get("anchor_on_init", False))
+    model.config.lora_trains_change_head = bool(stored.get("lora_trains_change_head", False))
     add_lora(model)
     result = set_peft_model_state_dict(model.transformer, load_file(str(Path(directory) / LORA_WEIGHTS)))
     if getattr(result, "unexpected_keys", None):
         raise ValueError(f"{directory}: LoRA weights do not fit this model: {result.unexpected_keys[:3]}")
+    if model.config.lora_trains_change_head and model.refine is not None:
+        head = Path(directory) / CHANGE_HEAD_WEIGHTS
+        if not head.exists():
+            raise FileNotFoundError(f"{head}: missing; the LoRA's config.json says it trained the change head")
+        model.refine.load_state_dict(load_file(str(head)))
     return model.eval()
 
 
