@@ -280,7 +280,8 @@ def test_two_user_arrows_on_one_frame_plan_keyframes_that_follow_them(pipeline, 
     from sweet_pipeline.tasks import get_task_spec
 
     grasp = get_task_spec("lift").subtask_prompt(1)
-    a, b = [k for k, p in enumerate(bank.prompts) if p == grasp]  # the tiny profile's two training episodes
+    # the tiny profile's two training episodes' grasp keyframes (closed; the counterfactual exemplars end open)
+    a, b = [k for k, p in enumerate(bank.prompts) if p == grasp and bank.end_closed[k]]
     ends = bank.end_points[[a, b]] * 64
     away = (ends[0] - ends[1]) / max(np.linalg.norm(ends[0] - ends[1]), 1e-6)
     arrays, infos = load_triplets(store.path("arrow_frames", "lift"))
