@@ -329,7 +329,13 @@ def _plan(args: argparse.Namespace) -> int:
     arrows = [_parse_arrow(a, w) for a in args.arrow]
     if args.text and any(not t.strip() for t in args.text):
         raise InputError("--text", f"{args.text}: every subtask text must be non-empty")
-    steps = from_user_points(spec, arrows, args.text)
+    if len(args.gripper) > len(arrows):
+        raise InputError("--gripper", f"{len(args.gripper)} gripper states for {len(arrows)} arrows: each colours "
+                         "the arrow of the same step")
+    try:
+        steps = from_user_points(spec, arrows, args.text, args.gripper)
+    except ValueError as err:
+        raise InputError("--arrow", str(err)) from err
     base = Path(args.planner) if args.planner else artifact_dir("planner_base")
     lora = Path(args.lora) if args.lora else artifact_dir("planner_lora")
     if not (base / "backend.json").exists():
@@ -587,6 +593,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--arrow", action="append", default=[], metavar="x1,y1,x2,y2",
                     help="cue for the next step, in pixels of the input image (repeat for later steps; "
                     "steps without one are planned from language only)")
+    pl.add_argument("--gripper", action="append", default=[], choices=["open", "closed"],
+                    help="the gripper state at the end of the next step's arrow, i.e. the arrow's colour (repeat "
+                    "for later steps; default the task's own transition, e.g. a grasp ends closed)")
     pl.add_argument("--text", action="append", default=None, metavar="TEXT",
                     help="replace the subtask text of the next step (repeat for later steps)")
     pl.add_argument("--out", required=True, help="output PNG of the keyframe strip")

@@ -141,7 +141,7 @@ def _png_claiming(path, width, height):
 
 
 @pytest.mark.parametrize("case", ["huge header", "not square", "arrow outside", "arrow inf", "arrow 3 numbers",
-                                  "text file", "missing", "empty text", "too many arrows"])
+                                  "text file", "missing", "empty text", "too many arrows", "gripper without arrow"])
 def test_plan_checks_its_inputs_before_decoding_or_loading_a_model(case, tmp_path, capsys):
     image = tmp_path / "frame.png"
     cv2.imwrite(str(image), np.zeros((64, 64, 3), np.uint8))
@@ -161,6 +161,8 @@ def test_plan_checks_its_inputs_before_decoding_or_loading_a_model(case, tmp_pat
         arrows, named = ["--text", "grasp the cube", "--text", " "], ["--text"]
     elif case == "too many arrows":
         arrows, named = ["--arrow", "1,1,2,2"] * 3, ["2 keyframes", "3 arrows"]
+    elif case == "gripper without arrow":
+        arrows, named = ["--arrow", "1,1,20,20", "--gripper", "open", "--gripper", "closed"], ["--gripper", "2 gripper"]
     elif case == "missing":
         image = tmp_path / "absent.png"
         named = [image]

@@ -135,7 +135,8 @@ def test_lora_only_options_reach_the_lora_stage_and_not_the_base():
     from sweet_pipeline.backends import make_backend
 
     config = load_profile("tiny")
-    assert config.planner_lora_options == {"anchor_on_init": True} and config.planner_options == {}
+    assert config.planner_lora_options == {"anchor_on_init": True, "lora_trains_change_head": True}
+    assert config.planner_options == {}
     changed = load_profile("tiny", {"planner_lora_options": {}})
     assert config.settings_hash("planner_base") == changed.settings_hash("planner_base")
     assert config.settings_hash("planner_lora") != changed.settings_hash("planner_lora")

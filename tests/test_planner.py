@@ -121,6 +121,11 @@ def test_user_points_make_cues_from_the_spec():
     assert circle.cue == "circle" and circle.gripper_transition == "closed->open"
     with pytest.raises(ValueError, match="plans 3 keyframes"):
         from_user_points(spec, [None] * 4)
+    # the arrow's colour: the gripper state at its end, the start from the spec (a grasp drawn "stay open")
+    recoloured = from_user_points(spec, [(0.5, 0.1, 0.5, 0.6), (0.5, 0.6, 0.2, 0.6)], end_states=["open", None])
+    assert [s.arrow.gripper_transition for s in recoloured[:2]] == ["open->open", "closed->closed"]
+    with pytest.raises(ValueError, match="'open' or 'closed'"):
+        from_user_points(spec, [(0.5, 0.1, 0.5, 0.6)], end_states=["shut"])
 
 
 def test_latent_mode_edits_autoencoder_latents_and_round_trips(tmp_path, text_encoder):

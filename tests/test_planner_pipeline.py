@@ -42,7 +42,9 @@ def test_planner_artifacts_and_lineage(pipeline):
         assert all(ends_closed(i.gripper_transition) != ends_closed(demo[i.step]) for i in infos)
     # the cue-following planner: cue-aware retrieval (0.5 px at 64 px), edits anchored on the retrieved keyframe
     assert cue_radius == 0.5 / 64
-    assert json.loads((store.path("planner_lora", None) / "config.json").read_text())["anchor_on_init"] is True
+    stored = json.loads((store.path("planner_lora", None) / "config.json").read_text())
+    assert stored["anchor_on_init"] is True and stored["lora_trains_change_head"] is True
+    assert (store.path("planner_lora", None) / "kontext_tiny_change_head.safetensors").exists()
     assert store.manifest("edited_targets", "can")["inputs"]["planner_lora"] == lora["data_version"]
 
 

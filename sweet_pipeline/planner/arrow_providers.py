@@ -18,14 +18,18 @@ def language_only(spec: TaskSpec) -> list[PlanStep]:
 
 
 def from_user_points(spec: TaskSpec, points: list[tuple[float, float, float, float] | None],
-                     texts: list[str] | None = None) -> list[PlanStep]:
+                     texts: list[str] | None = None, end_states: list[str | None] | None = None) -> list[PlanStep]:
     """User-specified cues: a normalised (x1, y1, x2, y2) segment per step, or None for a language-only
     step; steps beyond the lists use the spec's text and no cue. Gripper classes come from the task
-    spec's expected transitions; a short segment becomes a circle."""
-    texts = texts or []
-    if len(points) > spec.editing_horizon or len(texts) > spec.editing_horizon:
-        raise ValueError(f"task {spec.name} plans {spec.editing_horizon} keyframes; got {len(points)} arrows and "
-                         f"{len(texts)} texts")
+    spec's expected transitions, except where ``end_states[m]`` ("open" / "closed", the cue's colour)
+    names the gripper's state at the end of step m; a short segment becomes a circle."""
+    texts, end_states = texts or [], end_states or []
+    if len(points) > spec.editing_horizon or len(texts) > spec.editing_horizon or \
+            len(end_states) > spec.editing_horizon:
+        raise ValueError(f"task {spec.name} plans {spec.editing_horizon} keyframes; got {len(points)} arrows, "
+                         f"{len(texts)} texts and {len(end_states)} gripper states")
+    if any(s not in (None, "open", "closed") for s in end_states):
+        raise ValueError(f"gripper states must be 'open' or 'closed', got {end_states}")
     steps = []
     for m in range(1, spec.editing_horizon + 1):
         prompt = f"{spec.task_text} Step{m}: {texts[m - 1]}" if m <= len(texts) else spec.subtask_prompt(m)
@@ -34,8 +38,10 @@ def from_user_points(spec: TaskSpec, points: list[tuple[float, float, float, flo
         if segment is not None:
             x1, y1, x2, y2 = segment
             moved = ((x2 - x1) ** 2 + (y2 - y1) ** 2) ** 0.5
-            cue = ArrowCue((x1, y1), (x2, y2), spec.keyframes[m - 1].gripper_transition,
-                           "circle" if moved < CIRCLE_THRESHOLD else "arrow")
+            transition = spec.keyframes[m - 1].gripper_transition
+            if m <= len(end_states) and end_states[m - 1] is not None:
+                transition = f"{transition.split('->')[0]}->{end_states[m - 1]}"
+            cue = ArrowCue((x1, y1), (x2, y2), transition, "circle" if moved < CIRCLE_THRESHOLD else "arrow")
         steps.append(PlanStep(prompt, cue))
     return steps
 
