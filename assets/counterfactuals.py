@@ -64,8 +64,9 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
     if reason is None:
         cfg = CounterfactualConfig(per_transition=1, flip_fraction=1.0, max_samples=wanted,
                                    seed=sweet_config.planner_seed)
-        context.log.info(f"{task}: {wanted} counterfactual exemplars (other gripper state, displaced end) from "
-                         f"{sum(e.meta['split'] == 'train' for e in episodes)} training episodes")
+        context.log.info(f"{task}: up to {wanted} counterfactual exemplars (other gripper state, displaced end), "
+                         f"one per sampled transition of {sum(e.meta['split'] == 'train' for e in episodes)} "
+                         "training episodes")
         sim = make_env(get_task_spec(task), meta["image_size"])
         started = time.perf_counter()
         try:
