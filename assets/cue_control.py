@@ -17,11 +17,8 @@ from resources.artifacts import (
     EPISODES,
     LORA,
     PROBE,
-    camera_matrix_of,
-    load_edits,
+    held_out_plan_objects,
     load_held_out,
-    load_task_data,
-    plan_episode_order,
     planner_dirs,
     probe_floor,
 )
@@ -29,7 +26,7 @@ from resources.metadata import preview_metadata, version_of
 from resources.partitions import task_partitions
 from resources.pools import INFERENCE_POOL
 from sweet_pipeline.backends import load_planner
-from sweet_pipeline.evaluation.cue_control import held_out_plan_presence, task_controllability
+from sweet_pipeline.evaluation.cue_control import task_controllability
 
 # 2: the probe's open/closed agreement on real frames; 3: object presence in the held-out plans
 CODE_VERSION = "cue-control-3"
@@ -75,7 +72,7 @@ def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfi
                  "probe_gripper_px_on_real_frames": floor.get("gripper_px"),
                  "probe_state_agreement_on_real_frames": floor.get("gripper_state_agreement"),
                  "seconds": round(time.perf_counter() - started, 1)}
-        rows["plan_objects"] = _plan_objects(store, task, probe)
+        rows["plan_objects"] = held_out_plan_objects(store, task, probe)
         context.log.info(f"{task}: {rows['displaced_cues']} moved cues on {rows['transitions']} held-out transitions: "
                          f"cue following {rows['cue_following_px']:.1f} px, language only "
                          f"{rows['language_only_px']:.1f} px, shift response {rows['shift_response']:.2f}")
@@ -87,24 +84,13 @@ def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfi
     with store.write(CUE_CONTROL, task, inputs=inputs, code_version=version_of(context)) as tmp:
         (tmp / CUE_CONTROL_FILE).write_text(json.dumps(rows, indent=1))
         preview = preview_metadata(strip, tmp / "preview.png") if strip is not None else {}
-    objects = rows.get("plan_objects", {}).get("heldout", {})
-    if objects.get("once_share") is not None:
-        numbers_objects = {"plan_object_once_share": MetadataValue.float(round(objects["once_share"], 3))}
-    else:
-        numbers_objects = {}
     numbers = {k: MetadataValue.float(round(float(rows[k]), 3)) for k in
                ("cue_following_px", "language_only_px", "nearest_px", "shift_response", "colour_agreement_flipped")
                if rows.get(k) is not None}
+    once = rows.get("plan_objects", {}).get("heldout", {}).get("once_share")
+    if once is not None:
+        numbers["plan_object_once_share"] = MetadataValue.float(round(once, 3))
     return MaterializeResult(data_version=DataVersion(store.data_version(CUE_CONTROL, task)),
                              metadata={"available": rows["available"], **({"reason": reason} if reason else {}),
-                                       **numbers, **numbers_objects, "inputs": MetadataValue.json(inputs), **preview})
+                                       **numbers, "inputs": MetadataValue.json(inputs), **preview})
 
-
-def _plan_objects(store: ArtifactStore, task: str, probe) -> dict:
-    """``held_out_plan_presence`` per held-out split that has episodes, from edited_targets' plans."""
-    episodes, annotations, meta = load_task_data(store, task)
-    edits, index = load_edits(store, task)
-    plans, order = edits["plans"], plan_episode_order(index)
-    splits = [s for s in ("heldout", "unseen") if any(e.meta["split"] == s for e in episodes)]
-    return {s: held_out_plan_presence(episodes, annotations, plans, order, camera_matrix_of(meta), meta["image_size"],
-                                      probe, split=s) for s in splits}

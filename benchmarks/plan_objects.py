@@ -1,7 +1,8 @@
 """Benchmark: does the moved object appear once in the held-out plans? (issue #19's duplicated-object bar)
 
 Reads a materialised store's ``edited_targets`` (each held-out episode's successive plan from its first
-frame) and ``task_state_probe``, and runs ``sweet_pipeline.evaluation.cue_control.held_out_plan_presence``,
+frame) and ``task_state_probe``, and runs ``sweet_pipeline.evaluation.cue_control.held_out_plan_presence`` (through
+``resources.artifacts.held_out_plan_objects``),
 the measure the ``cue_controllability`` asset stores: on each keyframe where the object has moved off its
 start patch, is the first frame's object patch still found at its start (left behind), and does the probe
 read the object nearer where it went (present)? The same measure on the true keyframes is printed
@@ -17,14 +18,8 @@ import json
 from pathlib import Path
 
 from resources import ArtifactStore
-from resources.artifacts import (
-    camera_matrix_of,
-    load_edits,
-    load_held_out,
-    load_task_data,
-    plan_episode_order,
-)
-from sweet_pipeline.evaluation.cue_control import held_out_plan_presence
+from resources.artifacts import PROBE, held_out_plan_objects
+from sweet_pipeline.evaluation.probe import load_probe
 from sweet_pipeline.paths import sweet_home
 from sweet_pipeline.tasks import TASK_NAMES
 
@@ -39,14 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     store = ArtifactStore(root=args.store or str(sweet_home()))
     out = {}
     for task in args.tasks.split(","):
-        episodes, annotations, meta = load_task_data(store, task)
-        edits, index = load_edits(store, task)
-        probe = load_held_out(store, task)[1]
-        for split in args.splits.split(","):
-            if not any(e.meta["split"] == split for e in episodes):
-                continue
-            r = held_out_plan_presence(episodes, annotations, edits["plans"], plan_episode_order(index),
-                                       camera_matrix_of(meta), meta["image_size"], probe, split=split)
+        probe = load_probe(store.path(PROBE, task))
+        for split, r in held_out_plan_objects(store, task, probe, tuple(args.splits.split(","))).items():
             out[f"{task}/{split}"] = r
             t = r["true_keyframes"]
             print(f"{task:7s} {split:8s} {r['episodes']} episodes, {r['keyframes']} keyframes with the object moved: "

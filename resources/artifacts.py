@@ -140,21 +140,32 @@ def load_held_out(store: ArtifactStore, task: str, with_images: bool = False):
     return held_out, load_probe(store.path(PROBE, task))
 
 
-def exemplar_bank(store: ArtifactStore, counterfactuals: bool = True):
+def held_out_plan_objects(store: ArtifactStore, task: str, probe, splits: tuple[str, ...] = ("heldout", "unseen")
+                          ) -> dict[str, dict]:
+    """``evaluation.cue_control.held_out_plan_presence`` of edited_targets' successive plans for each of
+    ``splits`` that has episodes: does the moved object appear once (what cue_controllability stores and
+    ``benchmarks.plan_objects`` prints)."""
+    from sweet_pipeline.evaluation.cue_control import held_out_plan_presence
+
+    episodes, annotations, meta = load_task_data(store, task)
+    edits, index = load_edits(store, task)
+    present = {e.meta["split"] for e in episodes}
+    return {s: held_out_plan_presence(episodes, annotations, edits["plans"], plan_episode_order(index),
+                                      camera_matrix_of(meta), meta["image_size"], probe, split=s)
+            for s in splits if s in present}
+
+
+def exemplar_bank(store: ArtifactStore):
     """The planner LoRA's exemplar bank: every task's training transitions, in task order, with their cue
-    end points and end gripper states, then (``counterfactuals``) every task's counterfactual exemplars
-    where that asset made any (what planner_lora stores; benchmarks rebuild it for banks saved without end
-    points)."""
+    end points and end gripper states, then every task's counterfactual exemplars where that asset made any
+    (what planner_lora stores; benchmarks rebuild it for banks saved without end points)."""
     from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT, load_triplets
     from sweet_pipeline.planner.exemplars import ExemplarBank
     from sweet_pipeline.tasks import TASK_NAMES
 
     banks = [ExemplarBank.from_transitions(*load_task_triplets(store, t)) for t in TASK_NAMES]
-    if counterfactuals:
-        for task in TASK_NAMES:
-            if counterfactual_count(store, task):
-                banks.append(ExemplarBank.from_transitions(*load_triplets(store.path(COUNTERFACTUALS, task)),
-                                                           COUNTERFACTUAL_SPLIT))
+    banks += [ExemplarBank.from_transitions(*load_triplets(store.path(COUNTERFACTUALS, t)), COUNTERFACTUAL_SPLIT)
+              for t in TASK_NAMES if counterfactual_count(store, t)]
     return ExemplarBank.concatenate(banks)
 
 

@@ -3,7 +3,7 @@ poses in simulation (``from_scene``: the user-specified mode computed from objec
 
 from __future__ import annotations
 
-from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotation
+from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotation, gripper_transition
 from sweet_pipeline.planner.base import ArrowCue, PlanStep
 from sweet_pipeline.tasks import TaskSpec
 
@@ -40,7 +40,7 @@ def from_user_points(spec: TaskSpec, points: list[tuple[float, float, float, flo
             moved = ((x2 - x1) ** 2 + (y2 - y1) ** 2) ** 0.5
             transition = spec.keyframes[m - 1].gripper_transition
             if m <= len(end_states) and end_states[m - 1] is not None:
-                transition = f"{transition.split('->')[0]}->{end_states[m - 1]}"
+                transition = gripper_transition(transition.startswith("closed"), end_states[m - 1] == "closed")
             cue = ArrowCue((x1, y1), (x2, y2), transition, "circle" if moved < CIRCLE_THRESHOLD else "arrow")
         steps.append(PlanStep(prompt, cue))
     return steps
