@@ -18,6 +18,7 @@ from resources.artifacts import (
     MIXED,
     MIXED_GOALS_FILE,
     MIXED_INDEX_FILE,
+    MIXED_WRIST_FILE,
     load_edits,
     load_episodes,
     load_json,
@@ -34,6 +35,25 @@ from sweet_pipeline.predictor.dataset import interval_chunks
 CODE_VERSION = "mixed-2"
 
 
+def _render_wrist(context: AssetExecutionContext, task: str, episodes, size: int) -> dict[str, np.ndarray]:
+    """{episode_index: (T, size, size, 3)} eye-in-hand frames re-rendered from the episodes' simulator states
+    (with_images=False episodes: their states only), logging a count every tenth episode."""
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.sim.rollout import render_wrist
+    from sweet_pipeline.tasks import get_task_spec
+
+    sim = make_env(get_task_spec(task), size)
+    frames = {}
+    try:
+        for n, episode in enumerate(episodes, 1):
+            frames[str(episode.meta["episode_index"])] = render_wrist(sim, episode, size).wrist_images
+            if n % 10 == 0 or n == len(episodes):
+                context.log.info(f"{task}: wrist frames of {n}/{len(episodes)} training episodes rendered")
+    finally:
+        sim.close()
+    return frames
+
+
 @asset(
     name=MIXED, partitions_def=task_partitions, deps=[FILTERED, EDITS, EPISODES, ANNOTATIONS, ARROWS],
     code_version=CODE_VERSION, group_name="predictor", kinds={"lerobot"},
@@ -41,7 +61,8 @@ CODE_VERSION = "mixed-2"
     "and their goal keyframes: Real = the recorded keyframe, Gen = the planner's edits that passed the filter "
     "(from the sources in edited_goal_sources; one drawn per sample), "
     "Mix = each batch half and half. Actions past an interval's end are copies of its last action, masked as "
-    "padding.",
+    "padding. When the task's predictor observes the wrist camera, its eye-in-hand frames, rendered from the "
+    "episodes' simulator states.",
 )
 def mixed_dataset(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
@@ -85,6 +106,16 @@ def mixed_dataset(context: AssetExecutionContext, sweet_config: SweetConfig, sto
         preview = preview_metadata(keyframe_strip(list(goals[:6]), [f"kept k{v['step']} {v['source'][:6]}"
                                                                   for v in kept[:6]]),
                                    tmp / "preview.png") if kept else {}
+        predictor = sweet_config.predictor_for(task)
+        wrist_meta = {}
+        if predictor.wrist_camera:
+            wrist = _render_wrist(context, task, [e for e in episodes if e.meta["episode_index"] in train_ids],
+                                  predictor.image_size)
+            save_file(wrist, str(tmp / MIXED_WRIST_FILE))
+            strip = [wrist[k][len(wrist[k]) * i // 5] for k in list(wrist)[:1] for i in range(5)]
+            preview |= preview_metadata(keyframe_strip(strip, [f"wrist t{i}/5" for i in range(5)]),
+                                        tmp / "wrist.png", key="wrist_preview")
+            wrist_meta = {"wrist_frames": sum(len(v) for v in wrist.values()), "wrist_side": predictor.image_size}
     return MaterializeResult(
         data_version=DataVersion(store.data_version(MIXED, task)),
         metadata={"episodes": len(train_ids), "chunk_stride": sweet_config.chunk_stride,
@@ -92,5 +123,5 @@ def mixed_dataset(context: AssetExecutionContext, sweet_config: SweetConfig, sto
                   "kept_edited_goals": len(kept), "candidate_edited_goals": len(verdicts),
                   "intervals_with_kept_edit_per_step": MetadataValue.json(per_step),
                   "edited_goal_sources": MetadataValue.json(sources),
-                  "inputs": MetadataValue.json(inputs), **preview},
+                  "inputs": MetadataValue.json(inputs), **wrist_meta, **preview},
     )

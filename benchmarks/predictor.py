@@ -57,6 +57,21 @@ def _episodes(task: str, home: str | None, split: str):
     return episodes, [by_index[e.meta["episode_index"]] for e in episodes]
 
 
+def with_wrist_frames(task: str, episodes, size: int):
+    """The episodes with their eye-in-hand frames rendered at ``size`` from their simulator states."""
+    from tqdm import tqdm
+
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.sim.rollout import render_wrist
+    from sweet_pipeline.tasks import get_task_spec
+
+    sim = make_env(get_task_spec(task), size)
+    try:
+        return [render_wrist(sim, e, size) for e in tqdm(episodes, desc=f"wrist frames ({task})")]
+    finally:
+        sim.close()
+
+
 def offline_mae(policy: GoalPolicy, episodes, annotations, every: int = 10) -> dict:
     """Mean |predicted - demonstrated| per action dimension over the executed part of chunks."""
     errs, mags = [], []
@@ -65,7 +80,8 @@ def offline_mae(policy: GoalPolicy, episodes, annotations, every: int = 10) -> d
             for t in range(tr.start_frame, tr.end_frame, every):
                 obs_t = observation_frames(t, policy.settings.n_obs_steps)  # as in training
                 chunk = policy.predict_chunk(ep.images[obs_t], ep.state[obs_t].astype(np.float32),
-                                             ep.images[tr.end_frame], torch.Generator().manual_seed(t))
+                                             ep.images[tr.end_frame], torch.Generator().manual_seed(t),
+                                             wrist=ep.wrist_images[obs_t] if ep.wrist_images is not None else None)
                 n = min(len(chunk), tr.end_frame - t)
                 errs.append(np.abs(chunk[:n] - ep.actions[t:t + n]).mean(0))
                 mags.append(np.abs(ep.actions[t:t + n]).mean(0))
@@ -95,6 +111,9 @@ def main() -> None:
     p.add_argument("--backbone-stages", type=int, default=4,
                    help="ResNet stages kept in each image encoder (default 4: lerobot's whole ResNet-18; "
                    "3 drops layer4)")
+    p.add_argument("--wrist-camera", action="store_true",
+                   help="also observe robosuite's eye-in-hand camera (Diffusion Policy's robomimic setting): its "
+                        "frames are rendered from the episodes' simulator states at --image-size")
     p.add_argument("--stride", type=int, default=1, help="chunk window stride for --variant real (default 1)")
     p.add_argument("--variant", default="real", choices=["real", "gen", "mix"],
                    help="goal variant to train on (gen/mix: the materialised mixed_dataset; default real)")
@@ -159,10 +178,12 @@ def main() -> None:
     if not args.predictor and not args.evaluate_only:
         settings = PredictorSettings(image_size=args.image_size, crop_ratio=args.crop_ratio,
                                      goal_resolution=args.goal_resolution, backbone_stages=args.backbone_stages,
-                                     n_obs_steps=args.n_obs_steps,
+                                     n_obs_steps=args.n_obs_steps, wrist_camera=args.wrist_camera,
                                      prediction_type=args.prediction_type)
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")
+            if args.wrist_camera:
+                episodes = with_wrist_frames(args.task, episodes, args.image_size)
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
         else:
             from resources import ArtifactStore
@@ -170,6 +191,8 @@ def main() -> None:
 
             store = ArtifactStore(root=args.home) if args.home else ArtifactStore()
             episodes, annotations, edited, stride = load_training_set(store, args.task)
+            if args.wrist_camera:
+                episodes = with_wrist_frames(args.task, episodes, args.image_size)
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
         torch.manual_seed(args.seed)
         policy, pre, post = build_policy(settings, dataset.stats())
@@ -187,7 +210,10 @@ def main() -> None:
     policy.set_sampler(args.sampler, args.sampler_steps)
     for split in ("train", "heldout"):
         eps, anns = _episodes(args.task, args.home, split)
-        report[f"offline_{split}"] = offline_mae(policy, eps[:3], anns[:3])
+        eps, anns = eps[:3], anns[:3]
+        if policy.settings.wrist_camera:
+            eps = with_wrist_frames(args.task, eps, policy.image_size)
+        report[f"offline_{split}"] = offline_mae(policy, eps, anns)
     if args.trials:
         from resources import load_profile
 

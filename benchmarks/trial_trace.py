@@ -18,7 +18,7 @@ import torch
 
 from sweet_pipeline.evaluation.closed_loop import expert_reference, proprioception
 from sweet_pipeline.predictor.modeling_goal_diffusion import GoalPolicy
-from sweet_pipeline.sim.env import make_env
+from sweet_pipeline.sim.env import WRIST_CAMERA, make_env
 from sweet_pipeline.sim.rollout import warm_up
 from sweet_pipeline.tasks import get_task_spec
 
@@ -42,7 +42,8 @@ def main() -> None:
     print(json.dumps({"expert_grasp_eef": reference.keyframe_eef[1].round(3).tolist()}))
     budget = spec.step_budgets(scripted=True)[0]
     for step in range(0, budget, policy.settings.n_action_steps):
-        chunk = policy.predict_chunk(frame[None], proprioception(obs, sim)[None], goal, generator)
+        wrist = sim.render(policy.image_size, WRIST_CAMERA)[None] if policy.settings.wrist_camera else None
+        chunk = policy.predict_chunk(frame[None], proprioception(obs, sim)[None], goal, generator, wrist=wrist)
         for action in chunk:
             obs = sim.step(action)
         frame = sim.render()

@@ -52,6 +52,7 @@ VIDEO_INDEX_FILE = "index.json"
 FILTER_FILE = "filter.json"
 MIXED_INDEX_FILE = "mixed_dataset.json"
 MIXED_GOALS_FILE = "edited_goals.safetensors"
+MIXED_WRIST_FILE = "wrist_frames.safetensors"  # eye-in-hand frames, when the task's predictor observes them
 SNAPSHOTS_DIR = "snapshots"  # trained_predictor: <artifact>/snapshots/step-NNNNNN, lerobot format
 TRIALS_FILE = "trials.json"
 SUCCESS_TABLE_FILE = "success_rates.json"
@@ -215,7 +216,7 @@ def load_json(store: ArtifactStore, name: str, partition: str | None, filename: 
 
 def load_training_set(store: ArtifactStore, task: str):
     """mixed_dataset of a task: (training episodes, their annotations, {(episode_index, step): (n, H, W, 3)
-    kept edited goals}, chunk stride)."""
+    kept edited goals}, chunk stride); the episodes carry their eye-in-hand frames where it rendered them."""
     from safetensors.numpy import load_file
 
     index = load_json(store, MIXED, task, MIXED_INDEX_FILE)
@@ -227,6 +228,11 @@ def load_training_set(store: ArtifactStore, task: str):
     for g in index["edited_goals"]:
         rows.setdefault((g["episode_index"], g["step"]), []).append(g["row"])
     edited = {key: goals[r] for key, r in rows.items()}
+    wrist_path = store.path(MIXED, task) / MIXED_WRIST_FILE
+    if wrist_path.exists():
+        wrist = load_file(str(wrist_path))
+        for e in episodes:
+            e.wrist_images = wrist[str(e.meta["episode_index"])]
     return episodes, [by_index[e.meta["episode_index"]] for e in episodes], edited, index["chunk_stride"]
 
 

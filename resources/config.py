@@ -305,7 +305,8 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "cue_controllability": ("device", "planner_seed"),
     "video_baseline": ("device", "planner_seed", "lpips_weights", "video_latency_plans"),
     "filtered_edits": ("edit_filter",),
-    "mixed_dataset": ("chunk_stride", "edited_goal_sources"),
+    # the predictor settings for wrist_camera and image_size: the eye-in-hand frames it renders
+    "mixed_dataset": ("chunk_stride", "edited_goal_sources", "predictor", "task_predictor"),
     "trained_predictor": ("device", "predictor", "predictor_training", "task_predictor", "task_predictor_training",
                           "predictor_snapshot_steps", "predictor_snapshot_variants"),
     "evaluation_plans": ("device", "image_size", "expert_noise", "eval_seed_base", "eval_trials", "eval_scene_cues",

@@ -429,3 +429,50 @@ def test_a_tiny_pick_and_place_predictor_runs_the_loop(task, tmp_path):
     assert result["task"] == task and result["cues"] == "expert" and result["expert_success"]
     assert len(result["endpoint_sq_errors"]) == 2 and result["steps"] <= sum(budgets)
     assert result["steps"] == sum(budgets) or result["success"]
+
+
+def test_a_wrist_camera_predictor_trains_saves_and_runs_the_loop(lift_sim, lift_episodes, annotations, tmp_path):
+    """wrist_camera: a third image, robosuite's eye-in-hand view rendered from the episodes' states, in
+    training batches, in the saved config, and rendered live in the closed loop; a dataset without
+    those frames is refused naming the episode and the field."""
+    from dataclasses import replace
+
+    from sweet_pipeline.data.schema import EpisodeFormatError
+    from sweet_pipeline.evaluation.closed_loop import run_trial
+    from sweet_pipeline.predictor.configuration_goal_diffusion import WRIST_IMAGE
+    from sweet_pipeline.sim.rollout import render_wrist
+
+    # 64 px and three stages: a 4 x 4 map, where TINY's 32 px leaves the spatial softmax one place to point
+    settings = replace(TINY, wrist_camera=True, image_size=64, backbone_stages=3)
+    episodes = [replace(e) for e in lift_episodes[:2]]
+    with pytest.raises(EpisodeFormatError, match="wrist_images"):
+        GoalChunkDataset(episodes, annotations[:2], settings, stride=8)
+    episodes = [render_wrist(lift_sim, e, 64) for e in episodes]
+    assert episodes[0].wrist_images.shape == (len(episodes[0]), 64, 64, 3)
+    # a different view from agentview's, and it moves with the hand
+    agent = episodes[0].images
+    assert np.abs(episodes[0].wrist_images.astype(int) - agent.astype(int)).mean() > 10
+    assert np.abs(episodes[0].wrist_images[0].astype(int) - episodes[0].wrist_images[-1].astype(int)).mean() > 5
+    data = GoalChunkDataset(episodes, annotations[:2], settings, stride=8)
+    batch = data.sample(np.random.default_rng(0), 4, "real")
+    assert batch[WRIST_IMAGE].shape == batch[CURRENT_IMAGE].shape == (4, 1, 3, 64, 64)
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(settings, data.stats())
+    assert len(policy.diffusion.rgb_encoder) == 3
+    train_predictor(policy, pre, data, "real", PredictorTrainConfig(steps=2, batch_size=4), tmp_path / "ckpt",
+                    progress=False)
+    save_predictor(tmp_path / "p", policy, pre, post, settings)
+    loaded = GoalPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.settings.wrist_camera
+    ep = episodes[0]
+    with pytest.raises(ValueError, match="wrist="):
+        loaded.predict_chunk(ep.images[:1], ep.state[:1], ep.images[30])
+    # the third encoder (lerobot's image_features order) sees the wrist frame it is given
+    seen = []
+    loaded.policy.diffusion.rgb_encoder[2].register_forward_hook(lambda m, inputs, out: seen.append(out))
+    for t in (0, -1):
+        chunk = loaded.predict_chunk(ep.images[:1], ep.state[:1], ep.images[30], torch.Generator().manual_seed(1),
+                                     wrist=ep.wrist_images[t:][:1])
+    assert chunk.shape == (TINY.n_action_steps, 7) and len(seen) == 2 and not torch.allclose(seen[0], seen[1])
+    result = run_trial(lift_sim, loaded, seed=900_001, target="real")
+    assert result.steps == sum(lift_sim.spec.subgoal_step_budgets) or result.success

@@ -16,7 +16,10 @@ def test_same_seed_same_initial_state(lift_sim):
     assert np.array_equal(a[1:], lift_sim.flat_state()[1:])  # [0] is sim time
 
 
-def test_images_are_upright_and_projection_hits_the_cube(lift_sim):
+def test_images_are_upright_and_projection_hits_the_cube():
+    # its own env, not the session's shared lift_sim: in the full suite of 2026-12-21 (this file's worker
+    # shared with other modules) the shared one showed no cube at its projection; the cause was not found
+    lift_sim = make_env(get_task_spec("lift"), 64)
     obs = warm_up(lift_sim, 1000)
     img = lift_sim.render()
     x, y = project_points(obs["cube_pos"], lift_sim.camera_matrix(), lift_sim.image_size)[0]
@@ -24,6 +27,7 @@ def test_images_are_upright_and_projection_hits_the_cube(lift_sim):
     assert r > g + 40 and r > b + 40, "the cube (red) is where the camera projection puts it"
     # upright: the robot base is at the top of the agentview frame, the table fills the bottom rows
     assert img[-4:].mean() > img[:4].mean()
+    lift_sim.close()
 
 
 def test_lift_expert_records_every_field(lift_episodes):

@@ -55,6 +55,9 @@ class Episode:
     # action dimension need not be the gripper), and (T, P) proprioception as recorded
     gripper_signal: np.ndarray | None = None
     proprio: np.ndarray | None = None
+    # (T, H, W, 3) uint8, robosuite's eye-in-hand view, upright: rendered from sim_states when a predictor
+    # observes it (not stored with the dataset)
+    wrist_images: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])

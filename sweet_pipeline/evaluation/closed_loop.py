@@ -30,7 +30,7 @@ import torch
 from sweet_pipeline.keyframes.annotate import EpisodeAnnotation, annotate_from_phases
 from sweet_pipeline.planner.arrow_providers import from_annotation, from_scene, language_only
 from sweet_pipeline.planner.base import ArrowCue, PlanStep, edit, plan
-from sweet_pipeline.sim.env import SimEnv, project_points
+from sweet_pipeline.sim.env import WRIST_CAMERA, SimEnv, project_points
 from sweet_pipeline.sim.rollout import observation_arrays, run_expert, scene_gripper_points, warm_up
 
 TARGET_TYPES = ("generated", "real")
@@ -174,6 +174,9 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
     writer = _Video(video, sim.image_size) if video else None
     n_exec = policy.settings.n_action_steps
     n_obs = policy.settings.n_obs_steps
+    # the eye-in-hand view is rendered at the predictor's own side, and only when it observes one
+    wrist_view = ((lambda: sim.render(policy.settings.image_size, WRIST_CAMERA))
+                  if policy.settings.wrist_camera else None)
     success, success_step, errors, total = False, None, [], 0
     budgets = spec.step_budgets(scripted=initial_state is None)
     last = len(budgets) - 1
@@ -187,9 +190,11 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
             plan_seconds += time.perf_counter() - t0
         used_goals.append(goal)
         history_f, history_s = [frame] * n_obs, [proprioception(obs, sim)] * n_obs
+        history_w = [wrist_view()] * n_obs if wrist_view else None
         t = 0
         while t < budget and not success:
-            chunk = policy.predict_chunk(np.stack(history_f[-n_obs:]), np.stack(history_s[-n_obs:]), goal, gen)
+            chunk = policy.predict_chunk(np.stack(history_f[-n_obs:]), np.stack(history_s[-n_obs:]), goal, gen,
+                                         wrist=np.stack(history_w[-n_obs:]) if history_w else None)
             executed = chunk[: min(n_exec, budget - t)]
             for i, action in enumerate(executed):
                 obs = sim.step(action)
@@ -202,6 +207,8 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
                         writer.add(frame, goal, f"subgoal {m + 1}/{last + 1}")
                     history_f.append(frame)
                     history_s.append(proprioception(obs, sim))
+                    if history_w is not None:
+                        history_w.append(wrist_view())
                 if m == last and sim.success():
                     success, success_step = True, total
                     break

@@ -11,6 +11,7 @@ from sweet_pipeline.settings import check_settings, setting
 
 CURRENT_IMAGE = "observation.images.agentview"
 GOAL_IMAGE = "observation.images.goal"
+WRIST_IMAGE = "observation.images.wrist"  # the eye-in-hand view, when the predictor observes it
 STATE = "observation.state"
 ACTION = "action"
 VARIANTS = ("real", "gen", "mix")  # which goal keyframes the predictor trains on
@@ -28,6 +29,10 @@ class PredictorSettings:
     # are and look like real keyframes, so one goal encoder can read both.
     goal_resolution: int = setting(0, "low-pass goal keyframes to this side (area-downsampled, then bilinear "
                                    "back to image_size) before the goal encoder; 0 = full detail", ge=0)
+    # Diffusion Policy's robomimic setting: agentview and eye-in-hand. From agentview alone a Can grasp
+    # closed 4-6 cm short along the camera's depth axis (docs/BENCHMARKS.md, sixteenth session).
+    wrist_camera: bool = setting(False, "also observe robosuite's eye-in-hand camera (its own encoder, same "
+                                 "side): frames rendered from the episodes' simulator states")
     vision_backbone: str = setting("resnet18", "torchvision backbone of each image encoder (from scratch)")
     # At 64 px ResNet-18's last stage sees a 2 x 2 map: the spatial softmax then has four places to put a
     # keypoint, and that stage costs ~40 % of a training step at ~8 GFLOP/s (docs/BENCHMARKS.md).
@@ -89,16 +94,17 @@ class PredictorTrainConfig:
 
 
 def make_diffusion_config(settings: PredictorSettings, device: str = "cpu"):
-    """A lerobot ``DiffusionConfig`` for current frame + goal keyframe + proprioception -> actions."""
+    """A lerobot ``DiffusionConfig`` for current frame + goal keyframe (+ eye-in-hand frame) +
+    proprioception -> actions."""
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
     s = settings
     image = PolicyFeature(type=FeatureType.VISUAL, shape=(3, s.image_size, s.image_size))
     crop = int(s.image_size * s.crop_ratio)
+    images = {CURRENT_IMAGE: image, GOAL_IMAGE: image, **({WRIST_IMAGE: image} if s.wrist_camera else {})}
     return DiffusionConfig(
-        input_features={CURRENT_IMAGE: image, GOAL_IMAGE: image,
-                        STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_NAMES),))},
+        input_features={**images, STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_NAMES),))},
         output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
         n_obs_steps=s.n_obs_steps,
         horizon=s.horizon,

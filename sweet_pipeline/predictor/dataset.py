@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.data.schema import Episode, EpisodeFormatError
 from sweet_pipeline.keyframes.annotate import EpisodeAnnotation
 from sweet_pipeline.predictor.configuration_goal_diffusion import (
     ACTION,
@@ -31,6 +31,7 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import (
     GOAL_IMAGE,
     STATE,
     VARIANTS,
+    WRIST_IMAGE,
     PredictorSettings,
 )
 
@@ -54,6 +55,17 @@ def to_policy_goals(goals: np.ndarray, settings: PredictorSettings) -> np.ndarra
         return goals
     return np.stack([cv2.resize(cv2.resize(g, (r, r), interpolation=cv2.INTER_AREA), (size, size),
                                 interpolation=cv2.INTER_LINEAR) for g in goals])
+
+
+def wrist_frames(episode: Episode) -> np.ndarray:
+    """The episode's eye-in-hand frames, or an error naming the episode: they are rendered from its
+    simulator states (``sweet_pipeline.sim.rollout.render_wrist``) before a wrist-camera predictor trains."""
+    if episode.wrist_images is None or len(episode.wrist_images) != len(episode):
+        have = "none" if episode.wrist_images is None else f"{len(episode.wrist_images)} for {len(episode)} steps"
+        raise EpisodeFormatError(episode.source, episode.meta.get("episode_index", "-"), "wrist_images",
+                                 f"a wrist-camera predictor needs one eye-in-hand frame a step ({have}); "
+                                 "render them from the episode's sim_states first")
+    return episode.wrist_images
 
 
 def images_to_tensor(images: np.ndarray) -> torch.Tensor:
@@ -101,6 +113,8 @@ class GoalChunkDataset:
         self.settings = settings
         size = settings.image_size
         self.frames = [to_policy_images(e.images, size) for e in episodes]
+        self.wrist_frames = ([to_policy_images(wrist_frames(e), size) for e in episodes]
+                             if settings.wrist_camera else None)
         self.states = [e.state.astype(np.float32) for e in episodes]
         self.actions = [e.actions.astype(np.float32) for e in episodes]
         self.episode_indices = [a.episode_index for a in annotations]
@@ -136,8 +150,11 @@ class GoalChunkDataset:
             goal = goals[int(rng.integers(len(goals))) if rng is not None and len(goals) > 1 else 0]
         else:
             goal = self.real_goal[(c.episode, c.step)]
-        return {CURRENT_IMAGE: self.frames[c.episode][obs_t], GOAL_IMAGE: np.repeat(goal[None], len(obs_t), 0),
+        item = {CURRENT_IMAGE: self.frames[c.episode][obs_t], GOAL_IMAGE: np.repeat(goal[None], len(obs_t), 0),
                 STATE: self.states[c.episode][obs_t], ACTION: self.actions[c.episode][act_t], "action_is_pad": pad}
+        if self.wrist_frames is not None:
+            item[WRIST_IMAGE] = self.wrist_frames[c.episode][obs_t]
+        return item
 
     def sample(self, rng: np.random.Generator, batch_size: int, variant: str) -> dict[str, torch.Tensor]:
         """A training batch (unnormalised; images in [0, 1]) for one goal variant."""
@@ -154,13 +171,16 @@ class GoalChunkDataset:
             raise ValueError(f"variant {variant!r}: no chunk has an edited goal that passed the filter")
         items = [self.item(int(i), e, rng) for i, e in zip(ids, edited)]
         batch = {k: np.stack([it[k] for it in items]) for k in items[0]}
-        return {
+        out = {
             CURRENT_IMAGE: images_to_tensor(batch[CURRENT_IMAGE]),
             GOAL_IMAGE: images_to_tensor(batch[GOAL_IMAGE]),
             STATE: torch.from_numpy(batch[STATE]),
             ACTION: torch.from_numpy(batch[ACTION]),
             "action_is_pad": torch.from_numpy(batch["action_is_pad"]),
         }
+        if WRIST_IMAGE in batch:
+            out[WRIST_IMAGE] = images_to_tensor(batch[WRIST_IMAGE])
+        return out
 
     def stats(self) -> dict[str, dict[str, torch.Tensor]]:
         """Normalisation statistics in lerobot's layout (images: per-channel mean/std in [0, 1])."""
@@ -176,5 +196,8 @@ class GoalChunkDataset:
 
         frames = np.concatenate(self.frames)
         goals = np.concatenate([np.stack(list(self.real_goal.values()))] + list(self.edited_goal.values()))
-        return {CURRENT_IMAGE: image_stats(frames), GOAL_IMAGE: image_stats(goals),
-                STATE: vector_stats(np.concatenate(self.states)), ACTION: vector_stats(np.concatenate(self.actions))}
+        stats = {CURRENT_IMAGE: image_stats(frames), GOAL_IMAGE: image_stats(goals),
+                 STATE: vector_stats(np.concatenate(self.states)), ACTION: vector_stats(np.concatenate(self.actions))}
+        if self.wrist_frames is not None:
+            stats[WRIST_IMAGE] = image_stats(np.concatenate(self.wrist_frames))
+        return stats

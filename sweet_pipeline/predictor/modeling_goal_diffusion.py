@@ -20,6 +20,7 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import (
     CURRENT_IMAGE,
     GOAL_IMAGE,
     STATE,
+    WRIST_IMAGE,
     PredictorSettings,
     PredictorTrainConfig,
     make_diffusion_config,
@@ -270,16 +271,21 @@ class GoalPolicy:
 
     @torch.no_grad()
     def predict_chunk(self, frames: np.ndarray, states: np.ndarray, goal: np.ndarray,
-                      generator: torch.Generator | None = None) -> np.ndarray:
-        """frames (n_obs, H, W, 3) uint8 oldest first, states (n_obs, 9), goal (H, W, 3) uint8 ->
-        (n_action_steps, 7) actions to execute now."""
+                      generator: torch.Generator | None = None, wrist: np.ndarray | None = None) -> np.ndarray:
+        """frames (n_obs, H, W, 3) uint8 oldest first, states (n_obs, 9), goal (H, W, 3) uint8, and for a
+        wrist-camera predictor its eye-in-hand frames ``wrist`` (n_obs, h, w, 3) -> (n_action_steps, 7)
+        actions to execute now."""
         from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 
         s = self.settings
         cur = images_to_tensor(to_policy_images(frames, s.image_size))[None]
         goal_t = images_to_tensor(to_policy_goals(goal[None], s))[None].expand_as(cur)
-        batch = self.pre({CURRENT_IMAGE: cur, GOAL_IMAGE: goal_t,
-                          STATE: torch.as_tensor(np.asarray(states, np.float32))[None]})
+        inputs = {CURRENT_IMAGE: cur, GOAL_IMAGE: goal_t, STATE: torch.as_tensor(np.asarray(states, np.float32))[None]}
+        if s.wrist_camera:
+            if wrist is None:
+                raise ValueError("this predictor observes the wrist camera: pass its frames as wrist=")
+            inputs[WRIST_IMAGE] = images_to_tensor(to_policy_images(wrist, s.image_size))[None]
+        batch = self.pre(inputs)
         model_in = {OBS_STATE: batch[STATE],
                     OBS_IMAGES: torch.stack([batch[k] for k in self.policy.config.image_features], dim=-4)}
         noise = None

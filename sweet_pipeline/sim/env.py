@@ -17,6 +17,9 @@ import numpy as np
 from sweet_pipeline.tasks import TaskSpec
 
 CAMERA_NAME = "agentview"
+# robosuite's camera on the Panda's hand: Diffusion Policy's second view on robomimic; the predictor may
+# observe it (``PredictorSettings.wrist_camera``), the planner never edits it
+WRIST_CAMERA = "robot0_eye_in_hand"
 
 # EGL with Mesa's llvmpipe works headless; respect a user's choice (osmesa) if already set.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -110,20 +113,20 @@ class SimEnv:
         finally:
             model.mat_rgba[:], model.light_diffuse[:], model.light_specular[:] = saved
 
-    def render(self, size: int | None = None) -> np.ndarray:
-        """Agentview RGB (H, W, 3) uint8, upright."""
+    def render(self, size: int | None = None, camera: str = CAMERA_NAME) -> np.ndarray:
+        """RGB (H, W, 3) uint8 of ``camera`` (default agentview), upright."""
         s = size or self.image_size
         # several envs in one process each own a GL context; draw into ours
         self.env.sim._render_context_offscreen.gl_ctx.make_current()
-        img = self.env.sim.render(camera_name=CAMERA_NAME, width=s, height=s)
+        img = self.env.sim.render(camera_name=camera, width=s, height=s)
         return np.ascontiguousarray(img[::-1])
 
-    def render_states(self, states: np.ndarray, size: int | None = None) -> np.ndarray:
+    def render_states(self, states: np.ndarray, size: int | None = None, camera: str = CAMERA_NAME) -> np.ndarray:
         """Re-render a sequence of flattened sim states; returns (T, H, W, 3) uint8."""
         frames = []
         for state in states:
             self.set_flat_state(state)
-            frames.append(self.render(size))
+            frames.append(self.render(size, camera))
         return np.stack(frames)
 
     # ---- camera --------------------------------------------------------------------------

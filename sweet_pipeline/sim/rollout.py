@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from sweet_pipeline.data.schema import Episode
-from sweet_pipeline.sim.env import SimEnv, project_points
+from sweet_pipeline.sim.env import WRIST_CAMERA, SimEnv, project_points
 from sweet_pipeline.sim.experts import make_expert
 
 WARMUP_STEPS = 10  # zero-action steps after reset, as in the authors' evaluation
@@ -72,6 +72,13 @@ def run_expert(sim: SimEnv, seed: int, noise_std: float = 0.08) -> tuple[Episode
 def render_episode(sim: SimEnv, episode: Episode, size: int | None = None) -> Episode:
     """Fill ``episode.images`` by re-rendering its recorded states (the only frames we pay for)."""
     episode.images = sim.render_states(episode.sim_states, size)
+    return episode
+
+
+def render_wrist(sim: SimEnv, episode: Episode, size: int) -> Episode:
+    """Fill ``episode.wrist_images`` with the eye-in-hand view of its recorded states, at ``size``."""
+    episode.wrist_images = sim.render_states(episode.require("sim_states", "rendering the wrist camera"), size,
+                                             WRIST_CAMERA)
     return episode
 
 
