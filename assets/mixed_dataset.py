@@ -35,25 +35,6 @@ from sweet_pipeline.predictor.dataset import interval_chunks
 CODE_VERSION = "mixed-2"
 
 
-def _render_wrist(context: AssetExecutionContext, task: str, episodes, size: int) -> dict[str, np.ndarray]:
-    """{episode_index: (T, size, size, 3)} eye-in-hand frames re-rendered from the episodes' simulator states
-    (with_images=False episodes: their states only), logging a count every tenth episode."""
-    from sweet_pipeline.sim.env import make_env
-    from sweet_pipeline.sim.rollout import render_wrist
-    from sweet_pipeline.tasks import get_task_spec
-
-    sim = make_env(get_task_spec(task), size)
-    frames = {}
-    try:
-        for n, episode in enumerate(episodes, 1):
-            frames[str(episode.meta["episode_index"])] = render_wrist(sim, episode, size).wrist_images
-            if n % 10 == 0 or n == len(episodes):
-                context.log.info(f"{task}: wrist frames of {n}/{len(episodes)} training episodes rendered")
-    finally:
-        sim.close()
-    return frames
-
-
 @asset(
     name=MIXED, partitions_def=task_partitions, deps=[FILTERED, EDITS, EPISODES, ANNOTATIONS, ARROWS],
     code_version=CODE_VERSION, group_name="predictor", kinds={"lerobot"},
@@ -109,8 +90,11 @@ def mixed_dataset(context: AssetExecutionContext, sweet_config: SweetConfig, sto
         predictor = sweet_config.predictor_for(task)
         wrist_meta = {}
         if predictor.wrist_camera:
-            wrist = _render_wrist(context, task, [e for e in episodes if e.meta["episode_index"] in train_ids],
-                                  predictor.image_size)
+            from sweet_pipeline.sim.rollout import render_wrist_views
+
+            rendered = render_wrist_views(task, [e for e in episodes if e.meta["episode_index"] in train_ids],
+                                          predictor.image_size, log=context.log.info, progress=False)
+            wrist = {str(e.meta["episode_index"]): e.wrist_images for e in rendered}
             save_file(wrist, str(tmp / MIXED_WRIST_FILE))
             strip = [wrist[k][len(wrist[k]) * i // 5] for k in list(wrist)[:1] for i in range(5)]
             preview |= preview_metadata(keyframe_strip(strip, [f"wrist t{i}/5" for i in range(5)]),

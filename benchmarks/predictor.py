@@ -47,6 +47,7 @@ from sweet_pipeline.predictor.modeling_goal_diffusion import (
     save_predictor,
     train_predictor,
 )
+from sweet_pipeline.sim.rollout import render_wrist_views
 
 
 def _episodes(task: str, home: str | None, split: str):
@@ -55,21 +56,6 @@ def _episodes(task: str, home: str | None, split: str):
     by_index = {a.episode_index: a for a in annotations}
     episodes = [e for e in episodes if e.meta["split"] == split]
     return episodes, [by_index[e.meta["episode_index"]] for e in episodes]
-
-
-def with_wrist_frames(task: str, episodes, size: int):
-    """The episodes with their eye-in-hand frames rendered at ``size`` from their simulator states."""
-    from tqdm import tqdm
-
-    from sweet_pipeline.sim.env import make_env
-    from sweet_pipeline.sim.rollout import render_wrist
-    from sweet_pipeline.tasks import get_task_spec
-
-    sim = make_env(get_task_spec(task), size)
-    try:
-        return [render_wrist(sim, e, size) for e in tqdm(episodes, desc=f"wrist frames ({task})")]
-    finally:
-        sim.close()
 
 
 def offline_mae(policy: GoalPolicy, episodes, annotations, every: int = 10) -> dict:
@@ -183,7 +169,7 @@ def main() -> None:
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")
             if args.wrist_camera:
-                episodes = with_wrist_frames(args.task, episodes, args.image_size)
+                episodes = render_wrist_views(args.task, episodes, args.image_size)
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=args.stride)
         else:
             from resources import ArtifactStore
@@ -192,7 +178,7 @@ def main() -> None:
             store = ArtifactStore(root=args.home) if args.home else ArtifactStore()
             episodes, annotations, edited, stride = load_training_set(store, args.task)
             if args.wrist_camera:
-                episodes = with_wrist_frames(args.task, episodes, args.image_size)
+                episodes = render_wrist_views(args.task, episodes, args.image_size)
             dataset = GoalChunkDataset(episodes, annotations, settings, stride=stride, edited_goals=edited)
         torch.manual_seed(args.seed)
         policy, pre, post = build_policy(settings, dataset.stats())
@@ -212,7 +198,7 @@ def main() -> None:
         eps, anns = _episodes(args.task, args.home, split)
         eps, anns = eps[:3], anns[:3]
         if policy.settings.wrist_camera:
-            eps = with_wrist_frames(args.task, eps, policy.image_size)
+            eps = render_wrist_views(args.task, eps, policy.image_size)
         report[f"offline_{split}"] = offline_mae(policy, eps, anns)
     if args.trials:
         from resources import load_profile

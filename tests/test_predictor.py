@@ -440,14 +440,16 @@ def test_a_wrist_camera_predictor_trains_saves_and_runs_the_loop(lift_sim, lift_
     from sweet_pipeline.data.schema import EpisodeFormatError
     from sweet_pipeline.evaluation.closed_loop import run_trial
     from sweet_pipeline.predictor.configuration_goal_diffusion import WRIST_IMAGE
-    from sweet_pipeline.sim.rollout import render_wrist
+    from sweet_pipeline.sim.rollout import render_wrist_views
 
     # 64 px and three stages: a 4 x 4 map, where TINY's 32 px leaves the spatial softmax one place to point
     settings = replace(TINY, wrist_camera=True, image_size=64, backbone_stages=3)
     episodes = [replace(e) for e in lift_episodes[:2]]
     with pytest.raises(EpisodeFormatError, match="wrist_images"):
         GoalChunkDataset(episodes, annotations[:2], settings, stride=8)
-    episodes = [render_wrist(lift_sim, e, 64) for e in episodes]
+    logged = []
+    episodes = render_wrist_views("lift", episodes, 64, log=logged.append, progress=False)
+    assert logged == ["lift: wrist frames of 2/2 episodes rendered"]
     assert episodes[0].wrist_images.shape == (len(episodes[0]), 64, 64, 3)
     # a different view from agentview's, and it moves with the hand
     agent = episodes[0].images

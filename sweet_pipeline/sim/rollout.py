@@ -82,6 +82,25 @@ def render_wrist(sim: SimEnv, episode: Episode, size: int) -> Episode:
     return episode
 
 
+def render_wrist_views(task: str, episodes: list[Episode], size: int, log=None, progress: bool = True) -> list[Episode]:
+    """``render_wrist`` for every episode of ``task`` in one env of its own, with a progress bar and, given
+    ``log``, a count every tenth episode."""
+    from tqdm import tqdm
+
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.tasks import get_task_spec
+
+    sim = make_env(get_task_spec(task), size)
+    try:
+        for n, episode in enumerate(tqdm(episodes, desc=f"wrist frames ({task})", disable=not progress), 1):
+            render_wrist(sim, episode, size)
+            if log and (n % 10 == 0 or n == len(episodes)):
+                log(f"{task}: wrist frames of {n}/{len(episodes)} episodes rendered")
+    finally:
+        sim.close()
+    return episodes
+
+
 def scene_gripper_points(sim: SimEnv, obs: dict) -> list[tuple[float, float]]:
     """Normalised image points of the gripper now and at each keyframe, from the scene's poses (the
     task geometry of its scripted expert, which is not run): the user-specified cue mode in simulation."""
