@@ -1,5 +1,6 @@
 """The main job: materialise the whole asset graph for every task partition, in process, into the
-instance at $DAGSTER_HOME (so `dagster dev` shows the runs, lineage and metadata afterwards).
+instance at $DAGSTER_HOME (default $SWEET_HOME/dagster, created with the shipped pool limits), so
+`dagster dev` shows the runs, lineage and metadata afterwards.
 
     python -m assets.main [--tasks lift,can,square]
 """
@@ -29,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated asset names: run only these of the chosen stages' assets (default: "
                         "all); the data workers use it to run a task's episodes and its task-state probe as two units")
     args = parser.parse_args(argv)
+    default_dagster_home()
     from assets.definitions import defs
 
     config = (defs.resources or {}).get("sweet_config")
@@ -37,6 +39,25 @@ def main(argv: list[str] | None = None) -> int:
                       torch_threads=getattr(config, "torch_threads", 2),
                       only=set(args.assets.split(",")) if args.assets else None)
     return 0 if ok else 1
+
+
+def default_dagster_home() -> None:
+    """With $DAGSTER_HOME unset, use the README's default, $SWEET_HOME/dagster, and give a new one the
+    shipped pool limits as `make instance` does (Dagster itself would refuse to start)."""
+    import shutil
+    from pathlib import Path
+
+    from resources import pools
+    from sweet_pipeline.paths import sweet_home
+
+    if os.environ.get("DAGSTER_HOME"):
+        return
+    home = (sweet_home() / "dagster").resolve()
+    home.mkdir(parents=True, exist_ok=True)
+    os.environ["DAGSTER_HOME"] = str(home)  # the data workers this process starts inherit it
+    if not (home / "dagster.yaml").exists():
+        shutil.copy(Path(__file__).resolve().parents[1] / "resources" / "dagster.yaml", home / "dagster.yaml")
+        pools.main([])
 
 
 # stage -> its jobs, run in this order (a job holds assets of one partitioning: the evaluation's plans are per

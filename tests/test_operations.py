@@ -50,6 +50,24 @@ def test_a_new_instance_gets_the_simulation_pool_the_profile_needs(tmp_path):
         assert instance.event_log_storage.get_concurrency_info(TRAINING_POOL).limit == 1
 
 
+def test_the_main_job_without_dagster_home_makes_the_readme_default(tmp_path):
+    """`python -m assets.main` with $DAGSTER_HOME unset uses $SWEET_HOME/dagster, with the shipped
+    instance file and the profile's simulation pool, instead of Dagster's refusal to start."""
+    env = {k: v for k, v in os.environ.items() if k != "DAGSTER_HOME"}
+    env |= {"SWEET_HOME": str(tmp_path / "store"), "SWEET_PROFILE": "cpu"}
+    code = ("import os; from assets.main import default_dagster_home; default_dagster_home(); "
+            "print(os.environ['DAGSTER_HOME'])")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    home = tmp_path / "store" / "dagster"
+    assert done.stdout.strip().splitlines()[-1] == str(home.resolve())
+    assert (home / "dagster.yaml").read_text() == SHIPPED_INSTANCE.read_text()
+    from dagster import DagsterInstance
+
+    with DagsterInstance.from_config(str(home)) as instance:
+        assert instance.event_log_storage.get_concurrency_info(SIMULATION_POOL).slot_count == 2
+
+
 def test_the_weekly_schedule_launches_the_retraining_job():
     defs = build_definitions("tiny", "/tmp/unused-home")
     schedule = defs.resolve_schedule_def("weekly_retraining")

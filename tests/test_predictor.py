@@ -229,6 +229,48 @@ def test_a_cut_backbone_has_a_finer_map_and_round_trips(dataset, tmp_path, lift_
         replace(TINY, backbone_stages=3, vision_backbone="efficientnet_b0")
 
 
+def test_an_early_fused_goal_encoder_trains_round_trips_and_reads_the_goal(dataset, tmp_path, lift_episodes):
+    """goal_fusion = "early": one ResNet over the 6-channel stack of frame and goal (with the cut
+    backbone), a conditioning as wide as two encoders', fewer weights, strict save/load, and a chunk
+    that changes with the goal."""
+    from dataclasses import replace
+
+    from sweet_pipeline.predictor.early_fusion import EarlyFusionDiffusionModel
+
+    fused = replace(TINY, goal_fusion="early", backbone_stages=3)
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(fused, dataset.stats())
+    assert isinstance(policy.diffusion, EarlyFusionDiffusionModel)
+    (encoder,) = policy.diffusion.rgb_encoder
+    assert encoder.backbone[0].in_channels == 6 and encoder.pool._out_c == 2 * TINY.spatial_softmax_num_keypoints
+    assert encoder.feature_dim == 4 * TINY.spatial_softmax_num_keypoints
+    separate, _, _ = build_policy(replace(TINY, backbone_stages=3), dataset.stats())
+    assert sum(p.numel() for p in policy.parameters()) < sum(p.numel() for p in separate.parameters())
+    cfg = PredictorTrainConfig(steps=3, batch_size=4, lr=1e-3, checkpoint_every=3)
+    out = train_predictor(policy, pre, dataset, "real", cfg, tmp_path / "ckpt", progress=False)
+    assert np.isfinite(out["losses"]).all()
+    save_predictor(tmp_path / "fused", policy, pre, post, fused)
+    loaded = GoalPolicy.from_pretrained(tmp_path / "fused")
+    assert loaded.settings.goal_fusion == "early"
+    ep = lift_episodes[0]
+    chunk = lambda p, goal: p.predict_chunk(ep.images[:1], ep.state[:1], goal,  # noqa: E731
+                                            generator=torch.Generator().manual_seed(1))
+    a = chunk(GoalPolicy(policy, pre, post, fused), ep.images[30])
+    assert np.allclose(a, chunk(loaded, ep.images[30]), atol=1e-5)
+    assert not np.allclose(a, chunk(loaded, np.zeros_like(ep.images[30])), atol=1e-4)
+    # fused weights under settings that say separate encoders are refused, not half loaded
+    import json
+
+    from sweet_pipeline.errors import InputError
+
+    settings_file = tmp_path / "fused" / "sweet_predictor.json"
+    raw = json.loads(settings_file.read_text())
+    raw["settings"]["goal_fusion"] = "separate"
+    settings_file.write_text(json.dumps(raw))
+    with pytest.raises(InputError, match=r"(?s)do not fit"):
+        GoalPolicy.from_pretrained(tmp_path / "fused")
+
+
 def test_one_closed_loop_trial(dataset, lift_sim, tmp_path):
     import cv2
 

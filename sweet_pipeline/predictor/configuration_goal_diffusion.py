@@ -1,6 +1,7 @@
 """Configuration of the goal-conditioned action predictor: LeRobot's DiffusionConfig with the goal
 keyframe as a second image feature encoded by its own ResNet (``use_separate_rgb_encoder_per_camera``),
-so the current frame and the goal are encoded independently and concatenated, as in the paper."""
+so the current frame and the goal are encoded independently and concatenated, as in the paper; or, with
+``goal_fusion = "early"``, both through one ResNet stacked on channels (``early_fusion.py``)."""
 
 from __future__ import annotations
 
@@ -33,6 +34,12 @@ class PredictorSettings:
     # closed 4-6 cm short along the camera's depth axis (docs/BENCHMARKS.md, sixteenth session).
     wrist_camera: bool = setting(False, "also observe robosuite's eye-in-hand camera (its own encoder, same "
                                  "side): frames rendered from the episodes' simulator states")
+    # Two ResNets were most of a CPU training step (docs/BENCHMARKS.md); stacked, the first convolution
+    # sees where frame and goal differ (sweet_pipeline/predictor/early_fusion.py)
+    goal_fusion: str = setting("separate", "how the goal keyframe meets the current frame: separate (one "
+                               "ResNet each, features concatenated: the paper's) or early (one ResNet over "
+                               "their 6-channel stack, twice the keypoints: half the encoder cost)",
+                               choices=("separate", "early"))
     vision_backbone: str = setting("resnet18", "torchvision backbone of each image encoder (from scratch)")
     # At 64 px ResNet-18's last stage sees a 2 x 2 map: the spatial softmax then has four places to put a
     # keypoint, and that stage costs ~40 % of a training step at ~8 GFLOP/s (docs/BENCHMARKS.md).

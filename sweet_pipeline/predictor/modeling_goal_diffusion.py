@@ -44,14 +44,30 @@ def build_policy(settings: PredictorSettings, stats: dict[str, dict[str, torch.T
     # blow a small deviation at test time up to a large input
     config.normalization_mapping = {**config.normalization_mapping, "STATE": NormalizationMode.MEAN_STD}
     policy = DiffusionPolicy(config)
-    cut_backbone(policy, settings)
+    adapt_encoders(policy, settings)
     pre, post = make_diffusion_pre_post_processors(config, dataset_stats=stats)
     return policy.to(device), pre, post
 
 
+def _encoder_side(policy, settings: PredictorSettings) -> tuple[int, int]:
+    # the side lerobot's own dry run sizes the pool at: resize, then crop
+    return tuple(policy.config.crop_shape or policy.config.resize_shape or (settings.image_size,) * 2)
+
+
+def adapt_encoders(policy, settings: PredictorSettings) -> None:
+    """The settings' changes to lerobot's image encoders, made the same way when a policy is built and
+    when a saved one is loaded (before its weights go in): early goal fusion, then the backbone cut."""
+    if settings.goal_fusion == "early":
+        from sweet_pipeline.predictor.early_fusion import EarlyFusionDiffusionModel
+
+        policy.diffusion = EarlyFusionDiffusionModel(policy.config, _encoder_side(policy, settings))
+    cut_backbone(policy, settings)
+
+
 def cut_backbone(policy, settings: PredictorSettings) -> None:
     """Keep the first ``settings.backbone_stages`` residual stages of each image encoder's ResNet and
-    size its spatial softmax to the finer map that stage leaves; nothing happens at 4 (lerobot's own).
+    size its spatial softmax (same keypoints) to the finer map that stage leaves; nothing happens at 4
+    (lerobot's own).
 
     lerobot's encoder is conv1 .. maxpool followed by layer1 .. layer4 (``children()[:-2]`` of the
     torchvision model), so the cut drops the last ``4 - backbone_stages`` modules."""
@@ -61,13 +77,14 @@ def cut_backbone(policy, settings: PredictorSettings) -> None:
     drop = 4 - settings.backbone_stages
     if drop == 0:
         return
-    # the side lerobot's own dry run sizes the pool at: resize, then crop
-    side = policy.config.crop_shape or policy.config.resize_shape or (settings.image_size,) * 2
+    side = _encoder_side(policy, settings)
     encoders = policy.diffusion.rgb_encoder
     for encoder in encoders if isinstance(encoders, torch.nn.ModuleList) else [encoders]:
         encoder.backbone = encoder.backbone[:-drop]
-        feature_map = get_output_shape(encoder.backbone, (1, 3, *side))[1:]
-        encoder.pool = SpatialSoftmax(feature_map, num_kp=settings.spatial_softmax_num_keypoints)
+        # an early-fused encoder reads 6 channels and has twice the keypoints
+        channels = encoder.backbone[0].in_channels
+        feature_map = get_output_shape(encoder.backbone, (1, channels, *side))[1:]
+        encoder.pool = SpatialSoftmax(feature_map, num_kp=encoder.pool._out_c)
 
 
 def _make_ema(params: dict[str, torch.nn.Parameter], cfg: PredictorTrainConfig, checkpoint: Path, start: int):
@@ -223,11 +240,11 @@ class GoalPolicy:
                 raise FileNotFoundError(f"{directory}: not a saved predictor (missing {name})")
         settings = read_settings(directory / SETTINGS_FILE)
         with reading(directory / "config.json", "lerobot DiffusionPolicy config + weights"):
-            # lerobot's from_pretrained, step by step, so the encoders are cut (when the settings say so)
+            # lerobot's from_pretrained, step by step, so the encoders are fused and cut (as the settings say)
             # before the weights go in; strict, so weights of another shape are an error, not half a model
             config = PreTrainedConfig.from_pretrained(str(directory), local_files_only=True)
             policy = DiffusionPolicy(config)
-            cut_backbone(policy, settings)
+            adapt_encoders(policy, settings)
             weights = directory / "model.safetensors"
             try:
                 policy = DiffusionPolicy._load_as_safetensor(policy, str(weights), config.device, strict=True)
