@@ -63,7 +63,8 @@ def mixed_dataset(context: AssetExecutionContext, sweet_config: SweetConfig, sto
     train_ids = {e.meta["episode_index"] for e in episodes if e.meta["split"] == "train"}
     train_annotations = [a for a in annotations if a.episode_index in train_ids]
     kept = [v for v in verdicts if v["passed"]]
-    chunks = interval_chunks(train_annotations, sweet_config.chunk_stride)
+    chunks = interval_chunks(train_annotations, sweet_config.chunk_stride,
+                             sweet_config.predictor_for(task).final_interval_tail)
     kept_keys = {(v["episode_index"], v["step"]) for v in kept}
     edited_chunks = sum((train_annotations[c.episode].episode_index, c.step) in kept_keys for c in chunks)
     counts = {"real": len(chunks), "gen": edited_chunks, "mix": len(chunks) + edited_chunks}

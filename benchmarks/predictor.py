@@ -100,6 +100,9 @@ def main() -> None:
     p.add_argument("--goal-fusion", default="separate", choices=["separate", "early"],
                    help="separate: one ResNet for the frame, one for the goal (the paper's; default); early: one "
                         "ResNet over their 6-channel stack with twice the keypoints (half the encoder cost)")
+    p.add_argument("--final-interval-tail", action="store_true",
+                   help="the last subgoal's chunks run on past its keyframe to the episode's end (the experts' "
+                        "retreat), still conditioned on it: the Can demos reach the env's success only there")
     p.add_argument("--wrist-camera", action="store_true",
                    help="also observe robosuite's eye-in-hand camera (Diffusion Policy's robomimic setting): its "
                         "frames are rendered from the episodes' simulator states at --image-size")
@@ -168,7 +171,8 @@ def main() -> None:
         settings = PredictorSettings(image_size=args.image_size, crop_ratio=args.crop_ratio,
                                      goal_resolution=args.goal_resolution, backbone_stages=args.backbone_stages,
                                      n_obs_steps=args.n_obs_steps, wrist_camera=args.wrist_camera,
-                                     goal_fusion=args.goal_fusion, prediction_type=args.prediction_type)
+                                     goal_fusion=args.goal_fusion, prediction_type=args.prediction_type,
+                                     final_interval_tail=args.final_interval_tail)
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")
             if args.wrist_camera:

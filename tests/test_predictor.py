@@ -1,6 +1,8 @@
 """Goal-conditioned predictor: chunk rule, goal variants, training resume, lerobot save/load,
 samplers, closed-loop trial, Wilson intervals, the edit filter."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -46,6 +48,31 @@ def test_chunks_stop_at_the_interval_end_and_see_its_keyframe(dataset, lift_epis
         assert np.allclose(item[ACTION][n_real:], ep.actions[c.interval_end - 1])
         assert np.array_equal(item[GOAL_IMAGE][0], dataset.real_goal[(c.episode, c.step)])
         assert c.interval_start <= c.start < c.interval_end
+
+
+def test_the_final_tail_runs_the_last_subgoal_on_to_the_episode_end(lift_episodes, annotations):
+    """final_interval_tail: the last subgoal's windows start up to the episode's end with real actions
+    past its keyframe, goal still k_M; every other interval is cut at its keyframe as before."""
+    settings = replace(TINY, final_interval_tail=True)
+    tail = GoalChunkDataset(lift_episodes, annotations, settings, stride=4)
+    plain = GoalChunkDataset(lift_episodes, annotations, TINY, stride=4)
+    last_step = {e: a.transitions[-1].step for e, a in enumerate(annotations)}
+    plain_keys = {(c.episode, c.start) for c in plain.chunks}
+    assert plain_keys < {(c.episode, c.start) for c in tail.chunks}
+    saw_past_keyframe = False
+    for cid, c in enumerate(tail.chunks):
+        item = tail.item(cid, edited=False)
+        ep = lift_episodes[c.episode]
+        end = len(ep.actions) if c.step == last_step[c.episode] else c.interval_end
+        assert c.action_end == end
+        n_real = min(settings.horizon, end - c.start)
+        assert np.allclose(item[ACTION][:n_real], ep.actions[c.start:c.start + n_real])
+        assert not item["action_is_pad"][:n_real].any() and item["action_is_pad"][n_real:].all()
+        assert np.array_equal(item[GOAL_IMAGE][0], tail.real_goal[(c.episode, c.step)])
+        saw_past_keyframe |= c.start + n_real > c.interval_end
+        if c.step != last_step[c.episode]:
+            assert (c.episode, c.start) in plain_keys
+    assert saw_past_keyframe
 
 
 def test_variants_pick_goals(dataset):

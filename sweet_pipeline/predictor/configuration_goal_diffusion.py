@@ -48,6 +48,11 @@ class PredictorSettings:
     spatial_softmax_num_keypoints: int = setting(32, "keypoints of each encoder's spatial softmax", ge=1)
     down_dims: tuple[int, ...] = setting((64, 128, 256), "U-Net widths", ge=1)
     diffusion_step_embed_dim: int = setting(64, "diffusion-step embedding width", ge=1)
+    # the scripted Can demos reach robosuite's success only in the retreat after the release keyframe, so
+    # chunks that stop at the keyframe never show a success (docs/BENCHMARKS.md, twenty-fifth session)
+    final_interval_tail: bool = setting(False, "the last subgoal's training chunks run on past its keyframe to "
+                                        "the episode's end (the experts' retreat), still conditioned on that "
+                                        "keyframe; off = they stop at it, as every other interval does")
     n_obs_steps: int = setting(1, "observation frames per action chunk", ge=1)
     horizon: int = setting(16, "actions per predicted chunk", ge=1)
     n_action_steps: int = setting(8, "actions of each chunk executed before predicting again", ge=1)

@@ -9,6 +9,12 @@ the interval's end it is a copy of the interval's last action a_{k_m - 1} and is
 ``action_is_pad`` (lerobot's copy-padding, applied at the interval end instead of the episode end),
 so a chunk never contains actions that already head for the next subgoal.
 
+Final tail (``PredictorSettings.final_interval_tail``): the last subgoal has no next one, and in the
+scripted Can demonstrations the task's success only holds after its keyframe (robosuite's
+PickPlace wants the gripper more than 4.24 cm from the can, which the expert reaches 4-5 steps into the
+retreat that follows the release keyframe; docs/BENCHMARKS.md, twenty-fifth session). With the tail on,
+that interval's window starts and real actions run on to the episode's end, still conditioned on k_M.
+
 Goal variants share the same chunks and action labels: ``real`` uses the recorded keyframe,
 ``gen`` a planner edit of that transition (only intervals with an edit that passed the filter; when
 several passed, e.g. the single-step edit and the plan's keyframe, one is drawn per sample),
@@ -80,7 +86,8 @@ class Chunk:
     start: int  # frame t
     step: int  # subgoal m (1-based): the interval [k_{m-1}, k_m)
     interval_start: int
-    interval_end: int  # frame index of k_m
+    interval_end: int  # frame index of k_m, the goal
+    action_end: int  # real actions stop here: k_m, or the episode's end for the last subgoal's tail
 
 
 def observation_frames(t: int, n_obs_steps: int) -> np.ndarray:
@@ -89,12 +96,15 @@ def observation_frames(t: int, n_obs_steps: int) -> np.ndarray:
     return np.clip(np.arange(t - n_obs_steps + 1, t + 1), 0, None)
 
 
-def interval_chunks(annotations: list[EpisodeAnnotation], stride: int) -> list[Chunk]:
+def interval_chunks(annotations: list[EpisodeAnnotation], stride: int, final_tail: bool = False) -> list[Chunk]:
+    """Window starts of every transition; ``final_tail``: the last one's run on to the episode's end."""
     chunks = []
     for e, ann in enumerate(annotations):
-        for tr in ann.transitions:
-            for t in range(tr.start_frame, tr.end_frame, stride):
-                chunks.append(Chunk(e, t, tr.step, tr.start_frame, tr.end_frame))
+        last = len(ann.transitions) - 1
+        for i, tr in enumerate(ann.transitions):
+            end = ann.num_frames if final_tail and i == last else tr.end_frame
+            for t in range(tr.start_frame, end, stride):
+                chunks.append(Chunk(e, t, tr.step, tr.start_frame, tr.end_frame, end))
     return chunks
 
 
@@ -118,7 +128,7 @@ class GoalChunkDataset:
         self.states = [e.state.astype(np.float32) for e in episodes]
         self.actions = [e.actions.astype(np.float32) for e in episodes]
         self.episode_indices = [a.episode_index for a in annotations]
-        self.chunks = interval_chunks(annotations, stride)
+        self.chunks = interval_chunks(annotations, stride, settings.final_interval_tail)
         self.real_goal = {(c.episode, c.step): to_policy_goals(self.frames[c.episode][c.interval_end][None],
                                                                settings)[0] for c in self.chunks}
         edited_goals = edited_goals or {}
@@ -143,8 +153,8 @@ class GoalChunkDataset:
         s = self.settings
         obs_t = observation_frames(c.start, s.n_obs_steps)
         act_t = np.arange(c.start, c.start + s.horizon)
-        pad = act_t >= c.interval_end
-        act_t = np.minimum(act_t, c.interval_end - 1)
+        pad = act_t >= c.action_end
+        act_t = np.minimum(act_t, c.action_end - 1)
         if edited:
             goals = self.edited_goal[(c.episode, c.step)]
             goal = goals[int(rng.integers(len(goals))) if rng is not None and len(goals) > 1 else 0]
