@@ -100,8 +100,6 @@ def test_several_edited_goals_per_interval_are_all_drawn(lift_episodes, annotati
 def test_low_passed_goals_are_the_same_in_training_and_at_inference(lift_episodes, annotations, monkeypatch):
     """goal_resolution: a fine checkerboard goal averages to flat grey, the current frame keeps its
     detail, and predict_chunk feeds the policy exactly the goal the dataset trained it on."""
-    from dataclasses import replace
-
     from sweet_pipeline.predictor import modeling_goal_diffusion
     from sweet_pipeline.predictor.dataset import to_policy_goals, to_policy_images
 
@@ -222,8 +220,6 @@ def test_lerobot_save_load_and_samplers(dataset, tmp_path, lift_episodes):
 
 
 def test_a_cut_backbone_has_a_finer_map_and_round_trips(dataset, tmp_path, lift_episodes):
-    from dataclasses import replace
-
     cut = replace(TINY, backbone_stages=3)
     torch.manual_seed(0)
     policy, pre, post = build_policy(cut, dataset.stats())
@@ -260,8 +256,6 @@ def test_an_early_fused_goal_encoder_trains_round_trips_and_reads_the_goal(datas
     """goal_fusion = "early": one ResNet over the 6-channel stack of frame and goal (with the cut
     backbone), a conditioning as wide as two encoders', fewer weights, strict save/load, and a chunk
     that changes with the goal."""
-    from dataclasses import replace
-
     from sweet_pipeline.predictor.early_fusion import EarlyFusionDiffusionModel
 
     fused = replace(TINY, goal_fusion="early", backbone_stages=3)
@@ -504,8 +498,6 @@ def test_a_wrist_camera_predictor_trains_saves_and_runs_the_loop(lift_sim, lift_
     """wrist_camera: a third image, robosuite's eye-in-hand view rendered from the episodes' states, in
     training batches, in the saved config, and rendered live in the closed loop; a dataset without
     those frames is refused naming the episode and the field."""
-    from dataclasses import replace
-
     from sweet_pipeline.data.schema import EpisodeFormatError
     from sweet_pipeline.evaluation.closed_loop import run_trial
     from sweet_pipeline.predictor.configuration_goal_diffusion import WRIST_IMAGE
