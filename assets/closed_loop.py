@@ -81,6 +81,10 @@ def _cue_tag(cues: str) -> str:
     return "" if cues == "expert" else f"_{cues}_cues"
 
 
+def _count(n: int | None) -> str:
+    return "-" if n is None else str(n)
+
+
 def _cm2(value: float | None) -> str:
     return "" if value is None else f"{1e4 * value:.2f}"
 
@@ -216,11 +220,12 @@ def closed_loop_asset(blocks: int) -> AssetsDefinition:
             if curve:
                 (tmp / SUCCESS_CURVE_FILE).write_text(json.dumps(curve, indent=1))
         seconds = time.perf_counter() - t0
-        md = "| variant | target | mode | cues | trials | successes | success % (95% CI) | endpoint MSE (cm²) |\n" \
-             "|---|---|---|---|---|---|---|---|\n" + "".join(
+        md = "| variant | target | mode | cues | trials | successes | success % (95% CI) | endpoint MSE (cm²) | " \
+             "failed: never lifted / after a lift |\n|---|---|---|---|---|---|---|---|---|\n" + "".join(
                  f"| {r['variant']} | {r['target']} | {r['mode']} | {r['cues']} | {r['trials']} | {r['successes']} | "
                  f"{100 * r['success_rate']:.1f} ({100 * r['ci_low']:.1f}-{100 * r['ci_high']:.1f}) | "
-                 f"{_cm2(r['endpoint_mse'])} |\n"
+                 f"{_cm2(r['endpoint_mse'])} | {_count(r.get('failed_never_lifted'))} / "
+                 f"{_count(r.get('failed_after_lift'))} |\n"
                  for r in table)
         headline = {f"success_{r['variant']}_{r['target']}_{r['mode']}" + _cue_tag(r["cues"]):
                     MetadataValue.float(round(r["success_rate"], 4)) for r in table}

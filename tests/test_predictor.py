@@ -304,6 +304,12 @@ def test_one_closed_loop_trial(dataset, lift_sim, tmp_path):
     assert result.steps == sum(lift_sim.spec.subgoal_step_budgets) or result.success
     assert len(result.endpoint_sq_errors) == 1 and result.endpoint_sq_errors[0] >= 0
     assert result.expert_success
+    # where it ended: the gripper-object gap of the sim's last state, and the object's highest rise
+    end = lift_sim.observation()
+    gap = np.linalg.norm(end["robot0_eef_pos"] - end[lift_sim.spec.object_obs[0]])
+    assert result.end_gripper_object_m == pytest.approx(gap, abs=1e-6)
+    start_z = lift_sim.reset(900_001)[lift_sim.spec.object_obs[0]][2]
+    assert result.object_lift_m >= end[lift_sim.spec.object_obs[0]][2] - start_z - 0.005
     cap = cv2.VideoCapture(str(video))
     ok, frame = cap.read()
     assert ok and frame.shape == (64, 128, 3)  # camera | target keyframe
@@ -398,6 +404,12 @@ def test_wilson_interval_and_table():
     rows = success_table([{"task": "lift", "variant": "mix", "target": "real", "mode": "one-shot", "success": s,
                            "endpoint_mse": 1e-4, "seconds": 1.0, "seed": i} for i, s in enumerate([1, 0, 1, 1])])
     assert rows[0]["trials"] == 4 and rows[0]["successes"] == 3 and rows[0]["success_rate"] == 0.75
+    assert rows[0]["failed_never_lifted"] is None  # trials recorded before the lift was
+    lifts = [0.0, 0.05, 0.1, 0.019]
+    rows = success_table([{"task": "can", "variant": "real", "target": "real", "mode": "one-shot", "success": s,
+                           "endpoint_mse": 1e-4, "seconds": 1.0, "seed": i, "object_lift_m": h}
+                          for i, (s, h) in enumerate(zip([0, 0, 1, 0], lifts))])
+    assert (rows[0]["failed_never_lifted"], rows[0]["failed_after_lift"]) == (2, 1)
 
 
 def test_edit_filter_keeps_truth_and_rejects_copies(lift_sim, lift_episodes, annotations):

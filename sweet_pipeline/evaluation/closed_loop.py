@@ -82,6 +82,11 @@ class TrialResult:
     video: str | None = None
     cues: str = "expert"  # where the plan's cues came from (CUE_SOURCES)
     extra: dict = field(default_factory=dict)
+    # where a failure happened: how high the object ever rose above its start (m; a grasp that never
+    # lifted it fails before any carry), and the gripper-object distance at the end (m; a placed object
+    # counts only once the gripper has let go)
+    object_lift_m: float | None = None
+    end_gripper_object_m: float | None = None
 
     @property
     def endpoint_mse(self) -> float | None:
@@ -178,6 +183,8 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
     wrist_view = ((lambda: sim.render(policy.settings.image_size, WRIST_CAMERA))
                   if policy.settings.wrist_camera else None)
     success, success_step, errors, total = False, None, [], 0
+    object_key = spec.object_obs[0]
+    object_z0, object_lift = float(obs[object_key][2]), 0.0
     budgets = spec.step_budgets(scripted=initial_state is None)
     last = len(budgets) - 1
     used_goals = []
@@ -200,6 +207,7 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
                 obs = sim.step(action)
                 t += 1
                 total += 1
+                object_lift = max(object_lift, float(obs[object_key][2]) - object_z0)
                 # render only what is used: the frames the next chunk observes, or every frame for a video
                 if writer is not None or i >= len(executed) - n_obs:
                     frame = sim.render()
@@ -216,9 +224,10 @@ def run_trial(sim: SimEnv, policy, seed: int, target: str = "generated", planner
             errors.append(float(np.sum((np.asarray(obs["robot0_eef_pos"]) - reference.keyframe_eef[m + 1]) ** 2)))
     if writer:
         writer.close()
+    gap = float(np.linalg.norm(np.asarray(obs["robot0_eef_pos"]) - np.asarray(obs[object_key])))
     return TrialResult(spec.name, seed, target, mode, success, success_step, errors, total,
                        time.perf_counter() - t_start, plan_seconds, reference.expert_success,
-                       str(video) if video else None, cues)
+                       str(video) if video else None, cues, object_lift_m=object_lift, end_gripper_object_m=gap)
 
 
 # ---- many trials, one process per core ------------------------------------------------------------

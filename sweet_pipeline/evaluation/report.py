@@ -310,10 +310,11 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                      _fmt(r["successes"]), f"{100 * r['success_rate']:.1f}",
                      f"{100 * r['ci_low']:.1f} - {100 * r['ci_high']:.1f}",
                      _fmt(None if r.get("endpoint_mse") is None else 1e4 * r["endpoint_mse"], 2),
+                     _fmt(r.get("failed_never_lifted")), _fmt(r.get("failed_after_lift")),
                      _fmt(paper_value, 1), _source(r.get("source"))])
     parts.append(_table(["task", "predictor trained on", "target keyframes", "mode", "cues", "trials", "successes",
-                         "success %", "95% CI (Wilson)", "endpoint MSE (cm²)", "paper success %", "from"], rows,
-                        "success-rates"))
+                         "success %", "95% CI (Wilson)", "endpoint MSE (cm²)", "failed, never lifted",
+                         "failed after a lift", "paper success %", "from"], rows, "success-rates"))
     if not c.success_rates:
         parts.append("<p class='note'>No closed-loop evaluation in this run.</p>")
     if any(r.get("mode") == REPLAY_MODE for r in c.success_rates):
