@@ -125,5 +125,7 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
                   "final_loss": MetadataValue.float(float(np.mean(summary["losses"][-50:]))),
                   "parameters": sum(p.numel() for p in policy.parameters()),
                   "settings": MetadataValue.json(settings.to_json()), "inputs": MetadataValue.json(inputs),
+                  **({"final_aux_state_loss": MetadataValue.float(float(np.mean(summary["aux_state_losses"][-50:])))}
+                     if summary["aux_state_losses"] else {}),
                   **preview},
     )

@@ -103,6 +103,10 @@ def main() -> None:
     p.add_argument("--final-interval-tail", action="store_true",
                    help="the last subgoal's chunks run on past its keyframe to the episode's end (the experts' "
                         "retreat), still conditioned on it: the Can demos reach the env's success only there")
+    p.add_argument("--aux-state-weight", type=float, default=0.0,
+                   help="weight of the auxiliary state loss: a linear head on the image features regresses the "
+                        "object's position now and the goal keyframe's end-effector and object positions and "
+                        "finger opening (sim labels, training only); default 0 = the diffusion loss alone")
     p.add_argument("--wrist-camera", action="store_true",
                    help="also observe robosuite's eye-in-hand camera (Diffusion Policy's robomimic setting): its "
                         "frames are rendered from the episodes' simulator states at --image-size")
@@ -118,8 +122,8 @@ def main() -> None:
                         "retraining; a materialised predictor names it in its checkpoint_dir metadata")
     p.add_argument("--n-obs-steps", type=int, default=1, help="observation frames per chunk (default 1)")
     p.add_argument("--n-action-steps", type=int, default=None,
-                   help="with --predictor: execute this many actions of each predicted chunk before asking again "
-                        "(default: the saved predictor's, 8), on a copy saved to <out>/predictor")
+                   help="execute this many actions of each predicted chunk before asking again (default 8); with "
+                        "--predictor: on a copy of the saved predictor, saved to <out>/predictor")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training (default 2)")
     p.add_argument("--sampler", default="ddim", choices=["ddim", "ddpm"], help="inference sampler (default ddim)")
     p.add_argument("--sampler-steps", type=int, default=10, help="DDIM steps (default 10)")
@@ -143,10 +147,10 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
-    if args.raw_weights or args.n_action_steps:
+    if args.raw_weights or (args.n_action_steps and args.predictor):
         if not (args.predictor and args.out):
-            p.error("--raw-weights / --n-action-steps need --predictor (the saved policy) and --out (where the "
-                    "changed copy goes)")
+            p.error("--raw-weights needs --predictor (the saved policy) and --out (where the changed copy goes); "
+                    "--n-action-steps with --predictor needs --out")
         saved = GoalPolicy.from_pretrained(Path(args.predictor))
         settings = saved.settings
         if args.raw_weights:
@@ -172,7 +176,9 @@ def main() -> None:
                                      goal_resolution=args.goal_resolution, backbone_stages=args.backbone_stages,
                                      n_obs_steps=args.n_obs_steps, wrist_camera=args.wrist_camera,
                                      goal_fusion=args.goal_fusion, prediction_type=args.prediction_type,
-                                     final_interval_tail=args.final_interval_tail)
+                                     final_interval_tail=args.final_interval_tail,
+                                     aux_state_weight=args.aux_state_weight,
+                                     **({"n_action_steps": args.n_action_steps} if args.n_action_steps else {}))
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")
             if args.wrist_camera:
@@ -197,6 +203,8 @@ def main() -> None:
                                   on_snapshot=lambda n: save_predictor(Path(args.out) / f"step-{n:06d}", policy, pre,
                                                                        post, settings))
         save_predictor(model_dir, policy, pre, post, settings)
+        if summary["aux_state_losses"]:
+            report["final_aux_state_loss"] = float(np.mean(summary["aux_state_losses"][-50:]))
         report.update(train_seconds=summary["seconds"], final_loss=float(np.mean(summary["losses"][-50:])),
                       chunks=len(dataset))
     policy = GoalPolicy.from_pretrained(model_dir)

@@ -292,6 +292,53 @@ def test_an_early_fused_goal_encoder_trains_round_trips_and_reads_the_goal(datas
         GoalPolicy.from_pretrained(tmp_path / "fused")
 
 
+def test_the_auxiliary_state_loss_reads_sim_labels_trains_the_encoder_and_round_trips(lift_episodes, annotations,
+                                                                                   tmp_path):
+    """aux_state_weight: each chunk's labels are the object now and the end effector, object and fingers
+    at its goal keyframe; the loss reaches the image encoder (same init and batches, other weights after
+    two steps) and falls as the head learns; the head and its standardisation save and load strictly; a
+    recorded episode without object poses is refused by name."""
+    from sweet_pipeline.data.schema import EpisodeFormatError, finger_opening
+    from sweet_pipeline.predictor.configuration_goal_diffusion import AUX_STATE, AUX_STATE_NAMES
+
+    # two stages leave a 4 x 4 map at 32 px (all four leave 1 x 1, where the spatial softmax passes no
+    # gradient back to the ResNet at all)
+    base = replace(TINY, backbone_stages=2)
+    settings = replace(base, aux_state_weight=1.0)
+    ds = GoalChunkDataset(lift_episodes, annotations, settings, stride=4)
+    for cid in (0, len(ds.chunks) // 2, len(ds.chunks) - 1):
+        c, ep = ds.chunks[cid], lift_episodes[ds.chunks[cid].episode]
+        k = c.interval_end
+        want = np.concatenate([ep.object_pos[c.start], ep.eef_pos[k], ep.object_pos[k],
+                               [finger_opening(ep.gripper_qpos[k])]])
+        assert np.allclose(ds.item(cid, edited=False)[AUX_STATE], want, atol=1e-6)
+    assert ds.sample(np.random.default_rng(0), 4, "real")[AUX_STATE].shape == (4, len(AUX_STATE_NAMES))
+
+    def trained(s, steps, directory):
+        torch.manual_seed(0)
+        policy, pre, post = build_policy(s, ds.stats())
+        cfg = PredictorTrainConfig(steps=steps, batch_size=8, lr=1e-3, checkpoint_every=steps)
+        return policy, pre, post, train_predictor(policy, pre, ds, "real", cfg, directory, progress=False)
+
+    plain, *_ = trained(base, 2, tmp_path / "plain")
+    aux, *_, out = trained(settings, 2, tmp_path / "aux2")
+    assert len(out["aux_state_losses"]) == 2 and np.isfinite(out["aux_state_losses"]).all()
+    conv = lambda p: p.diffusion.rgb_encoder[0].backbone[0].weight  # noqa: E731
+    assert not torch.allclose(conv(plain), conv(aux))
+    policy, pre, post, out = trained(settings, 60, tmp_path / "aux60")
+    losses = out["aux_state_losses"]
+    assert np.mean(losses[-10:]) < 0.7 * np.mean(losses[:5])
+    head = policy.diffusion.aux_state_head
+    assert torch.allclose(head.target_mean, ds.stats()[AUX_STATE]["mean"])
+    save_predictor(tmp_path / "saved", policy, pre, post, settings)
+    loaded = GoalPolicy.from_pretrained(tmp_path / "saved")
+    assert torch.allclose(loaded.policy.diffusion.aux_state_head.target_std, head.target_std)
+    assert torch.allclose(loaded.policy.diffusion.aux_state_head.linear.weight, head.linear.weight)
+    recorded = replace(lift_episodes[0], object_pos=None)
+    with pytest.raises(EpisodeFormatError, match="object_pos"):
+        GoalChunkDataset([recorded], annotations[:1], settings, stride=4)
+
+
 def test_one_closed_loop_trial(dataset, lift_sim, tmp_path):
     import cv2
 

@@ -15,6 +15,10 @@ GOAL_IMAGE = "observation.images.goal"
 WRIST_IMAGE = "observation.images.wrist"  # the eye-in-hand view, when the predictor observes it
 STATE = "observation.state"
 ACTION = "action"
+# training-only labels of the auxiliary state loss (never an input of the policy, never normalised by lerobot)
+AUX_STATE = "aux.scene_state"
+AUX_STATE_NAMES = ["object_x", "object_y", "object_z", "goal_eef_x", "goal_eef_y", "goal_eef_z",
+                   "goal_object_x", "goal_object_y", "goal_object_z", "goal_finger_opening"]
 VARIANTS = ("real", "gen", "mix")  # which goal keyframes the predictor trains on
 
 
@@ -53,6 +57,14 @@ class PredictorSettings:
     final_interval_tail: bool = setting(False, "the last subgoal's training chunks run on past its keyframe to "
                                         "the episode's end (the experts' retreat), still conditioned on that "
                                         "keyframe; off = they stop at it, as every other interval does")
+    # Diffusion's noise-prediction loss reaches the encoder only through the U-Net, and a Can grasp needs
+    # the can placed to ~1 cm: a linear read-out of a trained encoder's features put it 7-9 cm off in the
+    # current frame (docs/BENCHMARKS.md, twenty-sixth session). Sim labels supervise the features directly.
+    aux_state_weight: float = setting(0.0, "weight of an auxiliary training loss: a linear head on the image "
+                                      "features regresses the object's position now and the end effector's "
+                                      "and object's positions and the finger opening at the goal keyframe "
+                                      "(labels from simulated episodes, standardised; training only, the "
+                                      "policy's inputs are unchanged); 0 = lerobot's diffusion loss alone", ge=0)
     n_obs_steps: int = setting(1, "observation frames per action chunk", ge=1)
     horizon: int = setting(16, "actions per predicted chunk", ge=1)
     n_action_steps: int = setting(8, "actions of each chunk executed before predicting again", ge=1)

@@ -29,10 +29,11 @@ import cv2
 import numpy as np
 import torch
 
-from sweet_pipeline.data.schema import Episode, EpisodeFormatError
+from sweet_pipeline.data.schema import Episode, EpisodeFormatError, finger_opening
 from sweet_pipeline.keyframes.annotate import EpisodeAnnotation
 from sweet_pipeline.predictor.configuration_goal_diffusion import (
     ACTION,
+    AUX_STATE,
     CURRENT_IMAGE,
     GOAL_IMAGE,
     STATE,
@@ -72,6 +73,15 @@ def wrist_frames(episode: Episode) -> np.ndarray:
                                  f"a wrist-camera predictor needs one eye-in-hand frame a step ({have}); "
                                  "render them from the episode's sim_states first")
     return episode.wrist_images
+
+
+def aux_state_labels(episode: Episode) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(object position (T, 3), end-effector position (T, 3), finger opening (T, 1)) of a simulated
+    episode: the auxiliary state loss's labels, read at the current frame and at the goal keyframe."""
+    purpose = "the predictor's auxiliary state loss (aux_state_weight > 0)"
+    return (episode.require("object_pos", purpose).astype(np.float32),
+            episode.require("eef_pos", purpose).astype(np.float32),
+            finger_opening(episode.require("gripper_qpos", purpose)).astype(np.float32)[:, None])
 
 
 def images_to_tensor(images: np.ndarray) -> torch.Tensor:
@@ -128,6 +138,7 @@ class GoalChunkDataset:
         self.states = [e.state.astype(np.float32) for e in episodes]
         self.actions = [e.actions.astype(np.float32) for e in episodes]
         self.episode_indices = [a.episode_index for a in annotations]
+        self.aux_labels = [aux_state_labels(e) for e in episodes] if settings.aux_state_weight > 0 else None
         self.chunks = interval_chunks(annotations, stride, settings.final_interval_tail)
         self.real_goal = {(c.episode, c.step): to_policy_goals(self.frames[c.episode][c.interval_end][None],
                                                                settings)[0] for c in self.chunks}
@@ -164,7 +175,18 @@ class GoalChunkDataset:
                 STATE: self.states[c.episode][obs_t], ACTION: self.actions[c.episode][act_t], "action_is_pad": pad}
         if self.wrist_frames is not None:
             item[WRIST_IMAGE] = self.wrist_frames[c.episode][obs_t]
+        if self.aux_labels is not None:
+            item[AUX_STATE] = self.aux_state(chunk_id)
         return item
+
+    def aux_state(self, chunk_id: int) -> np.ndarray:
+        """The auxiliary loss's labels of a chunk (``AUX_STATE_NAMES``): the object at the chunk's last
+        observed frame; end effector, object and fingers at its goal keyframe (an edited goal depicts the
+        same keyframe, so it shares them)."""
+        c = self.chunks[chunk_id]
+        obj, eef, fingers = self.aux_labels[c.episode]
+        k = c.interval_end
+        return np.concatenate([obj[c.start], eef[k], obj[k], fingers[k]])
 
     def sample(self, rng: np.random.Generator, batch_size: int, variant: str) -> dict[str, torch.Tensor]:
         """A training batch (unnormalised; images in [0, 1]) for one goal variant."""
@@ -190,6 +212,8 @@ class GoalChunkDataset:
         }
         if WRIST_IMAGE in batch:
             out[WRIST_IMAGE] = images_to_tensor(batch[WRIST_IMAGE])
+        if AUX_STATE in batch:
+            out[AUX_STATE] = torch.from_numpy(batch[AUX_STATE])
         return out
 
     def stats(self) -> dict[str, dict[str, torch.Tensor]]:
@@ -210,4 +234,6 @@ class GoalChunkDataset:
                  STATE: vector_stats(np.concatenate(self.states)), ACTION: vector_stats(np.concatenate(self.actions))}
         if self.wrist_frames is not None:
             stats[WRIST_IMAGE] = image_stats(np.concatenate(self.wrist_frames))
+        if self.aux_labels is not None:
+            stats[AUX_STATE] = vector_stats(np.stack([self.aux_state(i) for i in range(len(self.chunks))]))
         return stats

@@ -17,6 +17,8 @@ from tqdm import tqdm
 from sweet_pipeline.checkpointing import CHECKPOINT, checkpoint_tensors, optimizer_step, resume, save_checkpoint
 from sweet_pipeline.errors import InputError, reading
 from sweet_pipeline.predictor.configuration_goal_diffusion import (
+    AUX_STATE,
+    AUX_STATE_NAMES,
     CURRENT_IMAGE,
     GOAL_IMAGE,
     STATE,
@@ -45,8 +47,41 @@ def build_policy(settings: PredictorSettings, stats: dict[str, dict[str, torch.T
     config.normalization_mapping = {**config.normalization_mapping, "STATE": NormalizationMode.MEAN_STD}
     policy = DiffusionPolicy(config)
     adapt_encoders(policy, settings)
+    stats = dict(stats)
+    aux_stats = stats.pop(AUX_STATE, None)
+    if settings.aux_state_weight > 0:
+        if aux_stats is None:
+            raise ValueError(f"aux_state_weight = {settings.aux_state_weight}: the dataset's stats have no "
+                             f"{AUX_STATE!r} (build the dataset with the same settings)")
+        policy.diffusion.aux_state_head.set_standardisation(aux_stats["mean"], aux_stats["std"])
     pre, post = make_diffusion_pre_post_processors(config, dataset_stats=stats)
     return policy.to(device), pre, post
+
+
+class AuxStateHead(torch.nn.Module):
+    """Linear read-out of the scene state (``AUX_STATE_NAMES``) from the image features of the last
+    observation step: the auxiliary loss of ``PredictorSettings.aux_state_weight``. It carries the
+    labels' standardisation as buffers, so a saved predictor's head reads back in metres."""
+
+    def __init__(self, state_dim: int, feature_dim: int) -> None:
+        super().__init__()
+        self.state_dim = state_dim
+        self.linear = torch.nn.Linear(feature_dim, len(AUX_STATE_NAMES))
+        self.register_buffer("target_mean", torch.zeros(len(AUX_STATE_NAMES)))
+        self.register_buffer("target_std", torch.ones(len(AUX_STATE_NAMES)))
+
+    def set_standardisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.target_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.target_std.copy_(torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, global_cond: torch.Tensor, n_obs_steps: int) -> torch.Tensor:
+        """lerobot's global conditioning (B, n_obs * (state + features)) -> standardised scene state (B, 10)."""
+        per_step = global_cond.unflatten(1, (n_obs_steps, -1))[:, -1]
+        return self.linear(per_step[:, self.state_dim:])
+
+    def loss(self, global_cond: torch.Tensor, n_obs_steps: int, labels: torch.Tensor) -> torch.Tensor:
+        target = (labels.to(global_cond) - self.target_mean) / self.target_std
+        return torch.nn.functional.mse_loss(self.forward(global_cond, n_obs_steps), target)
 
 
 def _encoder_side(policy, settings: PredictorSettings) -> tuple[int, int]:
@@ -62,6 +97,11 @@ def adapt_encoders(policy, settings: PredictorSettings) -> None:
 
         policy.diffusion = EarlyFusionDiffusionModel(policy.config, _encoder_side(policy, settings))
     cut_backbone(policy, settings)
+    if settings.aux_state_weight > 0:
+        encoders = policy.diffusion.rgb_encoder
+        encoders = encoders if isinstance(encoders, torch.nn.ModuleList) else [encoders]
+        state_dim = policy.config.robot_state_feature.shape[0]
+        policy.diffusion.aux_state_head = AuxStateHead(state_dim, sum(e.feature_dim for e in encoders))
 
 
 def cut_backbone(policy, settings: PredictorSettings) -> None:
@@ -123,6 +163,16 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
     On return ``policy`` holds those weights too.
     """
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad}
+    aux_head = getattr(policy.diffusion, "aux_state_head", None)
+    aux_weight = float(dataset.settings.aux_state_weight) if aux_head is not None else 0.0
+    captured: dict[str, torch.Tensor] = {}
+    hook = None
+    if aux_weight > 0:
+        # lerobot's compute_loss builds the global conditioning and hands it to the U-Net; the head reads
+        # that same tensor, so the diffusion loss itself stays lerobot's
+        hook = policy.diffusion.unet.register_forward_pre_hook(
+            lambda _m, _args, kwargs: captured.__setitem__("cond", kwargs["global_cond"]), with_kwargs=True)
+    aux_losses: list[float] = []
     opt = torch.optim.AdamW(params.values(), lr=cfg.lr, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
     ckpt, start, losses = resume(checkpoint_dir, params, opt, log)
     ema = _make_ema(params, cfg, ckpt, start) if cfg.ema_power > 0 else None
@@ -135,8 +185,14 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
     for step in bar:
         rng = np.random.default_rng([cfg.seed, step])
         torch.manual_seed(cfg.seed * 1_000_003 + step)
-        batch = preprocessor(dataset.sample(rng, cfg.batch_size, variant))
+        raw = dataset.sample(rng, cfg.batch_size, variant)
+        aux_labels = raw.pop(AUX_STATE, None)
+        batch = preprocessor(raw)
         loss, _ = policy.forward(batch)
+        if aux_weight > 0:
+            aux = aux_head.loss(captured.pop("cond"), policy.config.n_obs_steps, aux_labels)
+            aux_losses.append(float(aux.detach()))
+            loss = loss + aux_weight * aux
         losses.append(optimizer_step(loss, params, opt, _lr_at(cfg, step), cfg.grad_clip))
         if ema is not None:
             ema.step(params.values())
@@ -144,8 +200,9 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
             extra = {f"ema.{n}": t for n, t in zip(params, ema.shadow_params)} if ema is not None else None
             save_checkpoint(ckpt, params, opt, step + 1, losses, extra_tensors=extra)
             if log:
-                log(f"{variant}: step {step + 1}/{cfg.steps}, loss {np.mean(losses[-cfg.checkpoint_every:]):.4f}, "
-                    f"{time.perf_counter() - t0:.0f} s")
+                aux_note = f", auxiliary state {np.mean(aux_losses[-cfg.checkpoint_every:]):.4f}" if aux_losses else ""
+                log(f"{variant}: step {step + 1}/{cfg.steps}, loss {np.mean(losses[-cfg.checkpoint_every:]):.4f}"
+                    f"{aux_note}, {time.perf_counter() - t0:.0f} s")
         if progress and step % 20 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
         if on_snapshot and step + 1 in snapshot_steps:
@@ -156,10 +213,13 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
                 ema.copy_to(params.values())
                 on_snapshot(step + 1)
                 ema.restore(params.values())
+    if hook is not None:
+        hook.remove()
     if ema is not None:
         ema.copy_to(params.values())
     policy.eval()
-    return {"losses": losses, "seconds": time.perf_counter() - t0, "resumed_from": start, "config": asdict(cfg),
+    return {"losses": losses, "aux_state_losses": aux_losses, "seconds": time.perf_counter() - t0,
+            "resumed_from": start, "config": asdict(cfg),
             "ema_decay_at_end": ema.get_decay(ema.optimization_step) if ema is not None else None}
 
 
