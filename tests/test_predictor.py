@@ -314,14 +314,23 @@ def test_the_auxiliary_state_loss_reads_sim_labels_trains_the_encoder_and_round_
         assert np.allclose(ds.item(cid, edited=False)[AUX_STATE], want, atol=1e-6)
     assert ds.sample(np.random.default_rng(0), 4, "real")[AUX_STATE].shape == (4, len(AUX_STATE_NAMES))
 
-    def trained(s, steps, directory):
-        torch.manual_seed(0)
-        policy, pre, post = build_policy(s, ds.stats())
-        cfg = PredictorTrainConfig(steps=steps, batch_size=8, lr=1e-3, checkpoint_every=steps)
-        return policy, pre, post, train_predictor(policy, pre, ds, "real", cfg, directory, progress=False)
+    # the same chunks without labels: the same batches, so the plain arm differs only by the loss
+    plain_ds = GoalChunkDataset(lift_episodes, annotations, base, stride=4)
 
-    plain, *_ = trained(base, 2, tmp_path / "plain")
+    def trained(s, steps, directory, data=ds):
+        torch.manual_seed(0)
+        policy, pre, post = build_policy(s, data.stats())
+        cfg = PredictorTrainConfig(steps=steps, batch_size=8, lr=1e-3, checkpoint_every=steps)
+        return policy, pre, post, train_predictor(policy, pre, data, "real", cfg, directory, progress=False)
+
+    plain, *_ = trained(base, 2, tmp_path / "plain", plain_ds)
     aux, *_, out = trained(settings, 2, tmp_path / "aux2")
+    # a policy without the head on a dataset with labels is refused, not trained without the loss
+    torch.manual_seed(0)
+    headless, headless_pre, _ = build_policy(base, plain_ds.stats())
+    with pytest.raises(ValueError, match="auxiliary state head"):
+        train_predictor(headless, headless_pre, ds, "real", PredictorTrainConfig(steps=1, batch_size=4),
+                        tmp_path / "mismatch", progress=False)
     assert len(out["aux_state_losses"]) == 2 and np.isfinite(out["aux_state_losses"]).all()
     conv = lambda p: p.diffusion.rgb_encoder[0].backbone[0].weight  # noqa: E731
     assert not torch.allclose(conv(plain), conv(aux))

@@ -164,7 +164,12 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
     """
     params = {n: p for n, p in policy.named_parameters() if p.requires_grad}
     aux_head = getattr(policy.diffusion, "aux_state_head", None)
-    aux_weight = float(dataset.settings.aux_state_weight) if aux_head is not None else 0.0
+    aux_weight = float(dataset.settings.aux_state_weight)
+    if (aux_head is not None) != (aux_weight > 0):
+        # a head without labels would stay untrained, labels without a head would be dropped: neither silently
+        raise ValueError(f"the dataset's aux_state_weight is {aux_weight} but the policy was built "
+                         f"{'with' if aux_head is not None else 'without'} an auxiliary state head: build both "
+                         "from the same PredictorSettings")
     captured: dict[str, torch.Tensor] = {}
     hook = None
     if aux_weight > 0:
