@@ -62,6 +62,24 @@ def test_pick_place_experts_succeed(task):
         sim.close()
 
 
+def test_the_careful_grasp_slows_the_last_centimetres_and_waits_before_closing():
+    """The pick-and-place experts' careful-grasp option (off by default): slow at the bottom and still for
+    the dwell before the close, so a close a few steps early lands around the can, not above it."""
+    sim = make_env(get_task_spec("can"), 64)
+    try:
+        drops = {}
+        for name, options in (("default", {}), ("careful", dict(slow_descent_height=0.04, grasp_dwell_steps=4))):
+            episode, ok = run_expert(sim, 1001, **options)
+            assert ok, name
+            close = int(np.argmax(episode.gripper_command > 0))
+            z = episode.eef_pos[:, 2]
+            drops[name] = (z[close - 8] - z[close], np.ptp(z[close - 4:close + 1]))
+        assert drops["default"][0] > 0.04, drops  # full speed: 6.4 cm in the last 8 steps at this seed
+        assert drops["careful"][0] < 0.025 and drops["careful"][1] < 0.005, drops
+    finally:
+        sim.close()
+
+
 @pytest.mark.parametrize("task", ["lift", "can", "square"])
 def test_scene_cues_point_where_the_expert_goes(task):
     """The user-specified cue mode in simulation: cues computed from the object and target poses end

@@ -111,6 +111,10 @@ class PhaseExpert:
     def target_yaw(self, obs: dict) -> float:
         return 0.0
 
+    def speed_limit(self, obs: dict) -> float:
+        """Largest position delta (action units) this step; subclasses slow down where precision matters."""
+        return self.max_speed
+
     # control law ----------------------------------------------------------------------------
     def keyframe_waypoints(self, obs: dict) -> list[np.ndarray]:
         """World positions the gripper should reach at keyframes k_1..k_M, computed from the scene's
@@ -135,7 +139,8 @@ class PhaseExpert:
         # of the workspace (near the base, at the reach limit) that a pure P-law never removes
         if np.linalg.norm(err) < 0.04:
             self.integral = np.clip(self.integral + err, -0.3, 0.3)
-        delta = limit_speed(err / POS_SCALE * self.gain + self.integral * self.ki / POS_SCALE, self.max_speed)
+        delta = limit_speed(err / POS_SCALE * self.gain + self.integral * self.ki / POS_SCALE,
+                            self.speed_limit(obs))
         delta = delta + self.rng.normal(0.0, self.noise_std, size=3)
         rot = rotation_action(self.target_rot, obs["robot0_eef_quat"])
         action = np.concatenate([np.clip(delta, -1, 1), rot, [grip]])
@@ -206,6 +211,22 @@ class PickPlaceExpert(PhaseExpert):
     # height above the grasp at which the lift hands over to the transport, which climbs the rest of the
     # way while it moves; None = lift all the way to the carry height first
     lift_clearance: float | None = None
+    # A careful grasp: below ``slow_descent_height`` above the grasp point the descent is capped at
+    # ``slow_descent_speed``, and the open gripper waits ``grasp_dwell_steps`` at the grasp point before
+    # it closes, so an imitator whose close comes a few steps early or late still closes around the
+    # object rather than centimetres above it. None / 0 = off: on Can (0.04, 4) moved success within noise
+    # (docs/BENCHMARKS.md, twenty-seventh session), so no expert turns it on.
+    slow_descent_height: float | None = None
+    slow_descent_speed: float = 0.3
+    grasp_dwell_steps: int = 0
+    steps_at_grasp: int = 0
+
+    def speed_limit(self, obs: dict) -> float:
+        if self.slow_descent_height is not None and self.phase_name == "descend":
+            above = obs["robot0_eef_pos"][2] - (self.grasp_point(obs)[2] + self.grasp_offset_z)
+            if above < self.slow_descent_height:
+                return min(self.max_speed, self.slow_descent_speed)
+        return self.max_speed
 
     def grasp_point(self, obs: dict) -> np.ndarray:
         return obs[self.sim.spec.object_obs[0]].copy()
@@ -225,7 +246,10 @@ class PickPlaceExpert(PhaseExpert):
             return t, GRIPPER_OPEN, _near(eef, t, 0.01, 0.02) and self.yaw_ok(obs)
         if name == "descend":
             t = self.grasp_point(obs) + [0, 0, self.grasp_offset_z]
-            return t, GRIPPER_OPEN, _near(eef, t, 0.008, 0.008) or self.steps_in_phase > 40
+            self.steps_at_grasp = self.steps_at_grasp + 1 if _near(eef, t, 0.008, 0.008) else 0
+            # the step budget grows by the dwell, so a slow, waiting descent is not cut short
+            timed_out = self.steps_in_phase > 40 + self.grasp_dwell_steps
+            return t, GRIPPER_OPEN, self.steps_at_grasp > self.grasp_dwell_steps or timed_out
         if name == "grasp":
             if self.steps_in_phase == 0:
                 self.grasp_hold = eef.copy()
@@ -372,5 +396,6 @@ EXPERTS: dict[str, type[PhaseExpert]] = {
 }
 
 
-def make_expert(sim: SimEnv, seed: int, noise_std: float = 0.08) -> PhaseExpert:
-    return EXPERTS[sim.spec.expert](sim=sim, seed=seed, noise_std=noise_std)
+def make_expert(sim: SimEnv, seed: int, noise_std: float = 0.08, **options) -> PhaseExpert:
+    """The task's scripted expert; ``options`` set its dataclass fields (e.g. the careful grasp's)."""
+    return EXPERTS[sim.spec.expert](sim=sim, seed=seed, noise_std=noise_std, **options)

@@ -35,14 +35,15 @@ def warm_up(sim: SimEnv, seed: int, initial_state: np.ndarray | None = None) -> 
     return obs
 
 
-def run_expert(sim: SimEnv, seed: int, noise_std: float = 0.08) -> tuple[Episode, bool]:
-    """Run the task's scripted expert from the initial state of ``seed``; no rendering.
+def run_expert(sim: SimEnv, seed: int, noise_std: float = 0.08, **expert_options) -> tuple[Episode, bool]:
+    """Run the task's scripted expert from the initial state of ``seed``; no rendering. ``expert_options``
+    set the expert's fields (``sim.experts``).
 
     Returns the episode (``images`` empty, shape (T, 0, 0, 3)) and whether the env's own success
     check held at the end.
     """
     obs = warm_up(sim, seed)
-    expert = make_expert(sim, seed, noise_std=noise_std)
+    expert = make_expert(sim, seed, noise_std=noise_std, **expert_options)
     rows: dict[str, list] = {k: [] for k in ("eef_pos", "eef_quat", "gripper_qpos", "object_pos", "object_quat")}
     actions, phases, states = [], [], []
     for _ in range(sim.spec.max_expert_steps):
