@@ -89,7 +89,8 @@ def trained_predictor(context: AssetExecutionContext, sweet_config: SweetConfig,
                      f"training on {pool}")
     torch.manual_seed(cfg.seed)
     policy, pre, post = build_policy(settings, dataset.stats(), device=sweet_config.device)
-    key = run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, json.dumps(settings.to_json()), *_ema_key(cfg))
+    key = run_key(inputs, cfg.seed, cfg.steps, cfg.batch_size, cfg.lr, json.dumps(settings.training_json()),
+                  *_ema_key(cfg))
     ckpt = checkpoints_dir(store, PREDICTOR) / f"{task}-{variant}-{key}"
     snapshot_steps = set(sweet_config.predictor_snapshot_steps) if variant in sweet_config.predictor_snapshot_variants \
         else set()

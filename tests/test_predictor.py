@@ -153,6 +153,25 @@ def test_resumed_training_matches_uninterrupted(dataset, tmp_path):
         assert torch.equal(a, b), n
 
 
+def test_an_inference_only_setting_reuses_the_trained_checkpoint(dataset, tmp_path):
+    """The predictor asset keys its checkpoint by ``training_json``: another chunk length or sampler
+    finds the finished checkpoint and trains nothing; a setting that shapes training gets a new key."""
+    inference = replace(TINY, n_action_steps=TINY.n_action_steps - 1, inference_sampler="ddpm",
+                        num_inference_steps=TINY.num_inference_steps + 5)
+    assert inference.training_json() == TINY.training_json() and inference.to_json() != TINY.to_json()
+    assert replace(TINY, horizon=TINY.horizon // 2, n_action_steps=2).training_json() != TINY.training_json()
+    cfg = PredictorTrainConfig(steps=2, batch_size=4, warmup=1, checkpoint_every=1)
+    torch.manual_seed(0)
+    trained, pre, _ = build_policy(TINY, dataset.stats())
+    train_predictor(trained, pre, dataset, "mix", cfg, tmp_path / "ckpt", progress=False)
+    torch.manual_seed(1)
+    again, pre, _ = build_policy(inference, dataset.stats())
+    summary = train_predictor(again, pre, dataset, "mix", cfg, tmp_path / "ckpt", progress=False)
+    assert summary["resumed_from"] == 2 and again.config.n_action_steps == inference.n_action_steps
+    for (n, a), (_, b) in zip(trained.state_dict().items(), again.state_dict().items()):
+        assert torch.equal(a, b), n
+
+
 def test_ema_resumes_snapshots_and_ablates(dataset, tmp_path):
     """EMA weights: resumed = uninterrupted, a snapshot sees the average then (not the raw weights),
     the returned policy carries the average, and load_raw_weights brings the raw weights back."""

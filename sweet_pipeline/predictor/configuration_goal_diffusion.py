@@ -92,6 +92,16 @@ class PredictorSettings:
     def to_json(self) -> dict:
         return asdict(self)
 
+    def training_json(self) -> dict:
+        """The settings that change the trained weights: ``to_json`` without the inference-only ones, so
+        a checkpoint trained once serves any chunk length or sampler."""
+        return {k: v for k, v in self.to_json().items() if k not in INFERENCE_ONLY_SETTINGS}
+
+
+# read at inference only (lerobot's training loss uses horizon and n_obs_steps, and this house's chunk
+# sampler ignores DiffusionConfig.drop_n_last_frames): changing one must not retrain a predictor
+INFERENCE_ONLY_SETTINGS = ("n_action_steps", "inference_sampler", "num_inference_steps")
+
 
 @dataclass
 class PredictorTrainConfig:

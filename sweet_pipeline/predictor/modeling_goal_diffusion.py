@@ -187,39 +187,42 @@ def train_predictor(policy, preprocessor, dataset: GoalChunkDataset, variant: st
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.steps), desc=f"predictor ({variant})", disable=not progress, initial=start,
                total=cfg.steps)
-    for step in bar:
-        rng = np.random.default_rng([cfg.seed, step])
-        torch.manual_seed(cfg.seed * 1_000_003 + step)
-        raw = dataset.sample(rng, cfg.batch_size, variant)
-        aux_labels = raw.pop(AUX_STATE, None)
-        batch = preprocessor(raw)
-        loss, _ = policy.forward(batch)
-        if aux_weight > 0:
-            aux = aux_head.loss(captured.pop("cond"), policy.config.n_obs_steps, aux_labels)
-            aux_losses.append(float(aux.detach()))
-            loss = loss + aux_weight * aux
-        losses.append(optimizer_step(loss, params, opt, _lr_at(cfg, step), cfg.grad_clip))
-        if ema is not None:
-            ema.step(params.values())
-        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            extra = {f"ema.{n}": t for n, t in zip(params, ema.shadow_params)} if ema is not None else None
-            save_checkpoint(ckpt, params, opt, step + 1, losses, extra_tensors=extra)
-            if log:
-                aux_note = f", auxiliary state {np.mean(aux_losses[-cfg.checkpoint_every:]):.4f}" if aux_losses else ""
-                log(f"{variant}: step {step + 1}/{cfg.steps}, loss {np.mean(losses[-cfg.checkpoint_every:]):.4f}"
-                    f"{aux_note}, {time.perf_counter() - t0:.0f} s")
-        if progress and step % 20 == 0:
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
-        if on_snapshot and step + 1 in snapshot_steps:
-            if ema is None:
-                on_snapshot(step + 1)
-            else:
-                ema.store(params.values())
-                ema.copy_to(params.values())
-                on_snapshot(step + 1)
-                ema.restore(params.values())
-    if hook is not None:
-        hook.remove()
+    try:
+        for step in bar:
+            rng = np.random.default_rng([cfg.seed, step])
+            torch.manual_seed(cfg.seed * 1_000_003 + step)
+            raw = dataset.sample(rng, cfg.batch_size, variant)
+            aux_labels = raw.pop(AUX_STATE, None)
+            batch = preprocessor(raw)
+            loss, _ = policy.forward(batch)
+            if aux_weight > 0:
+                aux = aux_head.loss(captured.pop("cond"), policy.config.n_obs_steps, aux_labels)
+                aux_losses.append(float(aux.detach()))
+                loss = loss + aux_weight * aux
+            losses.append(optimizer_step(loss, params, opt, _lr_at(cfg, step), cfg.grad_clip))
+            if ema is not None:
+                ema.step(params.values())
+            if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+                extra = {f"ema.{n}": t for n, t in zip(params, ema.shadow_params)} if ema is not None else None
+                save_checkpoint(ckpt, params, opt, step + 1, losses, extra_tensors=extra)
+                if log:
+                    recent_aux = aux_losses[-cfg.checkpoint_every:]
+                    aux_note = f", auxiliary state {np.mean(recent_aux):.4f}" if recent_aux else ""
+                    log(f"{variant}: step {step + 1}/{cfg.steps}, loss {np.mean(losses[-cfg.checkpoint_every:]):.4f}"
+                        f"{aux_note}, {time.perf_counter() - t0:.0f} s")
+            if progress and step % 20 == 0:
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+            if on_snapshot and step + 1 in snapshot_steps:
+                if ema is None:
+                    on_snapshot(step + 1)
+                else:
+                    ema.store(params.values())
+                    ema.copy_to(params.values())
+                    on_snapshot(step + 1)
+                    ema.restore(params.values())
+    finally:
+        if hook is not None:  # also when a step raises: the policy outlives this call
+            hook.remove()
     if ema is not None:
         ema.copy_to(params.values())
     policy.eval()
