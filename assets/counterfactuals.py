@@ -1,13 +1,21 @@
-"""Stage 3b: counterfactual exemplars for the planner's exemplar bank (issue #19, the cue's colour).
+"""Stage 3b: counterfactual exemplars for the planner's exemplar bank (issue #19: the cue steers the plan).
 
 Cue-aware retrieval picks, among the exemplars ending in the cue colour's gripper state, the one whose
-gripper ends nearest the cue. A bank of demonstrations has one end state per subtask (a grasp always ends
-closed), so a cue drawn in the other colour finds nothing of its colour and the plan ignores the colour.
+gripper ends nearest the cue's end point, and the edit keeps that exemplar's arm. A bank of demonstrations
+alone has two gaps:
+
+- one end state per subtask (a grasp always ends closed), so a cue drawn in the other colour finds nothing
+  of its colour and the plan ignores the colour;
+- few end points (one per training episode and subtask), so a cue pointing between them gets the nearest
+  one: the bank's spacing is the floor of the cue-following error.
+
 Here a random subset of the task's training transitions is re-simulated from its source keyframe's state
-with the arm driven to a displaced end point and ending in the *other* gripper state
-(``sweet_pipeline.sim.counterfactual``), and the frame it reaches is rendered. The planner LoRA adds these
-to its bank only, not to its training (trained on, they cost SSIM on every task: docs/BENCHMARKS.md); a cue
-of the true colour never retrieves one, so every true-cue edit is unchanged."""
+with the arm driven to a displaced end point (``sweet_pipeline.sim.counterfactual``), ending in the *other*
+gripper state (``planner_counterfactual_exemplars``) or in the demonstration's own
+(``planner_displaced_exemplars``), and the frame it reaches is rendered. The planner LoRA adds these to its
+bank only, not to its training (trained on, they cost SSIM on every task: docs/BENCHMARKS.md). A cue of the
+true colour never retrieves an other-state exemplar; it may retrieve a same-state one that ends nearer its
+end point than any demonstration does."""
 
 import json
 import time
@@ -32,17 +40,18 @@ from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.keyframes.triplets import save_triplets
 
 ASSET = COUNTERFACTUALS
-CODE_VERSION = "counterfactual-exemplars-1"
+CODE_VERSION = "counterfactual-exemplars-2"
 PREVIEW = 4
 
 
 @asset(
     name=ASSET, partitions_def=task_partitions, deps=[EPISODES, ANNOTATIONS], code_version=CODE_VERSION,
     pool=SIMULATION_POOL, retry_policy=renderer_retry_policy(), group_name="keyframes", kinds={"robosuite", "mujoco"},
-    description="Exemplars for the planner's bank in the other gripper state: training transitions re-simulated "
-    "from the source keyframe with the arm sent 6-28 px (at 128 px) off the true end and the gripper ending the "
-    "other way, rendered, with the cue the arm really took. planner_counterfactual_exemplars per task (0 = "
-    "none); none for recorded episodes (no simulator state).",
+    description="Exemplars for the planner's bank: training transitions re-simulated from the source keyframe with "
+    "the arm sent off the true end and rendered, with the cue the arm really took: "
+    "planner_counterfactual_exemplars per task ending in the other gripper state (6-28 px off, at 128 px) and "
+    "planner_displaced_exemplars in the demonstration's own state (2-28 px off); none for recorded episodes (no "
+    "simulator state).",
 )
 def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     from sweet_pipeline.sim.counterfactual import CounterfactualConfig, counterfactual_triplets
@@ -52,33 +61,48 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
     task = context.partition_key
     sweet_config = sweet_config.reads(ASSET)
     inputs = store.input_versions([EPISODES, ANNOTATIONS], task)
-    wanted = sweet_config.planner_counterfactual_exemplars
+    flips = sweet_config.planner_counterfactual_exemplars
+    displaced = sweet_config.planner_displaced_exemplars.get(task, 0)
     episodes, annotations, meta = load_task_data(store, task)
     reason = None
-    if not wanted:
-        reason = "planner_counterfactual_exemplars = 0"
+    if not flips and not displaced:
+        reason = f"planner_counterfactual_exemplars = 0 and no planner_displaced_exemplars for {task}"
     elif not all(e.simulated for e in episodes) or camera_matrix_of(meta) is None:
         reason = f"recorded episodes ({meta.get('source_kind', 'recorded')} source) have no simulator state to re-run"
     summary: dict = {"exemplars": 0, "reason": reason}
     arrays = infos = None
     if reason is None:
-        cfg = CounterfactualConfig(per_transition=1, flip_fraction=1.0, max_samples=wanted,
-                                   seed=sweet_config.planner_seed)
-        context.log.info(f"{task}: up to {wanted} counterfactual exemplars (other gripper state, displaced end), "
-                         f"one per sampled transition of {sum(e.meta['split'] == 'train' for e in episodes)} "
-                         "training episodes")
+        train = {e.meta["episode_index"] for e in episodes if e.meta["split"] == "train"}
+        transitions = sum(len(a.transitions) for a in annotations if a.episode_index in train)
+        # (count, flip fraction, smallest offset px, seed): the other gripper state 6-28 px off the true end (a
+        # flipped exemplar right at the true end would show the other state where the demo shows this one); the
+        # same state 2-28 px off, filling the workspace between the demonstrations' own ends
+        sets = [(n, flip, low, seed) for n, flip, low, seed in
+                ((flips, 1.0, 6.0, sweet_config.planner_seed), (displaced, 0.0, 2.0, sweet_config.planner_seed + 1))
+                if n]
+        context.log.info(f"{task}: {flips} counterfactual exemplars (other gripper state) and {displaced} displaced "
+                         f"ones (same state), drawn from {transitions} transitions of {len(train)} training episodes")
         sim = make_env(get_task_spec(task), meta["image_size"])
         started = time.perf_counter()
+        parts, configs = [], []
         try:
-            arrays, infos = counterfactual_triplets(sim, episodes, annotations, camera_matrix_of(meta), cfg,
-                                                    log=context.log.info)
+            for n, flip, low, seed in sets:
+                cfg = CounterfactualConfig(per_transition=max(1, -(-n // max(transitions, 1))), flip_fraction=flip,
+                                           min_offset_px=low, max_samples=n, seed=seed)
+                parts.append(counterfactual_triplets(sim, episodes, annotations, camera_matrix_of(meta), cfg,
+                                                     log=context.log.info))
+                configs.append({k: getattr(cfg, k) for k in ("per_transition", "min_offset_px", "max_offset_px",
+                                                             "flip_fraction", "max_samples", "seed")})
         finally:
             sim.close()
-        summary = {"exemplars": len(infos), "reason": None, "seconds": round(time.perf_counter() - started, 1),
-                   "gripper_transitions": dict(Counter(i.gripper_transition for i in infos)),
-                   "config": {k: getattr(cfg, k) for k in ("min_offset_px", "max_offset_px", "flip_fraction",
-                                                           "max_samples", "seed")}}
-        context.log.info(f"{task}: {len(infos)} counterfactual exemplars in {summary['seconds']} s")
+        arrays = {k: np.concatenate([a[k] for a, _ in parts]) for k in parts[0][0]}
+        infos = [i for _, part in parts for i in part]
+        summary = {"exemplars": len(infos), "other_state": len(parts[0][1]) if flips else 0,
+                   "same_state": len(parts[-1][1]) if displaced else 0, "reason": None,
+                   "seconds": round(time.perf_counter() - started, 1),
+                   "gripper_transitions": dict(Counter(i.gripper_transition for i in infos)), "configs": configs}
+        context.log.info(f"{task}: {len(infos)} counterfactual exemplars ({summary['other_state']} other state, "
+                         f"{summary['same_state']} same state) in {summary['seconds']} s")
     else:
         context.log.info(f"{task}: no counterfactual exemplars: {reason}")
     with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
@@ -94,6 +118,7 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
     return MaterializeResult(
         data_version=DataVersion(store.data_version(ASSET, task)),
         metadata={"exemplars": summary["exemplars"], **({"reason": reason} if reason else {}),
+                  **{k: summary[k] for k in ("other_state", "same_state") if k in summary},
                   "inputs": MetadataValue.json(inputs), "path": MetadataValue.path(str(store.path(ASSET, task))),
                   **preview},
     )

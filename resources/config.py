@@ -104,7 +104,15 @@ class SweetConfig(ConfigurableResource):
                                                   "re-simulated with the arm sent to a displaced end point, "
                                                   "ending in the other gripper state, and added to the planner's "
                                                   "exemplar bank (not its training), so a cue drawn in the other "
-                                                  "colour finds an exemplar in that state; 0 = none")
+                                                  "colour finds an exemplar in that state; 0 = none (more than "
+                                                  "the task has transitions: several samples of each)")
+    planner_displaced_exemplars: dict[str, int] = Field(default={}, description="per task (e.g. {can = 144}): "
+                                                        "training transitions re-simulated with the arm sent 2-28 px "
+                                                        "(at 128 px) off the true end, ending in the demonstration's "
+                                                        "own gripper state, added to the planner's exemplar bank (not "
+                                                        "its training): they fill the workspace between the "
+                                                        "demonstrations' ends, so a cue pointing elsewhere finds an "
+                                                        "exemplar whose gripper ends near it; a task not named: none")
     planner_lora_options: dict[str, Any] = Field(default={}, description="the planner backend's options that only "
                                                  "the LoRA stage reads, so changing one retrains the LoRA and not "
                                                  "the base editor (kontext-tiny: anchor_on_init; flux-kontext: "
@@ -292,7 +300,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "imported_recordings": ("image_size", "drop_folder", "drop_import"),
     "arrow_frames": (),
     "task_state_probe": ("probe_steps", "probe_input_size"),
-    "counterfactual_exemplars": ("planner_counterfactual_exemplars", "planner_seed"),
+    "counterfactual_exemplars": ("planner_counterfactual_exemplars", "planner_displaced_exemplars", "planner_seed"),
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
                      "planner_seed"),
     "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",
@@ -477,6 +485,12 @@ def check_sources(config: SweetConfig, profile: str) -> None:
             config.source_for(task)
         except InputError as err:
             raise ValueError(f"profile {profile!r}: {err}") from None
+    for name in ("task_episodes", "planner_displaced_exemplars"):  # per-task counts: known tasks, not negative
+        for task, count in getattr(config, name).items():
+            if task not in TASK_NAMES:
+                raise ValueError(f"profile {profile!r}: {name}.{task}: not a task ({', '.join(TASK_NAMES)})")
+            if count < 0:
+                raise ValueError(f"profile {profile!r}: {name}.{task} = {count}: must be >= 0")
     # per-task predictor overrides build (names and bounds checked) when the profile loads, not mid-run
     for name, build in (("task_predictor", config.predictor_for),
                         ("task_predictor_training", config.predictor_training_for)):

@@ -150,3 +150,19 @@ def test_lora_only_options_reach_the_lora_stage_and_not_the_base():
         make_backend("planner", "kontext-tiny", misspelt.planner_backend_settings(lora=True))
     with pytest.raises(ValueError, match="no LoRA-only options"):
         make_backend("planner", "flux-kontext", settings)
+
+
+def test_per_task_counts_name_a_task_and_key_only_their_own_asset():
+    """planner_displaced_exemplars is per task: an unknown task or a negative count is refused at load, and a
+    change keys the counterfactual exemplars, not the planner's training."""
+    cfg = load_profile("cpu", {"planner_displaced_exemplars": {"can": 96, "square": 10}})
+    assert cfg.planner_displaced_exemplars == {"can": 96, "square": 10}
+    base = load_profile("cpu")
+    assert cfg.settings_hash("counterfactual_exemplars") != base.settings_hash("counterfactual_exemplars")
+    assert cfg.settings_hash("planner_lora") == base.settings_hash("planner_lora")
+    with pytest.raises(ValueError, match=r"planner_displaced_exemplars\.stack: not a task"):
+        load_profile("cpu", {"planner_displaced_exemplars": {"stack": 10}})
+    with pytest.raises(ValueError, match=r"planner_displaced_exemplars\.can = -1: must be >= 0"):
+        load_profile("cpu", {"planner_displaced_exemplars": {"can": -1}})
+    with pytest.raises(ValueError, match=r"task_episodes\.stack: not a task"):
+        load_profile("cpu", {"task_episodes": {"stack": 10}})

@@ -93,3 +93,35 @@ def test_max_samples_draws_a_seeded_subset_in_episode_order(lift_sim, lift_episo
         assert info.gripper_transition.split("->")[1] != true.gripper_transition.split("->")[1]
     with pytest.raises(ValueError, match="max_samples"):
         CounterfactualConfig(max_samples=-1)
+
+
+def test_displaced_exemplars_keep_the_gripper_state_and_fill_the_bank_between_demonstrations(lift_sim, lift_episodes,
+                                                                                             counterfactuals):
+    """Same-state counterfactuals (planner_displaced_exemplars): the arm ends elsewhere in the demonstration's own
+    gripper state, and a cue pointing where one ends retrieves it rather than the nearest demonstration."""
+    from sweet_pipeline.keyframes.annotate import ends_closed
+    from sweet_pipeline.keyframes.triplets import build_triplets
+    from sweet_pipeline.planner.exemplars import ExemplarBank
+
+    _, _, annotations = counterfactuals
+    cfg = CounterfactualConfig(per_transition=1, flip_fraction=0.0, min_offset_px=2.0, seed=7)
+    arrays_cf, infos_cf = counterfactual_triplets(lift_sim, lift_episodes, annotations, lift_sim.camera_matrix(), cfg,
+                                                  progress=False)
+    demo = {(a.episode_index, t.step): t for a in annotations for t in a.transitions}
+    assert len(infos_cf) == len(demo)
+    for info in infos_cf:
+        true = demo[(info.episode_index, info.step)]
+        assert ends_closed(info.gripper_transition) == ends_closed(true.gripper_transition)
+    arrays, infos = build_triplets(lift_episodes, annotations)
+    bank = ExemplarBank.concatenate([ExemplarBank.from_transitions(arrays, infos),
+                                     ExemplarBank.from_transitions(arrays_cf, infos_cf, COUNTERFACTUAL_SPLIT)])
+    # the displaced exemplar that ends farthest from every demonstration's end of its subtask
+    def gap(k: int) -> float:
+        return min(np.linalg.norm(np.subtract(infos_cf[k].end_point, t.end_point))
+                   for t in demo.values() if t.step == infos_cf[k].step)
+    k = max(range(len(infos_cf)), key=gap)
+    assert gap(k) * lift_sim.image_size > 1.0
+    info = infos_cf[k]
+    got = bank.nearest(arrays["source_frames"][:1], [info.prompt], cue_end_points=[info.end_point], cue_radius=1e-4,
+                       cue_end_closed=[ends_closed(info.gripper_transition)])
+    assert np.array_equal(got[0], arrays_cf["target_frames"][k])

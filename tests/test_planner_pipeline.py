@@ -30,16 +30,20 @@ def test_planner_artifacts_and_lineage(pipeline):
     assert set(lora["inputs"]) >= {"arrow_frames[lift]", "arrow_frames[can]", "arrow_frames[square]"}
     assert (store.path("planner_lora", None) / "kontext_tiny_lora.safetensors").exists()
     bank, strength, cue_radius = ExemplarBank.load(store.path("planner_lora", None))
-    # the training transitions of every task, then 4 counterfactual exemplars a task (tiny profile)
-    assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2 + 3 * 4
+    # the training transitions of every task, then a task's 4 counterfactual exemplars in the other gripper state
+    # and, for Can and Square, 2 displaced ones in the demonstration's own (tiny profile)
+    assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2 + 3 * 4 + 2 * 2
     assert set(lora["inputs"]) >= {f"counterfactual_exemplars[{t}]" for t in ("lift", "can", "square")}
-    for task in ("lift", "can", "square"):
+    for task, same in (("lift", 0), ("can", 2), ("square", 2)):
         summary = json.loads((store.path("counterfactual_exemplars", task) / "counterfactuals.json").read_text())
         _, infos = load_triplets(store.path("counterfactual_exemplars", task))
-        assert summary["exemplars"] == len(infos) == 4 and summary["config"]["flip_fraction"] == 1.0
-        # each ends in the other gripper state than its transition's demonstrations
+        assert summary["exemplars"] == len(infos) == 4 + same
+        assert (summary["other_state"], summary["same_state"]) == (4, same)
+        assert [c["flip_fraction"] for c in summary["configs"]] == [1.0] + [0.0] * bool(same)
+        # the first 4 end in the other gripper state than their transition's demonstrations, the rest in the same
         demo = {i.step: i.gripper_transition for i in load_triplets(store.path("arrow_frames", task))[1]}
-        assert all(ends_closed(i.gripper_transition) != ends_closed(demo[i.step]) for i in infos)
+        flipped = [ends_closed(i.gripper_transition) != ends_closed(demo[i.step]) for i in infos]
+        assert flipped == [True] * 4 + [False] * same
     # the cue-following planner: cue-aware retrieval (0.5 px at 64 px), edits anchored on the retrieved keyframe
     assert cue_radius == 0.5 / 64
     stored = json.loads((store.path("planner_lora", None) / "config.json").read_text())

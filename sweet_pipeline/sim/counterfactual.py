@@ -35,7 +35,9 @@ class CounterfactualConfig:
     max_offset_px: float = 28.0
     flip_fraction: float = 0.25  # samples whose end gripper state is the other one (the cue's colour)
     max_steps: int = 90  # control steps to reach the displaced point
-    settle_steps: int = 8  # steps holding the end gripper state before the frame is taken
+    # steps holding the end gripper state before the frame is taken: robosuite's fingers take ~13 steps to open;
+    # at 8 the probe read 2 of 16 Can grippers opened mid-carry as open, at 16 6 of 23 (docs/BENCHMARKS.md)
+    settle_steps: int = 16
     tolerance_m: float = 0.006
     min_height_m: float = 0.01  # above the true end's height minus this: do not push into the table
     max_samples: int = 0  # > 0: a random subset of that many (transition, sample) jobs; 0 = all
