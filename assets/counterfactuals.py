@@ -54,7 +54,7 @@ PREVIEW = 4
     "simulator state).",
 )
 def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
-    from sweet_pipeline.sim.counterfactual import CounterfactualConfig, counterfactual_triplets
+    from sweet_pipeline.sim.counterfactual import CounterfactualConfig, counterfactual_triplets, training_transitions
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
 
@@ -72,33 +72,32 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
     summary: dict = {"exemplars": 0, "reason": reason}
     arrays = infos = None
     if reason is None:
-        train = {e.meta["episode_index"] for e in episodes if e.meta["split"] == "train"}
-        transitions = sum(len(a.transitions) for a in annotations if a.episode_index in train)
-        # (count, flip fraction, smallest offset px, seed): the other gripper state 6-28 px off the true end (a
-        # flipped exemplar right at the true end would show the other state where the demo shows this one); the
-        # same state 2-28 px off, filling the workspace between the demonstrations' own ends
-        sets = [(n, flip, low, seed) for n, flip, low, seed in
-                ((flips, 1.0, 6.0, sweet_config.planner_seed), (displaced, 0.0, 2.0, sweet_config.planner_seed + 1))
-                if n]
+        transitions = len(training_transitions(episodes, annotations))
+        # (label, count, flip fraction, smallest offset px, seed): the other gripper state 6-28 px off the true end
+        # (a flipped exemplar right at the true end would show the other state where the demo shows this one);
+        # the same state 2-28 px off, filling the workspace between the demonstrations' own ends
+        sets = [s for s in (("other_state", flips, 1.0, 6.0, sweet_config.planner_seed),
+                            ("same_state", displaced, 0.0, 2.0, sweet_config.planner_seed + 1)) if s[1]]
         context.log.info(f"{task}: {flips} counterfactual exemplars (other gripper state) and {displaced} displaced "
-                         f"ones (same state), drawn from {transitions} transitions of {len(train)} training episodes")
+                         f"ones (same state), drawn from {transitions} training transitions")
         sim = make_env(get_task_spec(task), meta["image_size"])
         started = time.perf_counter()
-        parts, configs = [], []
+        parts, configs, counts = [], [], {"other_state": 0, "same_state": 0}
         try:
-            for n, flip, low, seed in sets:
+            for label, n, flip, low, seed in sets:
+                # more than the task has transitions: several samples of each (math.ceil of the ratio)
                 cfg = CounterfactualConfig(per_transition=max(1, -(-n // max(transitions, 1))), flip_fraction=flip,
                                            min_offset_px=low, max_samples=n, seed=seed)
                 parts.append(counterfactual_triplets(sim, episodes, annotations, camera_matrix_of(meta), cfg,
                                                      log=context.log.info))
+                counts[label] = len(parts[-1][1])
                 configs.append({k: getattr(cfg, k) for k in ("per_transition", "min_offset_px", "max_offset_px",
                                                              "flip_fraction", "max_samples", "seed")})
         finally:
             sim.close()
         arrays = {k: np.concatenate([a[k] for a, _ in parts]) for k in parts[0][0]}
         infos = [i for _, part in parts for i in part]
-        summary = {"exemplars": len(infos), "other_state": len(parts[0][1]) if flips else 0,
-                   "same_state": len(parts[-1][1]) if displaced else 0, "reason": None,
+        summary = {"exemplars": len(infos), **counts, "reason": None,
                    "seconds": round(time.perf_counter() - started, 1),
                    "gripper_transitions": dict(Counter(i.gripper_transition for i in infos)), "configs": configs}
         context.log.info(f"{task}: {len(infos)} counterfactual exemplars ({summary['other_state']} other state, "

@@ -474,29 +474,30 @@ def check_names(values: dict[str, Any], profile: str) -> None:
 
 
 def check_sources(config: SweetConfig, profile: str) -> None:
-    """Every configured episode source names a task and is a valid source (checked at load, not mid-run)."""
+    """Every per-task setting names a task, every episode source is a valid source, every per-task count and
+    predictor override is in bounds (checked at load, not mid-run)."""
     from sweet_pipeline.errors import InputError
     from sweet_pipeline.tasks import TASK_NAMES
 
+    # every per-task mapping names known tasks
+    for name in ("episode_sources", "task_episodes", "planner_displaced_exemplars", "task_predictor",
+                 "task_predictor_training"):
+        for task in getattr(config, name):
+            if task not in TASK_NAMES:
+                raise ValueError(f"profile {profile!r}: {name}.{task}: not a task ({', '.join(TASK_NAMES)})")
     for task in config.episode_sources:
-        if task not in TASK_NAMES:
-            raise ValueError(f"profile {profile!r}: episode_sources.{task}: not a task ({', '.join(TASK_NAMES)})")
         try:
             config.source_for(task)
         except InputError as err:
             raise ValueError(f"profile {profile!r}: {err}") from None
-    for name in ("task_episodes", "planner_displaced_exemplars"):  # per-task counts: known tasks, not negative
+    for name in ("task_episodes", "planner_displaced_exemplars"):  # per-task counts: not negative
         for task, count in getattr(config, name).items():
-            if task not in TASK_NAMES:
-                raise ValueError(f"profile {profile!r}: {name}.{task}: not a task ({', '.join(TASK_NAMES)})")
             if count < 0:
                 raise ValueError(f"profile {profile!r}: {name}.{task} = {count}: must be >= 0")
-    # per-task predictor overrides build (names and bounds checked) when the profile loads, not mid-run
+    # per-task predictor overrides build (bounds checked) when the profile loads, not mid-run
     for name, build in (("task_predictor", config.predictor_for),
                         ("task_predictor_training", config.predictor_training_for)):
         for task in getattr(config, name):
-            if task not in TASK_NAMES:
-                raise ValueError(f"profile {profile!r}: {name}.{task}: not a task ({', '.join(TASK_NAMES)})")
             try:
                 build(task)
             except ValueError as err:

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sweet_pipeline.data.schema import Episode
-from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotation, gripper_transition
+from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotation, Transition, gripper_transition
 from sweet_pipeline.keyframes.arrows import draw_cue
 from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT, TripletInfo
 from sweet_pipeline.sim.env import SimEnv, project_points
@@ -100,6 +100,15 @@ def drive_to(sim: SimEnv, target: np.ndarray, target_quat: np.ndarray, grip_star
     return obs
 
 
+def training_transitions(episodes: list[Episode],
+                         annotations: list[EpisodeAnnotation]) -> list[tuple[Episode, Transition]]:
+    """(episode, transition) for every transition of every training episode, in episode order: what
+    counterfactual samples are drawn from."""
+    by_index = {a.episode_index: a for a in annotations}
+    return [(e, tr) for e in episodes if e.meta.get("split", "train") == "train"
+            for tr in by_index[e.meta["episode_index"]].transitions]
+
+
 def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: list[EpisodeAnnotation],
                             camera_matrix: np.ndarray, cfg: CounterfactualConfig, progress: bool = True,
                             log=None) -> tuple[dict[str, np.ndarray], list[TripletInfo]]:
@@ -109,9 +118,7 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
     rng = np.random.default_rng(cfg.seed)
     size = sim.image_size
     scale = size / 128
-    by_index = {a.episode_index: a for a in annotations}
-    jobs = [(e, tr) for e in episodes if e.meta.get("split", "train") == "train"
-            for tr in by_index[e.meta["episode_index"]].transitions for _ in range(cfg.per_transition)]
+    jobs = [job for job in training_transitions(episodes, annotations) for _ in range(cfg.per_transition)]
     if cfg.max_samples and len(jobs) > cfg.max_samples:  # in episode order, so each episode resets once
         jobs = [jobs[k] for k in np.sort(rng.choice(len(jobs), cfg.max_samples, replace=False))]
     arrow, plain, target, infos = [], [], [], []
