@@ -40,7 +40,7 @@ from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.keyframes.triplets import save_triplets
 
 ASSET = COUNTERFACTUALS
-CODE_VERSION = "counterfactual-exemplars-2"
+CODE_VERSION = "counterfactual-exemplars-3"  # 3: the task state each frame shows (target_points, target_closed)
 PREVIEW = 4
 
 

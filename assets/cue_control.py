@@ -20,7 +20,7 @@ from resources.artifacts import (
     held_out_plan_objects,
     load_held_out,
     planner_dirs,
-    probe_floor,
+    probe_resolution,
 )
 from resources.metadata import preview_metadata, version_of
 from resources.partitions import task_partitions
@@ -28,8 +28,9 @@ from resources.pools import INFERENCE_POOL
 from sweet_pipeline.backends import load_planner
 from sweet_pipeline.evaluation.cue_control import task_controllability
 
-# 2: the probe's open/closed agreement on real frames; 3: object presence in the held-out plans
-CODE_VERSION = "cue-control-3"
+# 2: the probe's open/closed agreement on real frames; 3: object presence in the held-out plans; 4: the probe's
+# error on held-back displaced-arm frames
+CODE_VERSION = "cue-control-4"
 OFFSETS_PX = (8, 16, 24)  # at 128 px; task_controllability scales them to the frames' side
 DIRECTIONS = 8
 MARGIN_PX = 4.0
@@ -67,10 +68,8 @@ def cue_controllability(context: AssetExecutionContext, sweet_config: SweetConfi
         rows |= task_controllability(held_out, planner, probe, seed=sweet_config.planner_seed,
                                      offsets_px=OFFSETS_PX, directions=DIRECTIONS, margin_px=MARGIN_PX, examples=2)
         strip = rows.pop("strip")
-        floor = probe_floor(store, task)
         rows |= {"planner": planner.name, "cue_retrieval_radius": getattr(planner, "cue_retrieval_radius", 0.0),
-                 "probe_gripper_px_on_real_frames": floor.get("gripper_px"),
-                 "probe_state_agreement_on_real_frames": floor.get("gripper_state_agreement"),
+                 **probe_resolution(store, task),
                  "seconds": round(time.perf_counter() - started, 1)}
         rows["plan_objects"] = held_out_plan_objects(store, task, probe)
         context.log.info(f"{task}: {rows['displaced_cues']} moved cues on {rows['transitions']} held-out transitions: "

@@ -28,7 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--force", action="store_true", help="re-materialise everything, fresh or not")
     parser.add_argument("--assets", default=None,
                         help="comma-separated asset names: run only these of the chosen stages' assets (default: "
-                        "all); the data workers use it to run a task's episodes and its task-state probe as two units")
+                        "all); the data workers use it to run a task's episodes, then its counterfactuals and "
+                        "probe, as two units")
     args = parser.parse_args(argv)
     default_dagster_home()
     from assets.definitions import defs
@@ -137,23 +138,22 @@ def _say(line: str) -> None:
     print(line, flush=True)
 
 
-# a task's data stage as units: the probe and the counterfactual exemplars need the episodes, so they wait for
-# them; run apart, a worker that finished one task's episodes trains a probe or re-simulates counterfactuals
-# while the other still renders (docs/BENCHMARKS.md)
+# a task's data stage as units: the counterfactual exemplars need the episodes, and the task-state probe trains on
+# both, so one unit re-simulates the counterfactuals and then trains the probe once the episodes are done; a worker
+# that finished one task's episodes runs it while the other still renders (docs/BENCHMARKS.md)
 DATA_UNITS = (("episodes", ("raw_episodes", "keyframe_annotations", "arrow_frames")),
-              ("probe", ("task_state_probe",)),
-              ("counterfactuals", ("counterfactual_exemplars",)))
+              ("counterfactuals, then the probe", ("counterfactual_exemplars", "task_state_probe")))
 
 
 def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers: int, force: bool,
                             log: Callable[[str], None], torch_threads: int = 2) -> bool:
     """The data stage of ``tasks`` on ``workers`` processes at a time: rendering takes about one core a process,
     so two run side by side at full speed each on 2 cores (docs/BENCHMARKS.md). Each task is ``DATA_UNITS``: its
-    episodes (`python -m assets.main --stages data --tasks T --assets ...`), then its task-state probe and its
-    counterfactual exemplars; a free worker takes the next task's episodes first, else a unit whose episodes
-    are done, so no core waits while those and the next task's episodes could share the machine. Each process trains on
-    ``torch_threads // workers`` threads (unless $SWEET_TORCH_THREADS says otherwise), so a probe does not
-    take a renderer's core. Output lines are prefixed with the task."""
+    episodes (`python -m assets.main --stages data --tasks T --assets ...`), then its counterfactual exemplars
+    and its task-state probe (trained on both); a free worker takes the next task's episodes first, else a unit
+    whose episodes are done, so no core waits while those and the next task's episodes could share the machine.
+    Each process trains on ``torch_threads // workers`` threads (unless $SWEET_TORCH_THREADS says otherwise), so a
+    probe does not take a renderer's core. Output lines are prefixed with the task."""
     import subprocess
     import threading
     from concurrent.futures import ThreadPoolExecutor
@@ -201,7 +201,7 @@ def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers
                 lock.notify_all()
 
     log(f"== data stage for {', '.join(tasks)}: {workers} task partitions at a time, one process each "
-        f"(episodes, then the task-state probe and the counterfactual exemplars)")
+        f"(episodes, then the counterfactual exemplars and the task-state probe)")
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for future in [pool.submit(worker) for _ in range(workers)]:
             future.result()

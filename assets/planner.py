@@ -20,11 +20,13 @@ from resources.artifacts import (
     LORA,
     METRICS_FILE,
     PROBE,
+    PROBE_DISPLACED_FLOOR_FILE,
     PROBE_FLOOR_FILE,
     all_task_inputs,
     backend_run_settings,
     checkpoints_dir,
     counterfactual_count,
+    displaced_frames,
     exemplar_bank,
     load_dataset_meta,
     load_episodes,
@@ -58,7 +60,7 @@ from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 # code versions: bump when the code changes what an asset writes; configuration is versioned apart
 # (resources.config.ASSET_SETTINGS, folded in by assets.definitions)
-PROBE_CODE_VERSION = "probe-5"  # 5: open/closed from the command, read where the gripper is
+PROBE_CODE_VERSION = "probe-6"  # 6: trained on counterfactual (displaced-arm) frames too
 BASE_CODE_VERSION = "base-2"
 LORA_CODE_VERSION = "lora-4"
 EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable for recorded tasks
@@ -68,16 +70,18 @@ EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable f
     # the data stage's pool: with data workers the probe trains on its worker's one thread beside the other
     # worker's renderer, and waiting for a training slot left a core idle (docs/BENCHMARKS.md)
     name=PROBE, pool=SIMULATION_POOL,
-    partitions_def=task_partitions, deps=[EPISODES], code_version=PROBE_CODE_VERSION, group_name="planner",
-    kinds={"pytorch"},
+    partitions_def=task_partitions, deps=[EPISODES, COUNTERFACTUALS], code_version=PROBE_CODE_VERSION,
+    group_name="planner", kinds={"pytorch"},
     description="Small CNN reading gripper and object image positions and gripper closed/open from a frame, "
-    "trained on real training-split frames; scores generated keyframes on task state.",
+    "trained on real training-split frames and on the task's counterfactual exemplars (arms off the demonstrations' "
+    "paths, exact state from the simulator); scores generated keyframes on task state. Its own errors on real "
+    "held-out frames and on held-back displaced frames are stored beside it.",
 )
 def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
     sweet_config = sweet_config.reads(PROBE)
     torch.set_num_threads(sweet_config.torch_threads)
-    inputs = store.input_versions([EPISODES], task)
+    inputs = store.input_versions([EPISODES, COUNTERFACTUALS], task)
     meta = load_dataset_meta(store, task)
     camera, size = camera_matrix_of(meta), meta["image_size"]
     episodes = load_episodes(store, task)
@@ -97,19 +101,33 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
                 np.concatenate([lab["closed"] for lab in labels]))
 
     images, points, closed = stack(split["train"])
-    context.log.info(f"{task}: task-state probe on {len(images)} frames, {sweet_config.torch_threads} torch thread(s)")
+    displaced_train = displaced_check = None
+    if counterfactual_count(store, task):
+        frames, check = displaced_frames(store, task)
+        displaced_train = tuple(a[~check] for a in frames)
+        displaced_check = tuple(a[check] for a in frames) if check.any() else None
+    n_displaced = len(displaced_train[0]) if displaced_train else 0
+    context.log.info(f"{task}: task-state probe on {len(images)} real frames and {n_displaced} displaced ones "
+                     f"({0 if displaced_check is None else len(displaced_check[0])} more held back to check it), "
+                     f"{sweet_config.torch_threads} torch thread(s)")
     probe_config = ProbeConfig(image_size=size, steps=sweet_config.probe_steps,
                                input_size=sweet_config.probe_input_size)
-    model, losses = train_probe(images, points, closed, probe_config, log=context.log.info)
+    model, losses = train_probe(images, points, closed, probe_config, log=context.log.info, displaced=displaced_train)
     held = stack(split["heldout"] or split["train"])
     floor = task_state_error(model, *held, size)  # the probe's own error on real held-out frames
+    displaced_floor = task_state_error(model, *displaced_check, size) if displaced_check else {}
     with store.write(PROBE, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_probe(model, tmp)
         (tmp / PROBE_FLOOR_FILE).write_text(json.dumps(floor, indent=1))
+        if displaced_floor:
+            (tmp / PROBE_DISPLACED_FLOOR_FILE).write_text(
+                json.dumps({**displaced_floor, "frames": len(displaced_check[0])}, indent=1))
     return MaterializeResult(
         data_version=DataVersion(store.data_version(PROBE, task)),
-        metadata={"train_frames": len(images), "final_loss": MetadataValue.float(float(np.mean(losses[-50:]))),
+        metadata={"train_frames": len(images), "displaced_train_frames": n_displaced,
+                  "final_loss": MetadataValue.float(float(np.mean(losses[-50:]))),
                   **{f"heldout_real_{k}": MetadataValue.float(v) for k, v in floor.items()},
+                  **{f"heldback_displaced_{k}": MetadataValue.float(v) for k, v in displaced_floor.items()},
                   "inputs": MetadataValue.json(inputs)},
     )
 

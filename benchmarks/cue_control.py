@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args, store, planner, offsets) -> dict:
-    from resources.artifacts import load_held_out, probe_floor
+    from resources.artifacts import load_held_out, probe_resolution
     from sweet_pipeline.evaluation.cue_control import task_controllability
 
     rows = {}
@@ -112,9 +112,7 @@ def _run(args, store, planner, offsets) -> dict:
         rows[task] = task_controllability(held_out, planner, probe, seed=args.seed, offsets_px=offsets,
                                           directions=args.directions, margin_px=args.margin_px,
                                           examples=2 if args.picture else 0)
-        floor = probe_floor(store, task)
-        rows[task]["probe_gripper_px_on_real_frames"] = floor.get("gripper_px")
-        rows[task]["probe_state_agreement_on_real_frames"] = floor.get("gripper_state_agreement")
+        rows[task] |= probe_resolution(store, task)
         rows[task]["seconds"] = round(time.perf_counter() - started, 1)
         print(f"{task}: {rows[task]['displaced_cues']} displaced cues on {rows[task]['transitions']} transitions, "
               f"{rows[task]['seconds']} s", flush=True)
@@ -125,14 +123,15 @@ def _print(label: str, planner, seed: int, rows: dict) -> None:
     print(f"\nplanner: {planner.name} ({label}), seed {seed}; px at the held-out side\n")
     print("| task | cue following px | language only px | nearest keyframe px | shift response | gripper px, "
           "true cue | colour agreement (flipped / true cue) | probe on true keyframes | probe gripper px | probe "
-          "open/closed on real frames |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "open/closed on real frames | probe gripper px, displaced arms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for task, r in rows.items():
         print(f"| {task} | {r['cue_following_px']:.1f} (median {r['cue_following_median_px']:.1f}) | "
               f"{r['language_only_px']:.1f} | {r['nearest_px']:.1f} | {r['shift_response']:.2f} | "
               f"{r['true_cue_gripper_px']:.1f} | {r['colour_agreement_flipped']:.2f} / "
               f"{r['colour_agreement_true_cue']:.2f} | {r['probe_agreement_on_true_keyframes']:.2f} | "
-              f"{r['probe_gripper_px_on_real_frames']:.1f} | {_fmt(r.get('probe_state_agreement_on_real_frames'))} |")
+              f"{r['probe_gripper_px_on_real_frames']:.1f} | {_fmt(r.get('probe_state_agreement_on_real_frames'))} | "
+              f"{_fmt(r.get('probe_gripper_px_on_displaced_frames'))} |")
     for task, r in rows.items():
         if r["cue_retrieved_keyframe_px"] is not None:
             print(f"{task}: the cue-retrieved keyframe alone, before the edit: {r['cue_retrieved_keyframe_px']:.1f} px")

@@ -58,6 +58,7 @@ TRIALS_FILE = "trials.json"
 SUCCESS_TABLE_FILE = "success_rates.json"
 SUCCESS_CURVE_FILE = "success_curve.json"
 PROBE_FLOOR_FILE = "heldout_real_frames.json"
+PROBE_DISPLACED_FLOOR_FILE = "heldback_displaced_frames.json"
 CUE_CONTROL_FILE = "cue_control.json"  # cue_controllability: its rows, or why unavailable
 COUNTERFACTUALS_FILE = "counterfactuals.json"  # counterfactual_exemplars: how many, how made, or why none
 REUSE_FILE = "reuse.json"  # what an artifact's results depended on: a later run with the same reuses them
@@ -177,11 +178,42 @@ def counterfactual_count(store: ArtifactStore, task: str) -> int:
     return int(json.loads(path.read_text())["exemplars"]) if path.exists() else 0
 
 
-def probe_floor(store: ArtifactStore, task: str) -> dict:
-    """The task-state probe's own errors on real held-out frames (gripper_px, object_px, agreement):
-    the resolution of every task-state figure read through it; empty when it has none."""
-    path = store.path(PROBE, task) / PROBE_FLOOR_FILE
+def displaced_frames(store: ArtifactStore, task: str) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """The task's counterfactual exemplars as task-state probe data: ((target frames, points (n, 2, 2),
+    closed (n,)), held-back mask), the mask from ``evaluation.probe.displaced_check_mask``. An artifact
+    written before the task state was recorded is an error naming it."""
+    from sweet_pipeline.evaluation.probe import displaced_check_mask
+    from sweet_pipeline.keyframes.triplets import TRIPLETS_FILE, load_triplets
+
+    arrays, infos = load_triplets(store.path(COUNTERFACTUALS, task))
+    missing = [k for k in ("target_points", "target_closed") if k not in arrays]
+    if missing:
+        raise ValueError(f"{store.path(COUNTERFACTUALS, task) / TRIPLETS_FILE}: no {', '.join(missing)} (written "
+                         f"before counterfactual exemplars recorded their task state); re-materialise "
+                         f"{COUNTERFACTUALS} for {task}")
+    check = displaced_check_mask([i.episode_index for i in infos])
+    return (arrays["target_frames"], arrays["target_points"], arrays["target_closed"]), check
+
+
+def probe_floor(store: ArtifactStore, task: str, frames: str = "real") -> dict:
+    """The task-state probe's own errors (gripper_px, object_px, gripper_state_agreement) on real held-out
+    frames (``frames="real"``) or on the displaced-arm frames held back from its training (``"displaced"``,
+    with their count): the resolution of every task-state figure read through it; empty when it has none."""
+    if frames not in ("real", "displaced"):
+        raise ValueError(f"frames must be 'real' or 'displaced', got {frames!r}")
+    path = store.path(PROBE, task) / (PROBE_FLOOR_FILE if frames == "real" else PROBE_DISPLACED_FLOOR_FILE)
     return json.loads(path.read_text()) if path.exists() else {}
+
+
+def probe_resolution(store: ArtifactStore, task: str) -> dict:
+    """The probe's own errors as controllability rows: gripper px and open/closed agreement on real held-out
+    frames and on held-back displaced-arm frames (None where it has none)."""
+    real, displaced = probe_floor(store, task), probe_floor(store, task, "displaced")
+    return {"probe_gripper_px_on_real_frames": real.get("gripper_px"),
+            "probe_state_agreement_on_real_frames": real.get("gripper_state_agreement"),
+            "probe_gripper_px_on_displaced_frames": displaced.get("gripper_px"),
+            "probe_state_agreement_on_displaced_frames": displaced.get("gripper_state_agreement"),
+            "probe_displaced_frames": displaced.get("frames")}
 
 
 def planner_dirs(store: ArtifactStore) -> tuple[Path, Path]:

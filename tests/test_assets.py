@@ -57,9 +57,9 @@ def test_code_version_change_marks_only_it_and_downstream_stale(materialised):
     changed = annotations.map_asset_specs(lambda s: s.replace_attributes(code_version="annotations-changed"))
     defs2 = build_definitions("tiny", str(home), assets=[changed if a is annotations else a for a in ALL_ASSETS])
     stale = {(k.to_user_string(), p): causes for k, p, causes in stale_partitions(defs2, instance)}
-    # task_state_probe depends on raw_episodes only: not stale
+    # task_state_probe trains on the counterfactual exemplars too, which re-simulate the annotated transitions
     assert set(stale) == {("keyframe_annotations", "lift"), ("arrow_frames", "lift"),
-                          ("counterfactual_exemplars", "lift")}
+                          ("counterfactual_exemplars", "lift"), ("task_state_probe", "lift")}
     assert any("code version" in c for c in stale[("keyframe_annotations", "lift")])
 
     # rebuilding exactly those leaves nothing stale and does not re-run the episodes

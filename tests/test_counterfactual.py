@@ -61,6 +61,24 @@ def test_counterfactual_keyframes_show_the_arm_where_their_cue_ends(lift_sim, li
     assert 0 < sum(flipped) < len(infos)
 
 
+def test_counterfactual_frames_record_the_task_state_they_show(lift_sim, lift_episodes, counterfactuals):
+    """What the task-state probe also trains on: the gripper point is the cue's end, the closed label its colour,
+    and the object point is where the simulator left the cube (at its start where the arm never held it)."""
+    from sweet_pipeline.keyframes.annotate import ends_closed
+
+    arrays, infos, annotations = counterfactuals
+    size = lift_sim.image_size
+    assert arrays["target_points"].shape == (len(infos), 2, 2) and arrays["target_closed"].shape == (len(infos),)
+    assert np.allclose(arrays["target_points"][:, 0], [i.end_point for i in infos], atol=1e-6)
+    assert np.array_equal(arrays["target_closed"], [float(ends_closed(i.gripper_transition)) for i in infos])
+    camera = lift_sim.camera_matrix()
+    for k, info in enumerate(infos):
+        episode = lift_episodes[info.episode_index]
+        if info.step == 0:  # the reach-and-grasp: the cube has not left the table
+            start = project_points(episode.object_pos[info.start_frame][None], camera, size)[0] / size
+            assert np.linalg.norm((arrays["target_points"][k, 1] - start) * size) < 2.0, (k, info)
+
+
 def test_counterfactual_samples_keep_their_cue_and_join_the_retrieval_pool(lift_episodes, counterfactuals):
     from sweet_pipeline.keyframes.triplets import build_triplets
 

@@ -166,8 +166,8 @@ def test_pooled_steps_run_on_dask_workers(tmp_path):
 def test_the_data_stage_runs_two_task_partitions_at_once(tmp_path):
     """`data_workers = 2`: `python -m assets.main --stages data` runs the task partitions two at a time, one
     process each (rendering takes about a core a process), one torch thread each, on the shared instance;
-    each task's episodes and its probe are separate runs, the probe after the episodes; every task's data
-    lands."""
+    each task's episodes are one run, and its counterfactual exemplars and then its probe (trained on both)
+    another, after them; every task's data lands."""
     from dagster import AssetKey, AssetRecordsFilter, DagsterInstance, DagsterRunStatus
 
     from resources import ArtifactStore
@@ -190,18 +190,17 @@ def test_the_data_stage_runs_two_task_partitions_at_once(tmp_path):
     assert all(store.data_version("arrow_frames", t) for t in ("lift", "can", "square"))
     instance = DagsterInstance.from_config(str(home))
     runs = instance.get_runs()
-    assert sorted(r.tags["dagster/partition"] for r in runs) == sorted(3 * ["can", "lift", "square"])
+    assert sorted(r.tags["dagster/partition"] for r in runs) == sorted(2 * ["can", "lift", "square"])
     assert all(r.status == DagsterRunStatus.SUCCESS for r in runs)
     for task in ("lift", "can", "square"):
         made = {name: instance.fetch_materializations(AssetRecordsFilter(asset_key=AssetKey(name),
                                                                          asset_partitions=[task]), limit=1).records[0]
                 for name in ("raw_episodes", "arrow_frames", "task_state_probe", "counterfactual_exemplars")}
-        # the episodes (with their cue frames) are one run, the probe and the counterfactuals others, after them
+        # the episodes (with their cue frames) are one run; the counterfactuals, then the probe, another after it
         assert made["raw_episodes"].run_id == made["arrow_frames"].run_id != made["task_state_probe"].run_id
-        assert made["counterfactual_exemplars"].run_id not in (made["raw_episodes"].run_id,
-                                                               made["task_state_probe"].run_id)
-        assert made["task_state_probe"].timestamp > made["raw_episodes"].timestamp
-        assert made["counterfactual_exemplars"].timestamp > made["raw_episodes"].timestamp
+        assert made["counterfactual_exemplars"].run_id == made["task_state_probe"].run_id
+        assert made["task_state_probe"].timestamp > made["counterfactual_exemplars"].timestamp > \
+            made["raw_episodes"].timestamp
 
 
 def test_evaluation_partitions_name_a_variant_and_a_seed_block():

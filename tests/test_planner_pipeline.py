@@ -17,6 +17,7 @@ from tiny_pipeline import stale_after
 from assets.definitions import build_definitions
 from assets.main import run_pipeline
 from assets.report import closed_loop_trials, merged_curve, merged_success_rows
+from resources.artifacts import probe_floor
 from sweet_pipeline.evaluation.closed_loop import load_seed_plans
 from sweet_pipeline.keyframes.annotate import ends_closed
 from sweet_pipeline.keyframes.triplets import load_triplets
@@ -44,6 +45,10 @@ def test_planner_artifacts_and_lineage(pipeline):
         demo = {i.step: i.gripper_transition for i in load_triplets(store.path("arrow_frames", task))[1]}
         flipped = [ends_closed(i.gripper_transition) != ends_closed(demo[i.step]) for i in infos]
         assert flipped == [True] * 4 + [False] * same
+        # the task-state probe trained on them too: two training episodes are too few to hold one back
+        assert store.manifest("task_state_probe", task)["inputs"]["counterfactual_exemplars"] == \
+            store.data_version("counterfactual_exemplars", task)
+        assert probe_floor(store, task, "displaced") == {} and probe_floor(store, task)["gripper_px"] >= 0
     # the cue-following planner: cue-aware retrieval (0.5 px at 64 px), edits anchored on the retrieved keyframe
     assert cue_radius == 0.5 / 64
     stored = json.loads((store.path("planner_lora", None) / "config.json").read_text())

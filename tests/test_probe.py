@@ -9,10 +9,12 @@ import torch
 from sweet_pipeline.evaluation.probe import (
     ProbeConfig,
     TaskStateProbe,
+    displaced_check_mask,
     load_probe,
     probe_labels,
     read_task_state,
     save_probe,
+    train_probe,
 )
 
 
@@ -42,3 +44,27 @@ def test_a_probe_saved_before_the_readout_existed_loads_as_it_was(tmp_path):
     assert np.allclose(a["points"], b["points"]) and np.array_equal(a["closed"], b["closed"])
     with pytest.raises(ValueError, match="closed_readout"):
         ProbeConfig(closed_readout="crop")
+
+
+def test_displaced_frames_take_their_share_of_each_batch_and_whole_episodes_check_the_probe():
+    """Frames given as ``displaced`` are learned although the real frames outnumber them 50 to 1: real frames are
+    dark with the gripper at the top left, displaced ones bright with it at the bottom right."""
+    rng = np.random.default_rng(0)
+    real = rng.integers(0, 40, (400, 32, 32, 3), np.uint8)
+    bright = rng.integers(200, 255, (8, 32, 32, 3), np.uint8)
+    real_points, bright_points = np.full((400, 2, 2), 0.2, np.float32), np.full((8, 2, 2), 0.8, np.float32)
+    cfg = ProbeConfig(image_size=32, input_size=None, channels=8, steps=80, batch_size=16, lr=5e-3)
+    with_displaced, _ = train_probe(real, real_points, np.zeros(400, np.float32), cfg, progress=False,
+                                    displaced=(bright, bright_points, np.ones(8, np.float32)))
+    without, _ = train_probe(real, real_points, np.zeros(400, np.float32), cfg, progress=False)
+    read_with, read_without = read_task_state(with_displaced, bright), read_task_state(without, bright)
+    assert np.abs(read_with["points"] - 0.8).mean() < 0.15 < np.abs(read_without["points"] - 0.8).mean()
+    assert read_with["closed"].mean() > 0.9 and read_without["closed"].mean() < 0.1
+    # every 4th episode by rank is held back whole; fewer than 4 episodes hold none back
+    mask = displaced_check_mask([12, 3, 3, 7, 9, 20, 12, 15, 31, 40])
+    assert mask.tolist() == [True, False, False, False, False, False, True, False, False, True]
+    assert displaced_check_mask([1, 2, 5, 8]).tolist() == [False, False, False, True]
+    assert not displaced_check_mask([1, 2, 1, 5]).any()
+    with pytest.raises(ValueError, match="displaced_fraction"):
+        ProbeConfig(displaced_fraction=1.0)
+

@@ -9,6 +9,13 @@ features where the gripper heatmap points (``closed_readout = "gripper"``). The 
 pixels of a 128 px frame: read from the whole map's mean features, the logit learned only the
 majority class (agreement 0.62-0.67 on real held-out frames: constant output).
 
+Real frames show the arm only on the demonstrations' paths. Where a task has counterfactual exemplars
+(the arm driven off the true end in simulation, ``sim.counterfactual``) their frames and exact task state
+train it too (``displaced_fraction`` of each batch): trained on real frames alone it read the gripper of
+those frames 6.7-7.9 px off on Square and 3.4 px on Can, against 1.2 / 0.6 px on real held-out frames, and
+a cue-following error read through it was mostly its own (docs/BENCHMARKS.md). The displaced frames of
+every ``DISPLACED_CHECK_EVERY``-th training episode are held back to measure that error.
+
 Open/closed is labelled from the commanded gripper (the episode's gripper command), which is also
 what a cue's colour encodes, so the probe's reading of an edit is comparable with the cue it was
 drawn with.
@@ -29,6 +36,7 @@ from sweet_pipeline.data.schema import Episode, finger_opening
 from sweet_pipeline.sim.env import project_points
 
 CLOSED_WIDTH = 0.07  # finger opening (m) below which the gripper counts as closed (open ~0.08)
+DISPLACED_CHECK_EVERY = 4  # displaced frames of every 4th training episode (by rank) measure the probe, unseen
 
 
 @dataclass
@@ -46,10 +54,14 @@ class ProbeConfig:
     # "gripper": the closed logit from the features pooled by the gripper heatmap; "mean": from the whole
     # feature map (probes saved before the field existed)
     closed_readout: str = "gripper"
+    # share of each batch drawn from displaced-arm (counterfactual) frames, when any are given
+    displaced_fraction: float = 0.25
 
     def __post_init__(self) -> None:
         if self.closed_readout not in ("gripper", "mean"):
             raise ValueError(f"closed_readout must be 'gripper' or 'mean', got {self.closed_readout!r}")
+        if not 0.0 <= self.displaced_fraction < 1.0:
+            raise ValueError(f"displaced_fraction must be in [0, 1), got {self.displaced_fraction}")
 
 
 class TaskStateProbe(nn.Module):
@@ -117,23 +129,46 @@ def transition_truth(episodes: list[Episode], transitions: list, camera_matrix: 
             "end_closed": np.array([labels[t.episode_index]["closed"][t.end_frame] for t in transitions])}
 
 
+def displaced_check_mask(episode_indices: list[int] | np.ndarray) -> np.ndarray:
+    """Which displaced frames measure the probe rather than train it: those of every
+    ``DISPLACED_CHECK_EVERY``-th episode by rank (none when there are fewer episodes than that)."""
+    episode_indices = np.asarray(episode_indices)
+    ranks = {e: r for r, e in enumerate(sorted(set(episode_indices.tolist())))}
+    if len(ranks) < DISPLACED_CHECK_EVERY:
+        return np.zeros(len(episode_indices), bool)
+    return np.array([ranks[e] % DISPLACED_CHECK_EVERY == DISPLACED_CHECK_EVERY - 1 for e in episode_indices.tolist()],
+                    bool)
+
+
 def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg: ProbeConfig,
-                progress: bool = True, log=None) -> tuple[TaskStateProbe, list[float]]:
+                progress: bool = True, log=None,
+                displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> tuple[TaskStateProbe, list[float]]:
+    """Train on real frames (images (N, H, W, 3) uint8, points (N, 2, 2) normalised, closed (N,) 0/1) and,
+    given ``displaced`` (the same three for counterfactual frames), on those for ``cfg.displaced_fraction``
+    of each batch."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = TaskStateProbe(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps)
+    n_displaced = round(cfg.batch_size * cfg.displaced_fraction) if displaced is not None and len(displaced[0]) else 0
     losses = []
     for step in tqdm(range(cfg.steps), desc="task-state probe", disable=not progress):
-        idx = rng.integers(0, len(images), cfg.batch_size)
-        x = torch.from_numpy(images[idx]).permute(0, 3, 1, 2).float() / 255.0
+        idx = rng.integers(0, len(images), cfg.batch_size - n_displaced)
+        frames, target_points, target_closed = images[idx], points[idx], closed[idx]
+        if n_displaced:
+            extra = rng.integers(0, len(displaced[0]), n_displaced)
+            frames = np.concatenate([frames, displaced[0][extra]])
+            target_points = np.concatenate([target_points, displaced[1][extra]])
+            target_closed = np.concatenate([target_closed, displaced[2][extra]])
+        x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
         # brightness jitter: generated frames are slightly off in tone; the probe must not care
-        x = (x * torch.empty(len(idx), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)
+        x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)
         p, logit = model(x)
         # position error in pixels plus the open/closed term weighted up (it is small beside pixels)
-        loss = F.smooth_l1_loss(p * cfg.image_size, torch.from_numpy(points[idx]) * cfg.image_size) + \
-            5.0 * F.binary_cross_entropy_with_logits(logit, torch.from_numpy(closed[idx]))
+        loss = F.smooth_l1_loss(p * cfg.image_size, torch.from_numpy(target_points) * cfg.image_size) + \
+            5.0 * F.binary_cross_entropy_with_logits(logit, torch.from_numpy(target_closed.astype(np.float32)))
         opt.zero_grad()
         loss.backward()
         opt.step()

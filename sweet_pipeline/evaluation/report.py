@@ -273,14 +273,16 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                      "displacement (1 follows, 0 ignores). Colour: the cue drawn with the other end state; the "
                      "probe's own agreement on the true keyframes says whether that column can be read; its "
                      "open/closed agreement on all real held-out frames (labelled from the gripper command) beside "
-                     "it. Object once: in the held-out episodes' successive plans, keyframes where the object has "
+                     "it, and its gripper error on displaced-arm frames it never trained on (counterfactual "
+                     "exemplars of held-back episodes): the resolution of the cue-following column. Object once: in "
+                     "the held-out episodes' successive plans, keyframes where the object has "
                      "moved and is not found left at its start (template match) while the probe reads it nearer "
                      "where it went; duplicated: found at its start too. The same measure on the true keyframes "
                      "checks the measure itself.</p>")
         rows = []
         for r in c.controllability:
             if not r.get("available"):
-                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 12 + [_source(r.get("source"))])
+                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 13 + [_source(r.get("source"))])
                 continue
             rows.append([_fmt(r["task"]), _fmt(r["displaced_cues"]), _fmt(r["cue_following_px"], 1),
                          _fmt(r["language_only_px"], 1), _fmt(r["nearest_px"], 1), _fmt(r["shift_response"], 2),
@@ -288,11 +290,13 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                          _fmt(r["probe_agreement_on_true_keyframes"], 2),
                          _fmt(r.get("probe_gripper_px_on_real_frames"), 1),
                          _fmt(r.get("probe_state_agreement_on_real_frames"), 2),
+                         _fmt(r.get("probe_gripper_px_on_displaced_frames"), 1),
                          *_presence_cells(r.get("plan_objects", {}).get("heldout")), _source(r.get("source"))])
         parts.append(_table(["task", "moved cues", "cue following (px)", "language only (px)",
                              "nearest keyframe (px)", "shift response", "gripper px, true cue",
                              "colour agreement (other colour)", "probe on true keyframes (colour)",
                              "probe gripper px (real frames)", "probe open/closed (real frames)",
+                             "probe gripper px (displaced arms)",
                              "object once (held-out plans)", "duplicated", "once on true keyframes", "from"], rows,
                             "controllability"))
     lpips_reasons = sorted({r["lpips_unavailable"] for r in c.keyframe_metrics if r.get("lpips_unavailable")})

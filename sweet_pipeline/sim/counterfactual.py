@@ -114,14 +114,19 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
                             log=None) -> tuple[dict[str, np.ndarray], list[TripletInfo]]:
     """Counterfactual samples of every training episode's transitions, as planner triplets
     (``keyframes.triplets``: cue frame, plain source, target, infos with split ``"counterfactual"``);
-    the end point and gripper transition in each info are the ones the arm reached."""
+    the end point and gripper transition in each info are the ones the arm reached. Two more arrays hold
+    the task state each target frame shows, from the simulator, in ``evaluation.probe.probe_labels``'
+    convention, so the task-state probe can also learn arms off the demonstrations' paths:
+    ``target_points`` (n, 2, 2) gripper and object image points (normalised), ``target_closed`` (n,)
+    the commanded end gripper state (what the cue's colour says)."""
     rng = np.random.default_rng(cfg.seed)
     size = sim.image_size
     scale = size / 128
     jobs = [job for job in training_transitions(episodes, annotations) for _ in range(cfg.per_transition)]
     if cfg.max_samples and len(jobs) > cfg.max_samples:  # in episode order, so each episode resets once
         jobs = [jobs[k] for k in np.sort(rng.choice(len(jobs), cfg.max_samples, replace=False))]
-    arrow, plain, target, infos = [], [], [], []
+    arrow, plain, target, points, closed, infos = [], [], [], [], [], []
+    object_key = sim.spec.object_obs[0]
     reset_for = None
     for n, (episode, tr) in enumerate(tqdm(jobs, desc=f"{sim.spec.name}: counterfactual keyframes",
                                            disable=not progress)):
@@ -153,6 +158,9 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
         plain.append(source)
         arrow.append(draw_cue(source, tuple(start_point), tuple(end_point), colour, cue))
         target.append(frame)
+        object_pos = np.asarray(obs[object_key], float)
+        points.append(project_points(np.stack([reached, object_pos]), camera_matrix, size) / size)
+        closed.append(float(end_closed))
         infos.append(TripletInfo(int(episode.meta["episode_index"]), int(episode.seed), tr.step, tr.start_frame, -1,
                                  tr.prompt, colour, cue, (float(start_point[0]), float(start_point[1])),
                                  (float(end_point[0]), float(end_point[1])), COUNTERFACTUAL_SPLIT))
@@ -160,4 +168,5 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
             log(f"{sim.spec.name}: {n + 1}/{len(jobs)} counterfactual keyframes")
     if not infos:
         raise ValueError(f"{sim.spec.name}: no training transitions to draw counterfactual keyframes from")
-    return {"arrow_frames": np.stack(arrow), "source_frames": np.stack(plain), "target_frames": np.stack(target)}, infos
+    return {"arrow_frames": np.stack(arrow), "source_frames": np.stack(plain), "target_frames": np.stack(target),
+            "target_points": np.stack(points).astype(np.float32), "target_closed": np.array(closed, np.float32)}, infos
