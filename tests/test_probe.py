@@ -68,3 +68,22 @@ def test_displaced_frames_take_their_share_of_each_batch_and_whole_episodes_chec
     with pytest.raises(ValueError, match="displaced_fraction"):
         ProbeConfig(displaced_fraction=1.0)
 
+
+
+def test_counterfactuals_written_before_they_recorded_the_task_state_are_refused_by_name(tmp_path):
+    """A store's counterfactual exemplars from before target_points / target_closed: the probe's loader names the
+    file, what is missing and what to re-materialise, rather than training on frames without labels."""
+    from resources import ArtifactStore
+    from resources.artifacts import COUNTERFACTUALS, displaced_frames
+    from sweet_pipeline.keyframes.annotate import gripper_transition
+    from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT, TripletInfo, save_triplets
+
+    store = ArtifactStore(root=str(tmp_path))
+    frames = np.zeros((1, 8, 8, 3), np.uint8)
+    info = TripletInfo(0, 0, 0, 0, -1, "pick the can", gripper_transition(False, True), "arrow", (0.1, 0.1),
+                       (0.2, 0.2), COUNTERFACTUAL_SPLIT)
+    with store.write(COUNTERFACTUALS, "can") as tmp:
+        save_triplets(tmp, {"arrow_frames": frames, "source_frames": frames, "target_frames": frames}, [info])
+    with pytest.raises(ValueError, match=r"counterfactual_exemplars/\S*can\S*/triplets\.safetensors: no target_points, "
+                                         r"target_closed .*re-materialise counterfactual_exemplars for can"):
+        displaced_frames(store, "can")
