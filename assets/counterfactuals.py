@@ -40,7 +40,8 @@ from sweet_pipeline.keyframes.arrows import keyframe_strip
 from sweet_pipeline.keyframes.triplets import save_triplets
 
 ASSET = COUNTERFACTUALS
-CODE_VERSION = "counterfactual-exemplars-3"  # 3: the task state each frame shows (target_points, target_closed)
+# 4: carries lift over the walls; the end gripper state is commanded even where the arm stalls
+CODE_VERSION = "counterfactual-exemplars-4"
 PREVIEW = 4
 
 

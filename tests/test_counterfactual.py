@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from sweet_pipeline.data.schema import finger_opening
+from sweet_pipeline.evaluation.probe import CLOSED_WIDTH
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
 from sweet_pipeline.keyframes.arrows import draw_cue
 from sweet_pipeline.planner.data import TransitionSampler
@@ -11,6 +13,8 @@ from sweet_pipeline.sim.counterfactual import (
     CounterfactualConfig,
     counterfactual_triplets,
     displaced_world_target,
+    drive_to,
+    route,
 )
 from sweet_pipeline.sim.env import project_points
 
@@ -143,3 +147,28 @@ def test_displaced_exemplars_keep_the_gripper_state_and_fill_the_bank_between_de
     got = bank.nearest(arrays["source_frames"][:1], [info.prompt], cue_end_points=[info.end_point], cue_radius=1e-4,
                        cue_end_closed=[ends_closed(info.gripper_transition)])
     assert np.array_equal(got[0], arrays_cf["target_frames"][k])
+
+
+def test_the_end_gripper_state_is_commanded_even_where_the_arm_stalls(lift_sim, lift_episodes):
+    # a target 1 m up is out of the arm's reach: it stalls on the way, and the frame must still show the
+    # gripper state the sample's cue colour and label say (before, the state switched only on arrival, and
+    # 14 of 24 Can frames showed the other one)
+    episode = lift_episodes[0]
+    lift_sim.reset(episode.seed)
+    lift_sim.set_flat_state(episode.sim_states[0])
+    start = np.asarray(episode.eef_pos[0], float)
+    cfg = CounterfactualConfig(max_steps=60)
+    target = start + [0.0, 0.0, 1.0]
+    obs = drive_to(lift_sim, target, np.asarray(episode.eef_quat[0], float), -1.0, 1.0, cfg)
+    assert np.linalg.norm(np.asarray(obs["robot0_eef_pos"]) - target) > 0.2  # it did not get there
+    assert finger_opening(np.asarray(obs["robot0_gripper_qpos"])) < CLOSED_WIDTH
+
+
+def test_a_long_carry_goes_over_the_scene_and_a_reach_goes_straight():
+    cfg = CounterfactualConfig()
+    start, target = np.array([0.0, -0.3, 0.9]), np.array([0.1, 0.3, 0.92])
+    up, across, down = route(start, target, True, cfg)
+    assert up[2] == across[2] == target[2] + cfg.lift_above_m and np.allclose(up[:2], start[:2])
+    assert np.allclose(across[:2], target[:2]) and np.array_equal(down, target)
+    assert len(route(start, target, False, cfg)) == 1  # not carrying: straight, as the experts reach
+    assert len(route(start, start + [0.02, 0.02, 0.0], True, cfg)) == 1  # a short carry: straight

@@ -9,8 +9,12 @@ reaches is rendered. The cue drawn for such a sample ends where the arm really e
 only source of where the gripper goes, and its colour of what the gripper does.
 
 Driving uses the scripted experts' control law (OSC_POSE deltas toward a position, the orientation of
-the true end keyframe), then holds the end gripper state for a few steps so the fingers settle. Whatever
-the arm does on the way (nudge the object, close on air) is physics, and the frame shows it.
+the true end keyframe). A long carry goes up first, across, then down, as the experts' do: driven
+straight, a carried can caught on its bin's wall and the arm stayed up to 57 cm short. The end gripper
+state is then commanded, whether the arm got there or stalled against something, and held for a few steps
+so the fingers settle: switched only on arrival, 14 of 24 Can frames showed the other state from the one
+their cue's colour and label said (docs/BENCHMARKS.md). Whatever the arm does on the way (nudge the
+object, close on air) is physics, and the frame shows it.
 """
 
 from __future__ import annotations
@@ -34,7 +38,13 @@ class CounterfactualConfig:
     min_offset_px: float = 6.0  # image displacement of the end point, pixels at 128 px
     max_offset_px: float = 28.0
     flip_fraction: float = 0.25  # samples whose end gripper state is the other one (the cue's colour)
-    max_steps: int = 90  # control steps to reach the displaced point
+    max_steps: int = 160  # control steps to reach the displaced point (a Can demo carries ~80 cm in 67-82)
+    # a carry (gripper closed at the start) longer than lift_min_m across goes via this far above its higher end:
+    # the Can expert carries 0.20 m above the place target to clear the bins' walls; 0.05 still caught on them
+    lift_above_m: float = 0.15
+    lift_min_m: float = 0.08
+    stall_steps: int = 12  # the arm has stalled when its error shrank less than stall_m over this many steps
+    stall_m: float = 0.002
     # steps holding the end gripper state before the frame is taken: robosuite's fingers take ~13 steps to open;
     # at 8 the probe read 2 of 16 Can grippers opened mid-carry as open, at 16 6 of 23 (docs/BENCHMARKS.md)
     settle_steps: int = 16
@@ -79,24 +89,47 @@ def displaced_world_target(end_pos: np.ndarray, offset_px: np.ndarray, camera_ma
     return goal
 
 
+def route(start: np.ndarray, target: np.ndarray, carrying: bool, cfg: CounterfactualConfig) -> list[np.ndarray]:
+    """Waypoints from ``start`` to ``target``: straight, or for a long carry up, across and down."""
+    start, target = np.asarray(start, float), np.asarray(target, float)
+    if not carrying or np.linalg.norm(target[:2] - start[:2]) < cfg.lift_min_m:
+        return [target]
+    high = max(start[2], target[2]) + cfg.lift_above_m
+    return [np.array([start[0], start[1], high]), np.array([target[0], target[1], high]), target]
+
+
 def drive_to(sim: SimEnv, target: np.ndarray, target_quat: np.ndarray, grip_start: float, grip_end: float,
              cfg: CounterfactualConfig) -> dict:
     """From the current sim state, move the eef to ``target`` with the orientation ``target_quat`` (xyzw),
-    holding ``grip_start`` until near, then ``grip_end`` for ``settle_steps``. Returns the final obs."""
+    holding ``grip_start``, via ``route``'s waypoints, until it is there, stalls or runs out of
+    ``max_steps``; then command ``grip_end`` and hold it for ``settle_steps`` while still servoing to the
+    target. Returns the final obs."""
     target_rot = _quat_to_mat(target_quat)
     obs = sim.observation()
-    grip, settled = grip_start, 0
-    for _ in range(cfg.max_steps + cfg.settle_steps):
-        err = target - np.asarray(obs["robot0_eef_pos"])
-        near = np.linalg.norm(err) < max(cfg.tolerance_m, 0.015)
-        if near or settled:
-            grip = grip_end
-            settled += 1
+
+    def step(goal: np.ndarray, grip: float) -> float:
+        nonlocal obs
+        err = goal - np.asarray(obs["robot0_eef_pos"])
         delta = limit_speed(err / POS_SCALE * PhaseExpert.gain, PhaseExpert.max_speed)
         rot = rotation_action(target_rot, obs["robot0_eef_quat"])
         obs = sim.step(np.concatenate([np.clip(delta, -1, 1), rot, [grip]]))
-        if settled > cfg.settle_steps and np.linalg.norm(err) < cfg.tolerance_m:
-            break
+        return float(np.linalg.norm(goal - np.asarray(obs["robot0_eef_pos"])))
+
+    waypoints = route(np.asarray(obs["robot0_eef_pos"], float), np.asarray(target, float), grip_start > 0, cfg)
+    budget = cfg.max_steps
+    for k, goal in enumerate(waypoints):
+        last = k == len(waypoints) - 1
+        reach = max(cfg.tolerance_m, 0.015) if last else 0.02
+        history: list[float] = []
+        while budget > 0:
+            budget -= 1
+            history.append(step(goal, grip_start))
+            if history[-1] < reach:
+                break
+            if len(history) > cfg.stall_steps and history[-1 - cfg.stall_steps] - history[-1] < cfg.stall_m:
+                break  # stalled: blocked by the scene, or a waypoint it cannot reach
+    for _ in range(cfg.settle_steps):
+        step(np.asarray(target, float), grip_end)
     return obs
 
 
