@@ -21,6 +21,7 @@ from resources.artifacts import (
     METRICS_FILE,
     PROBE,
     PROBE_DISPLACED_FLOOR_FILE,
+    PROBE_FINGER_PAIRS_FLOOR_FILE,
     PROBE_FLOOR_FILE,
     all_task_inputs,
     backend_run_settings,
@@ -43,6 +44,7 @@ from sweet_pipeline.data.lerobot_io import camera_matrix_of
 from sweet_pipeline.evaluation.keyframe_eval import HeldOutSet
 from sweet_pipeline.evaluation.metrics import LpipsScorer
 from sweet_pipeline.evaluation.probe import (
+    CLOSED_WIDTH,
     ProbeConfig,
     load_probe,
     mark_probe_unavailable,
@@ -56,11 +58,13 @@ from sweet_pipeline.planner.arrow_providers import from_annotation
 from sweet_pipeline.planner.base import ArrowCue, plan_batch
 from sweet_pipeline.planner.data import FramePairSampler, MixedSampler, TransitionSampler
 from sweet_pipeline.planner.training import TrainConfig
+from sweet_pipeline.sim.env import make_env
+from sweet_pipeline.sim.finger_swaps import finger_swap_pairs
 from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 # code versions: bump when the code changes what an asset writes; configuration is versioned apart
 # (resources.config.ASSET_SETTINGS, folded in by assets.definitions)
-PROBE_CODE_VERSION = "probe-6"  # 6: trained on counterfactual (displaced-arm) frames too
+PROBE_CODE_VERSION = "probe-7"  # 7: and on finger-swapped pairs of training frames
 BASE_CODE_VERSION = "base-2"
 LORA_CODE_VERSION = "lora-4"
 EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable for recorded tasks
@@ -71,11 +75,12 @@ EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable f
     # worker's renderer, and waiting for a training slot left a core idle (docs/BENCHMARKS.md)
     name=PROBE, pool=SIMULATION_POOL,
     partitions_def=task_partitions, deps=[EPISODES, COUNTERFACTUALS], code_version=PROBE_CODE_VERSION,
-    group_name="planner", kinds={"pytorch"},
+    group_name="planner", kinds={"pytorch", "mujoco"},
     description="Small CNN reading gripper and object image positions and gripper closed/open from a frame, "
-    "trained on real training-split frames and on the task's counterfactual exemplars (arms off the demonstrations' "
-    "paths, exact state from the simulator); scores generated keyframes on task state. Its own errors on real "
-    "held-out frames and on held-back displaced frames are stored beside it.",
+    "trained on real training-split frames, on the task's counterfactual exemplars (arms off the demonstrations' "
+    "paths, exact state from the simulator) and on finger-swapped pairs (a training frame re-rendered with the "
+    "fingers in the other state); scores generated keyframes on task state. Its own errors on real held-out "
+    "frames, on held-back displaced frames and on finger-swapped held-out pairs are stored beside it.",
 )
 def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
     task = context.partition_key
@@ -107,27 +112,52 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
         displaced_train = tuple(a[~check] for a in frames)
         displaced_check = tuple(a[check] for a in frames) if check.any() else None
     n_displaced = len(displaced_train[0]) if displaced_train else 0
-    context.log.info(f"{task}: task-state probe on {len(images)} real frames and {n_displaced} displaced ones "
-                     f"({0 if displaced_check is None else len(displaced_check[0])} more held back to check it), "
+    train_pairs = held_pairs = None
+    if sweet_config.probe_finger_pairs:
+        # the same frames re-rendered with the fingers in the other state: only the fingers tell them apart
+        def per_episode(total: int, eps: list) -> int:
+            return -(-total // len(eps))
+
+        sim = make_env(get_task_spec(task), size)
+        try:
+            train_pairs = finger_swap_pairs(sim, split["train"],
+                                            per_episode(sweet_config.probe_finger_pairs, split["train"]), camera,
+                                            CLOSED_WIDTH, seed=0, progress=False)
+            held_pairs = finger_swap_pairs(sim, split["heldout"],
+                                           per_episode(max(1, sweet_config.probe_finger_pairs // 8), split["heldout"]),
+                                           camera, CLOSED_WIDTH, seed=1, progress=False) if split["heldout"] else None
+        finally:
+            sim.close()
+    context.log.info(f"{task}: task-state probe on {len(images)} real frames, {n_displaced} displaced ones "
+                     f"({0 if displaced_check is None else len(displaced_check[0])} more held back to check it) and "
+                     f"{0 if train_pairs is None else len(train_pairs['frames'])} finger-swapped pair frames, "
                      f"{sweet_config.torch_threads} torch thread(s)")
     probe_config = ProbeConfig(image_size=size, steps=sweet_config.probe_steps,
                                input_size=sweet_config.probe_input_size)
-    model, losses = train_probe(images, points, closed, probe_config, log=context.log.info, displaced=displaced_train)
+    model, losses = train_probe(images, points, closed, probe_config, log=context.log.info, displaced=displaced_train,
+                                finger_pairs=None if train_pairs is None else
+                                (train_pairs["frames"], train_pairs["points"], train_pairs["closed"]))
     held = stack(split["heldout"] or split["train"])
     floor = task_state_error(model, *held, size)  # the probe's own error on real held-out frames
     displaced_floor = task_state_error(model, *displaced_check, size) if displaced_check else {}
+    pairs_floor = task_state_error(model, held_pairs["frames"], held_pairs["points"], held_pairs["closed"],
+                                   size) if held_pairs else {}
     with store.write(PROBE, task, inputs=inputs, code_version=version_of(context)) as tmp:
         save_probe(model, tmp)
         (tmp / PROBE_FLOOR_FILE).write_text(json.dumps(floor, indent=1))
         if displaced_floor:
             (tmp / PROBE_DISPLACED_FLOOR_FILE).write_text(
                 json.dumps({**displaced_floor, "frames": len(displaced_check[0])}, indent=1))
+        if pairs_floor:
+            (tmp / PROBE_FINGER_PAIRS_FLOOR_FILE).write_text(
+                json.dumps({**pairs_floor, "frames": len(held_pairs["frames"])}, indent=1))
     return MaterializeResult(
         data_version=DataVersion(store.data_version(PROBE, task)),
         metadata={"train_frames": len(images), "displaced_train_frames": n_displaced,
                   "final_loss": MetadataValue.float(float(np.mean(losses[-50:]))),
                   **{f"heldout_real_{k}": MetadataValue.float(v) for k, v in floor.items()},
                   **{f"heldback_displaced_{k}": MetadataValue.float(v) for k, v in displaced_floor.items()},
+                  **{f"heldout_finger_pairs_{k}": MetadataValue.float(v) for k, v in pairs_floor.items()},
                   "inputs": MetadataValue.json(inputs)},
     )
 

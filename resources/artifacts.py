@@ -59,6 +59,7 @@ SUCCESS_TABLE_FILE = "success_rates.json"
 SUCCESS_CURVE_FILE = "success_curve.json"
 PROBE_FLOOR_FILE = "heldout_real_frames.json"
 PROBE_DISPLACED_FLOOR_FILE = "heldback_displaced_frames.json"
+PROBE_FINGER_PAIRS_FLOOR_FILE = "heldout_finger_pairs.json"
 CUE_CONTROL_FILE = "cue_control.json"  # cue_controllability: its rows, or why unavailable
 COUNTERFACTUALS_FILE = "counterfactuals.json"  # counterfactual_exemplars: how many, how made, or why none
 REUSE_FILE = "reuse.json"  # what an artifact's results depended on: a later run with the same reuses them
@@ -197,23 +198,29 @@ def displaced_frames(store: ArtifactStore, task: str) -> tuple[tuple[np.ndarray,
 
 def probe_floor(store: ArtifactStore, task: str, frames: str = "real") -> dict:
     """The task-state probe's own errors (gripper_px, object_px, gripper_state_agreement) on real held-out
-    frames (``frames="real"``) or on the displaced-arm frames held back from its training (``"displaced"``,
-    with their count): the resolution of every task-state figure read through it; empty when it has none."""
-    if frames not in ("real", "displaced"):
-        raise ValueError(f"frames must be 'real' or 'displaced', got {frames!r}")
-    path = store.path(PROBE, task) / (PROBE_FLOOR_FILE if frames == "real" else PROBE_DISPLACED_FLOOR_FILE)
+    frames (``frames="real"``), on the displaced-arm frames held back from its training (``"displaced"``,
+    with their count) or on finger-swapped pairs of held-out frames (``"finger_pairs"``: only the fingers tell
+    open from closed there): the resolution of every task-state figure read through it; empty when it has none."""
+    files = {"real": PROBE_FLOOR_FILE, "displaced": PROBE_DISPLACED_FLOOR_FILE,
+             "finger_pairs": PROBE_FINGER_PAIRS_FLOOR_FILE}
+    if frames not in files:
+        raise ValueError(f"frames must be one of {', '.join(files)}, got {frames!r}")
+    path = store.path(PROBE, task) / files[frames]
     return json.loads(path.read_text()) if path.exists() else {}
 
 
 def probe_resolution(store: ArtifactStore, task: str) -> dict:
     """The probe's own errors as controllability rows: gripper px and open/closed agreement on real held-out
-    frames and on held-back displaced-arm frames (None where it has none)."""
+    frames and on held-back displaced-arm frames, open/closed on finger-swapped held-out pairs (None where it
+    has none)."""
     real, displaced = probe_floor(store, task), probe_floor(store, task, "displaced")
+    pairs = probe_floor(store, task, "finger_pairs")
     return {"probe_gripper_px_on_real_frames": real.get("gripper_px"),
             "probe_state_agreement_on_real_frames": real.get("gripper_state_agreement"),
             "probe_gripper_px_on_displaced_frames": displaced.get("gripper_px"),
             "probe_state_agreement_on_displaced_frames": displaced.get("gripper_state_agreement"),
-            "probe_displaced_frames": displaced.get("frames")}
+            "probe_displaced_frames": displaced.get("frames"),
+            "probe_state_agreement_on_finger_pairs": pairs.get("gripper_state_agreement")}
 
 
 def planner_dirs(store: ArtifactStore) -> tuple[Path, Path]:

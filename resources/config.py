@@ -144,6 +144,12 @@ class SweetConfig(ConfigurableResource):
                                               "planner_cue_retrieval_px) noised below the retrieval strength; 0 = "
                                               "every sample from its own noised target (docs/BENCHMARKS.md)")
     probe_steps: int = Field(ge=1, default=1200, description="task-state probe training steps (batch 32)")
+    probe_finger_pairs: int = Field(ge=0, default=512, description="training frames of a task, spread over its "
+                                    "training episodes, the task-state probe also sees re-rendered with the fingers "
+                                    "in the other state (sweet_pipeline.sim.finger_swaps; a quarter of each batch, "
+                                    "as whole pairs): on real frames the context gives the state away, on these "
+                                    "only the fingers do; 0 = none. An eighth as many held-out frames score it "
+                                    "(docs/BENCHMARKS.md)")
     probe_input_size: int = Field(ge=16, le=2048, default=80, description="side in pixels the task-state probe "
                                   "downsamples larger frames to before reading them (positions are still "
                                   "reported at image_size); at 80 px its 1,200 steps cost about what 600 cost at "
@@ -299,7 +305,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "keyframe_annotations": ("annotations_dir",),
     "imported_recordings": ("image_size", "drop_folder", "drop_import"),
     "arrow_frames": (),
-    "task_state_probe": ("probe_steps", "probe_input_size"),
+    "task_state_probe": ("probe_steps", "probe_input_size", "probe_finger_pairs"),
     "counterfactual_exemplars": ("planner_counterfactual_exemplars", "planner_displaced_exemplars", "planner_seed"),
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
                      "planner_seed"),

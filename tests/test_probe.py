@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from sweet_pipeline.data.schema import finger_opening
 from sweet_pipeline.evaluation.probe import (
+    CLOSED_WIDTH,
     ProbeConfig,
     TaskStateProbe,
     displaced_check_mask,
@@ -16,6 +18,8 @@ from sweet_pipeline.evaluation.probe import (
     save_probe,
     train_probe,
 )
+from sweet_pipeline.sim.env import project_points
+from sweet_pipeline.sim.finger_swaps import finger_swap_pairs
 
 
 def test_open_closed_labels_follow_the_command(lift_sim, lift_episodes):
@@ -87,3 +91,51 @@ def test_counterfactuals_written_before_they_recorded_the_task_state_are_refused
     with pytest.raises(ValueError, match=r"counterfactual_exemplars/\S*can\S*/triplets\.safetensors: no target_points, "
                                          r"target_closed .*re-materialise counterfactual_exemplars for can"):
         displaced_frames(store, "can")
+
+
+def test_finger_swapped_frames_differ_from_the_real_one_only_at_the_fingers(lift_sim, lift_episodes):
+    episode = lift_episodes[0]
+    camera = lift_sim.camera_matrix()
+    pairs = finger_swap_pairs(lift_sim, [episode], 6, camera, CLOSED_WIDTH, seed=0, progress=False)
+    frames, points, closed = pairs["frames"], pairs["points"], pairs["closed"]
+    assert len(frames) == len(points) == len(closed) == 12
+    real_rows = [next(f for f in range(len(episode)) if np.array_equal(episode.images[f], frames[k]))
+                 for k in range(0, 12, 2)]
+    shows_closed = finger_opening(episode.gripper_qpos) < CLOSED_WIDTH
+    assert closed[0::2].tolist() == shows_closed[real_rows].astype(float).tolist()
+    assert np.array_equal(closed[1::2], 1.0 - closed[0::2])  # the swapped member shows the other state
+    size = lift_sim.image_size
+    for k, f in zip(range(0, 12, 2), real_rows):
+        assert np.array_equal(points[k], points[k + 1])
+        grip = project_points(episode.eef_pos[f][None], camera, size)[0]
+        changed = np.argwhere(np.abs(frames[k].astype(int) - frames[k + 1].astype(int)).max(-1) > 20)
+        assert 0 < len(changed) < 0.05 * size * size  # the fingers moved, and little else did
+        assert np.abs(changed[:, ::-1] - grip).max() < 0.25 * size  # all of it near the gripper
+
+
+def test_finger_pairs_take_their_share_of_each_batch_as_whole_pairs():
+    """Real frames are all open; a pair is a frame and the same frame with a bright patch, labelled closed.
+    Only a probe given the pairs learns that the patch means closed."""
+    rng = np.random.default_rng(0)
+    real = rng.integers(0, 60, (200, 32, 32, 3), np.uint8)
+    base = rng.integers(0, 60, (40, 32, 32, 3), np.uint8)
+    patched = base.copy()
+    patched[:, 12:20, 12:20] = 255
+    pair_frames = np.stack([base, patched], 1).reshape(80, 32, 32, 3)
+    pair_closed = np.tile([0.0, 1.0], 40).astype(np.float32)
+    points = np.full((200, 2, 2), 0.5, np.float32)
+    cfg = ProbeConfig(image_size=32, input_size=None, channels=8, steps=120, batch_size=16, lr=5e-3,
+                      displaced_fraction=0.0)
+    with_pairs, _ = train_probe(real, points, np.zeros(200, np.float32), cfg, progress=False,
+                                finger_pairs=(pair_frames, np.full((80, 2, 2), 0.5, np.float32), pair_closed))
+    without, _ = train_probe(real, points, np.zeros(200, np.float32), cfg, progress=False)
+    test = rng.integers(0, 60, (20, 32, 32, 3), np.uint8)
+    test[:, 12:20, 12:20] = 255
+    assert read_task_state(with_pairs, test)["closed"].mean() > 0.9
+    assert read_task_state(without, test)["closed"].mean() < 0.1
+    assert read_task_state(with_pairs, real[:20])["closed"].mean() < 0.1
+    with pytest.raises(ValueError, match="whole pairs"):
+        train_probe(real, points, np.zeros(200, np.float32), cfg, progress=False,
+                    finger_pairs=(pair_frames[:79], np.full((79, 2, 2), 0.5, np.float32), pair_closed[:79]))
+    with pytest.raises(ValueError, match="finger_pair_fraction"):
+        ProbeConfig(displaced_fraction=0.5, finger_pair_fraction=0.5)

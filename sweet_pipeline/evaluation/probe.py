@@ -56,12 +56,18 @@ class ProbeConfig:
     closed_readout: str = "gripper"
     # share of each batch drawn from displaced-arm (counterfactual) frames, when any are given
     displaced_fraction: float = 0.25
+    # share of each batch drawn from finger-swapped pairs (``sim.finger_swaps``), both members of a pair
+    # together, when any are given: the only frames where nothing but the fingers tells open from closed
+    finger_pair_fraction: float = 0.25
 
     def __post_init__(self) -> None:
         if self.closed_readout not in ("gripper", "mean"):
             raise ValueError(f"closed_readout must be 'gripper' or 'mean', got {self.closed_readout!r}")
         if not 0.0 <= self.displaced_fraction < 1.0:
             raise ValueError(f"displaced_fraction must be in [0, 1), got {self.displaced_fraction}")
+        if not 0.0 <= self.finger_pair_fraction < 1.0 - self.displaced_fraction:
+            raise ValueError(f"finger_pair_fraction must be in [0, 1 - displaced_fraction), got "
+                             f"{self.finger_pair_fraction} with displaced_fraction {self.displaced_fraction}")
 
 
 class TaskStateProbe(nn.Module):
@@ -142,26 +148,37 @@ def displaced_check_mask(episode_indices: list[int] | np.ndarray) -> np.ndarray:
 
 def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg: ProbeConfig,
                 progress: bool = True, log=None,
-                displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                finger_pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                 ) -> tuple[TaskStateProbe, list[float]]:
     """Train on real frames (images (N, H, W, 3) uint8, points (N, 2, 2) normalised, closed (N,) 0/1) and,
     given ``displaced`` (the same three for counterfactual frames), on those for ``cfg.displaced_fraction``
-    of each batch."""
+    of each batch; given ``finger_pairs`` (the same three, pairs in adjacent rows: ``sim.finger_swaps``), on
+    whole pairs for ``cfg.finger_pair_fraction`` of it."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = TaskStateProbe(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps)
     n_displaced = round(cfg.batch_size * cfg.displaced_fraction) if displaced is not None and len(displaced[0]) else 0
+    n_pairs = round(cfg.batch_size * cfg.finger_pair_fraction / 2) if finger_pairs is not None and len(
+        finger_pairs[0]) else 0
+    if n_pairs and len(finger_pairs[0]) % 2:
+        raise ValueError(f"finger_pairs: {len(finger_pairs[0])} frames, not whole pairs")
     losses = []
     for step in tqdm(range(cfg.steps), desc="task-state probe", disable=not progress):
-        idx = rng.integers(0, len(images), cfg.batch_size - n_displaced)
+        idx = rng.integers(0, len(images), cfg.batch_size - n_displaced - 2 * n_pairs)
         frames, target_points, target_closed = images[idx], points[idx], closed[idx]
+        extras = []
         if n_displaced:
-            extra = rng.integers(0, len(displaced[0]), n_displaced)
-            frames = np.concatenate([frames, displaced[0][extra]])
-            target_points = np.concatenate([target_points, displaced[1][extra]])
-            target_closed = np.concatenate([target_closed, displaced[2][extra]])
+            extras.append((displaced, rng.integers(0, len(displaced[0]), n_displaced)))
+        if n_pairs:
+            first = 2 * rng.integers(0, len(finger_pairs[0]) // 2, n_pairs)
+            extras.append((finger_pairs, np.stack([first, first + 1], 1).ravel()))
+        for (extra_frames, extra_points, extra_closed), extra in extras:
+            frames = np.concatenate([frames, extra_frames[extra]])
+            target_points = np.concatenate([target_points, extra_points[extra]])
+            target_closed = np.concatenate([target_closed, extra_closed[extra]])
         x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
         # brightness jitter: generated frames are slightly off in tone; the probe must not care
         x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)

@@ -1,0 +1,119 @@
+"""Benchmark: can the task-state probe read the fingers? (issue #19's colour bar)
+
+The colour half of a cue is scored by the probe's open/closed reading of an edit, so a probe that reads
+the context instead of the fingers makes the colour row meaningless. This trains the probe as the
+``task_state_probe`` asset does (real training frames plus the task's counterfactual exemplars) on a
+materialised store, once without and once with finger-swapped pairs (``sweet_pipeline.sim.finger_swaps``:
+a training frame and the same simulator state with the fingers set to the other end), and scores each
+on three sets: real held-out frames, the counterfactual frames the asset holds back, and finger-swapped
+pairs of held-out frames, where nothing but the fingers tells open from closed (0.5 = chance).
+
+    SWEET_HOME=/tmp/s30/store python -m benchmarks.probe_fingers [--tasks can] [--pairs-per-episode 32]
+
+It renders (MUJOCO_GL=egl or osmesa): ~25 ms a swapped frame at 128 px. One training seed a run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--store", default=None, help="artifact store root (default $SWEET_HOME, else ./.sweet)")
+    p.add_argument("--tasks", default="can", help="comma-separated simulated tasks (default can)")
+    p.add_argument("--pairs-per-episode", type=int, default=32,
+                   help="training frames swapped per training episode (default 32)")
+    p.add_argument("--heldout-pairs-per-episode", type=int, default=16,
+                   help="held-out frames swapped per held-out episode, for the pairs score (default 16)")
+    p.add_argument("--pair-fraction", type=float, default=0.25,
+                   help="share of each training batch from whole pairs (default 0.25)")
+    p.add_argument("--input-size", type=int, default=80,
+                   help="side the probe reads frames at, as probe_input_size (default 80, the cpu profile's)")
+    p.add_argument("--steps", type=int, default=1200, help="probe training steps (default 1200, as the asset)")
+    p.add_argument("--arms", default="without,with", help="comma-separated arms: without and/or with pairs")
+    p.add_argument("--seed", type=int, default=0, help="probe training seed (default 0)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    args = p.parse_args(argv)
+
+    import torch
+
+    from resources import ArtifactStore
+    from resources.artifacts import (
+        camera_matrix_of,
+        counterfactual_count,
+        displaced_frames,
+        load_dataset_meta,
+        load_episodes,
+    )
+    from sweet_pipeline.evaluation.probe import CLOSED_WIDTH, ProbeConfig, probe_labels, task_state_error, train_probe
+    from sweet_pipeline.paths import sweet_home
+    from sweet_pipeline.sim.env import make_env
+    from sweet_pipeline.sim.finger_swaps import finger_swap_pairs
+    from sweet_pipeline.tasks import get_task_spec
+
+    torch.set_num_threads(args.threads)
+    store = ArtifactStore(root=args.store or str(sweet_home()))
+    rows = {}
+    for task in args.tasks.split(","):
+        meta = load_dataset_meta(store, task)
+        camera, size = camera_matrix_of(meta), meta["image_size"]
+        episodes = load_episodes(store, task)
+        if camera is None or not all(e.simulated for e in episodes):
+            raise SystemExit(f"{task}: recorded episodes have no simulator state to swap the fingers of")
+        split = {s: [e for e in episodes if e.meta["split"] == s] for s in ("train", "heldout")}
+        sim = make_env(get_task_spec(task), size)
+        t0 = time.perf_counter()
+        train_pairs = finger_swap_pairs(sim, split["train"], args.pairs_per_episode, camera, CLOSED_WIDTH, seed=0)
+        held_pairs = finger_swap_pairs(sim, split["heldout"], args.heldout_pairs_per_episode, camera, CLOSED_WIDTH,
+                                       seed=1)
+        render_s = time.perf_counter() - t0
+        sim.close()
+
+        def stack(eps, camera=camera, size=size):
+            labels = [probe_labels(e, camera, size) for e in eps]
+            return (np.concatenate([e.images for e in eps]), np.concatenate([lab["points"] for lab in labels]),
+                    np.concatenate([lab["closed"] for lab in labels]))
+
+        real, held = stack(split["train"]), stack(split["heldout"])
+        displaced_train = displaced_check = None
+        if counterfactual_count(store, task):
+            frames, check = displaced_frames(store, task)
+            displaced_train = tuple(a[~check] for a in frames)
+            displaced_check = tuple(a[check] for a in frames) if check.any() else None
+        for arm in args.arms.split(","):
+            if arm not in ("without", "with"):
+                raise SystemExit(f"--arms: {arm!r} is neither 'without' nor 'with'")
+            cfg = ProbeConfig(image_size=size, input_size=args.input_size, steps=args.steps, seed=args.seed,
+                              finger_pair_fraction=args.pair_fraction if arm == "with" else 0.0)
+            t0 = time.perf_counter()
+            model, _ = train_probe(*real, cfg, progress=True, displaced=displaced_train,
+                                   finger_pairs=(train_pairs["frames"], train_pairs["points"], train_pairs["closed"])
+                                   if arm == "with" else None)
+            row = {"train_s": time.perf_counter() - t0, "render_s": render_s,
+                   "pairs_train_frames": len(train_pairs["frames"]), "pairs_heldout_frames": len(held_pairs["frames"]),
+                   "real_heldout": task_state_error(model, *held, size),
+                   "pairs_heldout": task_state_error(model, held_pairs["frames"], held_pairs["points"],
+                                                     held_pairs["closed"], size)}
+            if displaced_check is not None:
+                row["displaced_heldback"] = {**task_state_error(model, *displaced_check, size),
+                                             "frames": len(displaced_check[0])}
+            rows[f"{task}/{arm}"] = row
+            print(f"{task:7s} {arm:7s} pairs | " + " | ".join(
+                f"{name}: gripper {row[name]['gripper_px']:.2f} px, "
+                f"open/closed {row[name]['gripper_state_agreement']:.3f}"
+                for name in ("real_heldout", "displaced_heldback", "pairs_heldout") if name in row)
+                + f" | {row['train_s']:.0f} s")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
