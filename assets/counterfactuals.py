@@ -22,7 +22,16 @@ import time
 from collections import Counter
 
 import numpy as np
-from dagster import AssetExecutionContext, DataVersion, MaterializeResult, MetadataValue, asset
+from dagster import (
+    AssetCheckResult,
+    AssetCheckSeverity,
+    AssetExecutionContext,
+    DataVersion,
+    MaterializeResult,
+    MetadataValue,
+    asset,
+    asset_check,
+)
 
 from resources import ArtifactStore, SweetConfig
 from resources.artifacts import (
@@ -55,7 +64,13 @@ PREVIEW = 4
     "simulator state).",
 )
 def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: SweetConfig, store: ArtifactStore):
-    from sweet_pipeline.sim.counterfactual import CounterfactualConfig, counterfactual_triplets, training_transitions
+    from sweet_pipeline.evaluation.probe import CLOSED_WIDTH
+    from sweet_pipeline.sim.counterfactual import (
+        CounterfactualConfig,
+        counterfactual_triplets,
+        label_agreement,
+        training_transitions,
+    )
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.tasks import get_task_spec
 
@@ -83,7 +98,7 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
                          f"ones (same state), drawn from {transitions} training transitions")
         sim = make_env(get_task_spec(task), meta["image_size"])
         started = time.perf_counter()
-        parts, configs, counts = [], [], {"other_state": 0, "same_state": 0}
+        parts, configs, counts, agreement = [], [], {"other_state": 0, "same_state": 0}, {}
         try:
             for label, n, flip, low, seed in sets:
                 # more than the task has transitions: several samples of each (math.ceil of the ratio)
@@ -92,6 +107,9 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
                 parts.append(counterfactual_triplets(sim, episodes, annotations, camera_matrix_of(meta), cfg,
                                                      log=context.log.info))
                 counts[label] = len(parts[-1][1])
+                # a frame showing the other state from its label teaches the probe and the bank the wrong
+                # colour: 14 of 24 Can frames did before the end state was commanded on a stall
+                agreement[label] = label_agreement(parts[-1][0], CLOSED_WIDTH)
                 configs.append({k: getattr(cfg, k) for k in ("per_transition", "min_offset_px", "max_offset_px",
                                                              "flip_fraction", "max_samples", "seed")})
         finally:
@@ -100,9 +118,13 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
         infos = [i for _, part in parts for i in part]
         summary = {"exemplars": len(infos), **counts, "reason": None,
                    "seconds": round(time.perf_counter() - started, 1),
-                   "gripper_transitions": dict(Counter(i.gripper_transition for i in infos)), "configs": configs}
+                   "gripper_transitions": dict(Counter(i.gripper_transition for i in infos)), "configs": configs,
+                   "label_agreement": agreement, "closed_width": CLOSED_WIDTH}
+        showing = sum(a["showing_their_label"] for a in agreement.values())
+        summary["showing_their_label"] = showing
         context.log.info(f"{task}: {len(infos)} counterfactual exemplars ({summary['other_state']} other state, "
-                         f"{summary['same_state']} same state) in {summary['seconds']} s")
+                         f"{summary['same_state']} same state) in {summary['seconds']} s; {showing}/{len(infos)} "
+                         f"show the gripper state their label says")
     else:
         context.log.info(f"{task}: no counterfactual exemplars: {reason}")
     with store.write(ASSET, task, inputs=inputs, code_version=version_of(context)) as tmp:
@@ -118,7 +140,26 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
     return MaterializeResult(
         data_version=DataVersion(store.data_version(ASSET, task)),
         metadata={"exemplars": summary["exemplars"], **({"reason": reason} if reason else {}),
-                  **{k: summary[k] for k in ("other_state", "same_state") if k in summary},
+                  **{k: summary[k] for k in ("other_state", "same_state", "showing_their_label") if k in summary},
                   "inputs": MetadataValue.json(inputs), "path": MetadataValue.path(str(store.path(ASSET, task))),
                   **preview},
     )
+
+
+@asset_check(asset=ASSET, description="Counterfactual frames show the gripper state their label and cue colour say "
+             "(finger opening from the simulator): a frame showing the other one teaches the probe and the bank the "
+             "wrong colour. Warns under 80 % on any task.")
+def counterfactual_frames_show_their_label(context, store: ArtifactStore) -> AssetCheckResult:
+    shares, not_recorded = {}, []
+    for task in task_partitions.get_partition_keys():
+        path = store.path(ASSET, task) / COUNTERFACTUALS_FILE
+        summary = json.loads(path.read_text()) if path.exists() else {}
+        if not summary.get("exemplars"):
+            continue  # none drawn (recorded episodes, or switched off): nothing to check
+        if "showing_their_label" not in summary:
+            not_recorded.append(task)  # written before counterfactual-exemplars recorded the finger opening
+            continue
+        shares[task] = round(summary["showing_their_label"] / summary["exemplars"], 3)
+    return AssetCheckResult(passed=bool(shares) and min(shares.values()) >= 0.8, severity=AssetCheckSeverity.WARN,
+                            metadata={"share_showing_their_label": MetadataValue.json(shares),
+                                      "not_recorded": MetadataValue.json(not_recorded)})

@@ -17,7 +17,7 @@ from dagster import (
 from assets.annotations import keyframe_annotations
 from assets.arrow_frames import arrow_frames
 from assets.closed_loop import closed_loop_asset, closed_loop_eval
-from assets.counterfactuals import counterfactual_exemplars
+from assets.counterfactuals import counterfactual_exemplars, counterfactual_frames_show_their_label
 from assets.cue_control import cue_controllability
 from assets.episodes import raw_episodes
 from assets.evaluation_plans import evaluation_plans
@@ -38,7 +38,7 @@ DATA_ASSETS = [raw_episodes, keyframe_annotations, arrow_frames, task_state_prob
 ALL_ASSETS = [imported_recordings, *DATA_ASSETS, planner_base, planner_lora, video_baseline_model, edited_targets,
               cue_controllability, video_baseline, filtered_edits, mixed_dataset, trained_predictor,
               evaluation_plans, replay_baseline, closed_loop_eval, evaluation_report]
-ASSET_CHECKS = [filter_keeps_true_keyframes]
+ASSET_CHECKS = [filter_keeps_true_keyframes, counterfactual_frames_show_their_label]
 
 # Per-task stages run per partition; the planner learns from every task at once, so it is one
 # unpartitioned run between them. `python -m assets.main` runs the three in order.

@@ -23,7 +23,9 @@ def materialised(tmp_path_factory):
 def test_graph_materialises_with_checks_metadata_and_versions(materialised):
     home, instance, result = materialised
     checks = {c.check_name: c.passed for c in result.get_asset_check_evaluations()}
-    assert checks == {"episode_integrity": True, "annotation_integrity": True}
+    # Lift's counterfactual frames all show the gripper state their label says (0 of 16 did not, docs/BENCHMARKS.md)
+    assert checks == {"episode_integrity": True, "annotation_integrity": True,
+                      "counterfactual_frames_show_their_label": True}
     events = {e.asset_key.to_user_string(): e.materialization for e in result.get_asset_materialization_events()}
     assert set(events) == {"raw_episodes", "keyframe_annotations", "arrow_frames", "task_state_probe",
                            "counterfactual_exemplars"}

@@ -14,6 +14,7 @@ from sweet_pipeline.sim.counterfactual import (
     counterfactual_triplets,
     displaced_world_target,
     drive_to,
+    label_agreement,
     route,
 )
 from sweet_pipeline.sim.env import project_points
@@ -81,6 +82,25 @@ def test_counterfactual_frames_record_the_task_state_they_show(lift_sim, lift_ep
         if info.step == 0:  # the reach-and-grasp: the cube has not left the table
             start = project_points(episode.object_pos[info.start_frame][None], camera, size)[0] / size
             assert np.linalg.norm((arrays["target_points"][k, 1] - start) * size) < 2.0, (k, info)
+
+
+def test_counterfactual_frames_record_the_finger_opening_and_show_their_label(counterfactuals):
+    """Half the end states flipped, every Lift frame shows the state its label says (Can: 14 of 24 did not while
+    the gripper switched only on arrival); the opening is the simulator's, so a closed frame reads below the width."""
+    arrays, infos, _ = counterfactuals
+    opening = arrays["target_finger_opening"]
+    assert opening.shape == (len(infos),) and (opening > -0.01).all() and (opening < 0.09).all()
+    assert 0 < arrays["target_closed"].sum() < len(infos)  # both states drawn
+    agreement = label_agreement(arrays, CLOSED_WIDTH)
+    assert agreement["frames"] == len(infos) and agreement["showing_their_label"] == len(infos), agreement
+
+
+def test_label_agreement_counts_each_way_and_knows_old_exemplars():
+    arrays = {"target_closed": np.array([1, 1, 0, 0], np.float32),
+              "target_finger_opening": np.array([0.03, 0.079, 0.079, 0.01], np.float32)}
+    assert label_agreement(arrays, 0.07) == {"frames": 4, "showing_their_label": 2,
+                                             "labelled_closed_showing_open": 1, "labelled_open_showing_closed": 1}
+    assert label_agreement({"target_closed": arrays["target_closed"]}, 0.07) is None
 
 
 def test_counterfactual_samples_keep_their_cue_and_join_the_retrieval_pool(lift_episodes, counterfactuals):

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.data.schema import Episode, finger_opening
 from sweet_pipeline.keyframes.annotate import CIRCLE_THRESHOLD, EpisodeAnnotation, Transition, gripper_transition
 from sweet_pipeline.keyframes.arrows import draw_cue
 from sweet_pipeline.keyframes.triplets import COUNTERFACTUAL_SPLIT, TripletInfo
@@ -151,14 +151,16 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
     the task state each target frame shows, from the simulator, in ``evaluation.probe.probe_labels``'
     convention, so the task-state probe can also learn arms off the demonstrations' paths:
     ``target_points`` (n, 2, 2) gripper and object image points (normalised), ``target_closed`` (n,)
-    the commanded end gripper state (what the cue's colour says)."""
+    the commanded end gripper state (what the cue's colour says). ``target_finger_opening`` (n,) is the
+    finger opening (m) the frame shows, from the simulator, so whether each frame shows the state its
+    label says can be counted (``label_agreement``)."""
     rng = np.random.default_rng(cfg.seed)
     size = sim.image_size
     scale = size / 128
     jobs = [job for job in training_transitions(episodes, annotations) for _ in range(cfg.per_transition)]
     if cfg.max_samples and len(jobs) > cfg.max_samples:  # in episode order, so each episode resets once
         jobs = [jobs[k] for k in np.sort(rng.choice(len(jobs), cfg.max_samples, replace=False))]
-    arrow, plain, target, points, closed, infos = [], [], [], [], [], []
+    arrow, plain, target, points, closed, opening, infos = [], [], [], [], [], [], []
     object_key = sim.spec.object_obs[0]
     reset_for = None
     for n, (episode, tr) in enumerate(tqdm(jobs, desc=f"{sim.spec.name}: counterfactual keyframes",
@@ -194,6 +196,7 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
         object_pos = np.asarray(obs[object_key], float)
         points.append(project_points(np.stack([reached, object_pos]), camera_matrix, size) / size)
         closed.append(float(end_closed))
+        opening.append(float(finger_opening(np.asarray(obs["robot0_gripper_qpos"], float))))
         infos.append(TripletInfo(int(episode.meta["episode_index"]), int(episode.seed), tr.step, tr.start_frame, -1,
                                  tr.prompt, colour, cue, (float(start_point[0]), float(start_point[1])),
                                  (float(end_point[0]), float(end_point[1])), COUNTERFACTUAL_SPLIT))
@@ -202,4 +205,18 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
     if not infos:
         raise ValueError(f"{sim.spec.name}: no training transitions to draw counterfactual keyframes from")
     return {"arrow_frames": np.stack(arrow), "source_frames": np.stack(plain), "target_frames": np.stack(target),
-            "target_points": np.stack(points).astype(np.float32), "target_closed": np.array(closed, np.float32)}, infos
+            "target_points": np.stack(points).astype(np.float32), "target_closed": np.array(closed, np.float32),
+            "target_finger_opening": np.array(opening, np.float32)}, infos
+
+
+def label_agreement(arrays: dict[str, np.ndarray], closed_width: float) -> dict | None:
+    """How many counterfactual frames show the gripper state their label (and cue colour) says: the finger
+    opening below ``closed_width`` against ``target_closed``. None for exemplars written before the opening
+    was recorded."""
+    if "target_finger_opening" not in arrays:
+        return None
+    shows_closed = arrays["target_finger_opening"] < closed_width
+    labelled_closed = arrays["target_closed"] > 0.5
+    return {"frames": int(len(shows_closed)), "showing_their_label": int(np.sum(shows_closed == labelled_closed)),
+            "labelled_closed_showing_open": int(np.sum(labelled_closed & ~shows_closed)),
+            "labelled_open_showing_closed": int(np.sum(~labelled_closed & shows_closed))}
