@@ -5,8 +5,10 @@ the context instead of the fingers makes the colour row meaningless. This trains
 ``task_state_probe`` asset does (real training frames plus the task's counterfactual exemplars) on a
 materialised store, once without and once with finger-swapped pairs (``sweet_pipeline.sim.finger_swaps``:
 a training frame and the same simulator state with the fingers set to the other end), and scores each
-on three sets: real held-out frames, the counterfactual frames the asset holds back, and finger-swapped
-pairs of held-out frames, where nothing but the fingers tells open from closed (0.5 = chance).
+on four sets: real held-out frames; those of them whose fingers show the commanded state (settled: the
+label is the command, and for ~6-8 frames after each switch the fingers are still moving); the
+counterfactual frames the asset holds back; and finger-swapped pairs of held-out frames, where nothing but
+the fingers tells open from closed (0.5 = chance).
 
     SWEET_HOME=/tmp/s30/store python -m benchmarks.probe_fingers [--tasks can] [--pairs-per-episode 32]
 
@@ -37,6 +39,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="side the probe reads frames at, as probe_input_size (default 80, the cpu profile's)")
     p.add_argument("--steps", type=int, default=1200, help="probe training steps (default 1200, as the asset)")
     p.add_argument("--arms", default="without,with", help="comma-separated arms: without and/or with pairs")
+    p.add_argument("--closed-labels", choices=("command", "settled"), default="command",
+                   help="open/closed labels of the real training frames: the gripper command on every frame (as "
+                   "the asset), or only on frames whose fingers show it, the rest teaching positions only "
+                   "(default command)")
     p.add_argument("--seed", type=int, default=0, help="probe training seed (default 0)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
@@ -52,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         load_dataset_meta,
         load_episodes,
     )
+    from sweet_pipeline.data.schema import finger_opening
     from sweet_pipeline.evaluation.probe import CLOSED_WIDTH, ProbeConfig, probe_labels, task_state_error, train_probe
     from sweet_pipeline.paths import sweet_home
     from sweet_pipeline.sim.env import make_env
@@ -82,6 +89,15 @@ def main(argv: list[str] | None = None) -> int:
                     np.concatenate([lab["closed"] for lab in labels]))
 
         real, held = stack(split["train"]), stack(split["heldout"])
+        if args.closed_labels == "settled":
+            moving = (np.concatenate([finger_opening(e.gripper_qpos) for e in split["train"]]) < CLOSED_WIDTH) \
+                != (real[2] > 0.5)
+            real = (real[0], real[1], np.where(moving, np.nan, real[2]).astype(np.float32))
+        # held-out frames whose fingers show the commanded state: the rest are the ~6-8 frames after each
+        # command switch while the fingers move, and the half-open fingers of an episode's first frames
+        # (the label is the command, so a pure finger reader cannot score above their share on all frames)
+        settled = (np.concatenate([finger_opening(e.gripper_qpos) for e in split["heldout"]]) < CLOSED_WIDTH) \
+            == (held[2] > 0.5)
         displaced_train = displaced_check = None
         if counterfactual_count(store, task):
             frames, check = displaced_frames(store, task)
@@ -96,9 +112,12 @@ def main(argv: list[str] | None = None) -> int:
             model, _ = train_probe(*real, cfg, progress=True, displaced=displaced_train,
                                    finger_pairs=(train_pairs["frames"], train_pairs["points"], train_pairs["closed"])
                                    if arm == "with" else None)
-            row = {"train_s": time.perf_counter() - t0, "render_s": render_s,
+            row = {"train_s": time.perf_counter() - t0, "render_s": render_s, "input_size": args.input_size,
+                   "closed_labels": args.closed_labels, "seed": args.seed, "steps": args.steps,
                    "pairs_train_frames": len(train_pairs["frames"]), "pairs_heldout_frames": len(held_pairs["frames"]),
                    "real_heldout": task_state_error(model, *held, size),
+                   "settled_heldout": {**task_state_error(model, *(a[settled] for a in held), size),
+                                       "frames": int(settled.sum()), "share": float(settled.mean())},
                    "pairs_heldout": task_state_error(model, held_pairs["frames"], held_pairs["points"],
                                                      held_pairs["closed"], size)}
             if displaced_check is not None:
@@ -108,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{task:7s} {arm:7s} pairs | " + " | ".join(
                 f"{name}: gripper {row[name]['gripper_px']:.2f} px, "
                 f"open/closed {row[name]['gripper_state_agreement']:.3f}"
-                for name in ("real_heldout", "displaced_heldback", "pairs_heldout") if name in row)
+                for name in ("real_heldout", "settled_heldout", "displaced_heldback", "pairs_heldout") if name in row)
                 + f" | {row['train_s']:.0f} s")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

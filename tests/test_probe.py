@@ -139,3 +139,31 @@ def test_finger_pairs_take_their_share_of_each_batch_as_whole_pairs():
                     finger_pairs=(pair_frames[:79], np.full((79, 2, 2), 0.5, np.float32), pair_closed[:79]))
     with pytest.raises(ValueError, match="finger_pair_fraction"):
         ProbeConfig(displaced_fraction=0.5, finger_pair_fraction=0.5)
+
+
+def test_a_nan_closed_label_teaches_positions_only():
+    """Patched frames labelled closed are outnumbered 2 to 1 by patched frames labelled open (as the frames after a
+    command switch, where the fingers do not show the command yet): labelled, those teach that the patch means
+    open; as NaN they leave the open/closed loss, and the patch reads closed."""
+    rng = np.random.default_rng(0)
+    plain = rng.integers(0, 60, (100, 32, 32, 3), np.uint8)
+    patched = rng.integers(0, 60, (150, 32, 32, 3), np.uint8)
+    patched[:, 12:20, 12:20] = 255
+    frames, points = np.concatenate([plain, patched]), np.full((250, 2, 2), 0.5, np.float32)
+    labelled = np.concatenate([np.zeros(100), np.ones(50), np.zeros(100)]).astype(np.float32)
+    masked = labelled.copy()
+    masked[150:] = np.nan
+    cfg = ProbeConfig(image_size=32, input_size=None, channels=8, steps=120, batch_size=16, lr=5e-3,
+                      displaced_fraction=0.0)
+    test = rng.integers(0, 60, (20, 32, 32, 3), np.uint8)
+    test[:, 12:20, 12:20] = 255
+    with_nan, losses = train_probe(frames, points, masked, cfg, progress=False)
+    assert np.isfinite(losses).all()
+    assert read_task_state(with_nan, test)["closed"].mean() > 0.9
+    assert read_task_state(with_nan, plain[:20])["closed"].mean() < 0.1
+    contradicted, _ = train_probe(frames, points, labelled, cfg, progress=False)
+    assert read_task_state(contradicted, test)["closed"].mean() < 0.5
+    # a batch with no label at all still trains the positions
+    _, losses = train_probe(frames, points, np.full(250, np.nan, np.float32), ProbeConfig(
+        image_size=32, input_size=None, channels=8, steps=5, batch_size=8, displaced_fraction=0.0), progress=False)
+    assert np.isfinite(losses).all()

@@ -154,7 +154,9 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
     """Train on real frames (images (N, H, W, 3) uint8, points (N, 2, 2) normalised, closed (N,) 0/1) and,
     given ``displaced`` (the same three for counterfactual frames), on those for ``cfg.displaced_fraction``
     of each batch; given ``finger_pairs`` (the same three, pairs in adjacent rows: ``sim.finger_swaps``), on
-    whole pairs for ``cfg.finger_pair_fraction`` of it."""
+    whole pairs for ``cfg.finger_pair_fraction`` of it. A NaN in a ``closed`` array leaves that frame out of
+    the open/closed loss only: e.g. the frames after a gripper command switch while the fingers still move,
+    where the commanded state is not what the frame shows."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = TaskStateProbe(cfg)
@@ -184,8 +186,13 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
         x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)
         p, logit = model(x)
         # position error in pixels plus the open/closed term weighted up (it is small beside pixels)
+        # a NaN closed label is a frame that teaches positions only (``train_probe``'s docstring)
+        closed_t = torch.from_numpy(target_closed.astype(np.float32))
+        labelled = ~torch.isnan(closed_t)
+        closed_loss = F.binary_cross_entropy_with_logits(logit[labelled], closed_t[labelled]) if labelled.any() \
+            else logit.sum() * 0.0
         loss = F.smooth_l1_loss(p * cfg.image_size, torch.from_numpy(target_points) * cfg.image_size) + \
-            5.0 * F.binary_cross_entropy_with_logits(logit, torch.from_numpy(target_closed.astype(np.float32)))
+            5.0 * closed_loss
         opt.zero_grad()
         loss.backward()
         opt.step()
