@@ -65,8 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch.nn as nn
     import torch.nn.functional as F
 
+    from benchmarks.probe_fingers import simulated_splits
     from resources import ArtifactStore
-    from resources.artifacts import camera_matrix_of, displaced_frames, load_dataset_meta, load_episodes
+    from resources.artifacts import displaced_frames
     from sweet_pipeline.data.schema import finger_opening
     from sweet_pipeline.evaluation.probe import CLOSED_WIDTH, load_probe, probe_labels, read_task_state
     from sweet_pipeline.paths import sweet_home
@@ -90,12 +91,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = {}
     for task in args.tasks.split(","):
-        meta = load_dataset_meta(store, task)
-        camera, size = camera_matrix_of(meta), meta["image_size"]
-        episodes = load_episodes(store, task)
-        if camera is None or not all(e.simulated for e in episodes):
-            raise SystemExit(f"{task}: recorded episodes have no simulator state to swap the fingers of")
-        split = {s: [e for e in episodes if e.meta["split"] == s] for s in ("train", "heldout")}
+        camera, size, split = simulated_splits(store, task)
         sim = make_env(get_task_spec(task), size)
         pairs = finger_swap_pairs(sim, split["train"], args.pairs_per_episode, camera, CLOSED_WIDTH, seed=0)
         held_pairs = finger_swap_pairs(sim, split["heldout"], 16, camera, CLOSED_WIDTH, seed=1)

@@ -25,6 +25,19 @@ from pathlib import Path
 import numpy as np
 
 
+def simulated_splits(store, task: str) -> tuple[np.ndarray, int, dict[str, list]]:
+    """(camera matrix, image size, {"train": episodes, "heldout": episodes}) of a simulated task in a store;
+    exits naming the task where its episodes were recorded (no simulator state to re-render)."""
+    from resources.artifacts import camera_matrix_of, load_dataset_meta, load_episodes
+
+    meta = load_dataset_meta(store, task)
+    camera, size = camera_matrix_of(meta), meta["image_size"]
+    episodes = load_episodes(store, task)
+    if camera is None or not all(e.simulated for e in episodes):
+        raise SystemExit(f"{task}: recorded episodes have no simulator state to swap the fingers of")
+    return camera, size, {s: [e for e in episodes if e.meta["split"] == s] for s in ("train", "heldout")}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--store", default=None, help="artifact store root (default $SWEET_HOME, else ./.sweet)")
@@ -52,11 +65,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from resources import ArtifactStore
     from resources.artifacts import (
-        camera_matrix_of,
         counterfactual_count,
         displaced_frames,
-        load_dataset_meta,
-        load_episodes,
     )
     from sweet_pipeline.data.schema import finger_opening
     from sweet_pipeline.evaluation.probe import CLOSED_WIDTH, ProbeConfig, probe_labels, task_state_error, train_probe
@@ -69,12 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     store = ArtifactStore(root=args.store or str(sweet_home()))
     rows = {}
     for task in args.tasks.split(","):
-        meta = load_dataset_meta(store, task)
-        camera, size = camera_matrix_of(meta), meta["image_size"]
-        episodes = load_episodes(store, task)
-        if camera is None or not all(e.simulated for e in episodes):
-            raise SystemExit(f"{task}: recorded episodes have no simulator state to swap the fingers of")
-        split = {s: [e for e in episodes if e.meta["split"] == s] for s in ("train", "heldout")}
+        camera, size, split = simulated_splits(store, task)
         sim = make_env(get_task_spec(task), size)
         t0 = time.perf_counter()
         train_pairs = finger_swap_pairs(sim, split["train"], args.pairs_per_episode, camera, CLOSED_WIDTH, seed=0)
