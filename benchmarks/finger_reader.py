@@ -68,8 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     from benchmarks.probe_fingers import simulated_splits
     from resources import ArtifactStore
     from resources.artifacts import displaced_frames
-    from sweet_pipeline.data.schema import finger_opening
-    from sweet_pipeline.evaluation.probe import CLOSED_WIDTH, load_probe, probe_labels, read_task_state
+    from sweet_pipeline.evaluation.probe import (
+        CLOSED_WIDTH,
+        fingers_show_command,
+        load_probe,
+        probe_labels,
+        read_task_state,
+    )
     from sweet_pipeline.paths import sweet_home
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.sim.finger_swaps import finger_swap_pairs
@@ -99,10 +104,9 @@ def main(argv: list[str] | None = None) -> int:
 
         def stack(eps, camera=camera, size=size):
             labels = [probe_labels(e, camera, size) for e in eps]
-            closed = np.concatenate([lab["closed"] for lab in labels])
-            fingers_closed = np.concatenate([finger_opening(e.gripper_qpos) for e in eps]) < CLOSED_WIDTH
             return (np.concatenate([e.images for e in eps]), np.concatenate([lab["points"][:, 0] for lab in labels]),
-                    closed, fingers_closed == (closed > 0.5))
+                    np.concatenate([lab["closed"] for lab in labels]),
+                    np.concatenate([fingers_show_command(e) for e in eps]))
 
         train_img, train_pts, train_closed, train_settled = stack(split["train"])
         train_img, train_pts, train_closed = (a[train_settled] for a in (train_img, train_pts, train_closed))

@@ -68,8 +68,14 @@ def main(argv: list[str] | None = None) -> int:
         counterfactual_count,
         displaced_frames,
     )
-    from sweet_pipeline.data.schema import finger_opening
-    from sweet_pipeline.evaluation.probe import CLOSED_WIDTH, ProbeConfig, probe_labels, task_state_error, train_probe
+    from sweet_pipeline.evaluation.probe import (
+        CLOSED_WIDTH,
+        ProbeConfig,
+        fingers_show_command,
+        probe_labels,
+        task_state_error,
+        train_probe,
+    )
     from sweet_pipeline.paths import sweet_home
     from sweet_pipeline.sim.env import make_env
     from sweet_pipeline.sim.finger_swaps import finger_swap_pairs
@@ -95,14 +101,10 @@ def main(argv: list[str] | None = None) -> int:
 
         real, held = stack(split["train"]), stack(split["heldout"])
         if args.closed_labels == "settled":
-            moving = (np.concatenate([finger_opening(e.gripper_qpos) for e in split["train"]]) < CLOSED_WIDTH) \
-                != (real[2] > 0.5)
-            real = (real[0], real[1], np.where(moving, np.nan, real[2]).astype(np.float32))
-        # held-out frames whose fingers show the commanded state: the rest are the ~6-8 frames after each
-        # command switch while the fingers move, and the half-open fingers of an episode's first frames
-        # (the label is the command, so a pure finger reader cannot score above their share on all frames)
-        settled = (np.concatenate([finger_opening(e.gripper_qpos) for e in split["heldout"]]) < CLOSED_WIDTH) \
-            == (held[2] > 0.5)
+            settled_train = np.concatenate([fingers_show_command(e) for e in split["train"]])
+            real = (real[0], real[1], np.where(settled_train, real[2], np.nan).astype(np.float32))
+        # the label is the command, so a pure finger reader cannot score above the settled share on all frames
+        settled = np.concatenate([fingers_show_command(e) for e in split["heldout"]])
         displaced_train = displaced_check = None
         if counterfactual_count(store, task):
             frames, check = displaced_frames(store, task)

@@ -167,3 +167,17 @@ def test_a_nan_closed_label_teaches_positions_only():
     _, losses = train_probe(frames, points, np.full(250, np.nan, np.float32), ProbeConfig(
         image_size=32, input_size=None, channels=8, steps=5, batch_size=8, displaced_fraction=0.0), progress=False)
     assert np.isfinite(losses).all()
+
+
+def test_fingers_show_the_command_except_while_they_move(lift_episodes):
+    """Settled frames: where probe_labels' command and finger rules agree. A demonstration has both kinds: the
+    frames after its close command, while the fingers are still open, do not show the command."""
+    from sweet_pipeline.evaluation.probe import fingers_show_command
+
+    episode = lift_episodes[0]
+    settled = fingers_show_command(episode)
+    commanded = np.asarray(episode.gripper_command) > 0
+    fingers = finger_opening(episode.gripper_qpos) < CLOSED_WIDTH
+    assert settled.shape == (len(episode),) and np.array_equal(settled, commanded == fingers)
+    assert settled.any() and not settled.all()
+    assert not settled[np.argmax(commanded)]  # the first closed-command frame: fingers still open

@@ -119,6 +119,14 @@ def probe_labels(episode: Episode, camera_matrix: np.ndarray, image_size: int,
     return {"points": np.stack([grip, obj], axis=1).astype(np.float32), "closed": np.asarray(closed, np.float32)}
 
 
+def fingers_show_command(episode: Episode) -> np.ndarray:
+    """(T,) bool: frames whose fingers show the commanded gripper state (``probe_labels``' two rules agree).
+    The rest are the ~6-8 frames after each command switch while the fingers move, and an episode's first
+    frames, whose half-open fingers read as closed: 13-17 % of held-out frames (docs/BENCHMARKS.md)."""
+    commanded = np.asarray(episode.gripper_command) > 0.0
+    return (finger_opening(episode.gripper_qpos) < CLOSED_WIDTH) == commanded
+
+
 def transition_truth(episodes: list[Episode], transitions: list, camera_matrix: np.ndarray,
                      image_size: int) -> dict[str, np.ndarray]:
     """The truth a generated keyframe is scored against, for each transition (anything with
