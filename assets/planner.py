@@ -46,6 +46,7 @@ from sweet_pipeline.evaluation.metrics import LpipsScorer
 from sweet_pipeline.evaluation.probe import (
     CLOSED_WIDTH,
     ProbeConfig,
+    fingers_show_command,
     load_probe,
     mark_probe_unavailable,
     probe_labels,
@@ -64,7 +65,8 @@ from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 
 # code versions: bump when the code changes what an asset writes; configuration is versioned apart
 # (resources.config.ASSET_SETTINGS, folded in by assets.definitions)
-PROBE_CODE_VERSION = "probe-7"  # 7: and on finger-swapped pairs of training frames
+# 7: and on finger-swapped pairs of training frames; 8: open/closed from a finger reader on a full-resolution crop
+PROBE_CODE_VERSION = "probe-8"
 BASE_CODE_VERSION = "base-2"
 LORA_CODE_VERSION = "lora-4"
 EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable for recorded tasks
@@ -105,6 +107,9 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
         return (np.concatenate([e.images for e in eps]), np.concatenate([lab["points"] for lab in labels]),
                 np.concatenate([lab["closed"] for lab in labels]))
 
+    def settled(eps) -> np.ndarray:  # frames whose fingers show the command: what the finger reader learns from
+        return np.concatenate([fingers_show_command(e) for e in eps])
+
     images, points, closed = stack(split["train"])
     displaced_train = displaced_check = None
     if counterfactual_count(store, task):
@@ -133,12 +138,16 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
                      f"{0 if train_pairs is None else len(train_pairs['frames'])} finger-swapped pair frames, "
                      f"{sweet_config.torch_threads} torch thread(s)")
     probe_config = ProbeConfig(image_size=size, steps=sweet_config.probe_steps,
-                               input_size=sweet_config.probe_input_size)
+                               input_size=sweet_config.probe_input_size,
+                               finger_crop_px=sweet_config.probe_finger_crop_px or None,
+                               finger_steps=sweet_config.probe_finger_steps)
     model, losses = train_probe(images, points, closed, probe_config, log=context.log.info, displaced=displaced_train,
                                 finger_pairs=None if train_pairs is None else
-                                (train_pairs["frames"], train_pairs["points"], train_pairs["closed"]))
-    held = stack(split["heldout"] or split["train"])
-    floor = task_state_error(model, *held, size)  # the probe's own error on real held-out frames
+                                (train_pairs["frames"], train_pairs["points"], train_pairs["closed"]),
+                                settled=settled(split["train"]))
+    held_episodes = split["heldout"] or split["train"]
+    # the probe's own error on real held-out frames, and on those whose fingers show the command
+    floor = task_state_error(model, *stack(held_episodes), size, settled=settled(held_episodes))
     displaced_floor = task_state_error(model, *displaced_check, size) if displaced_check else {}
     pairs_floor = task_state_error(model, held_pairs["frames"], held_pairs["points"], held_pairs["closed"],
                                    size) if held_pairs else {}
@@ -155,7 +164,7 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
         data_version=DataVersion(store.data_version(PROBE, task)),
         metadata={"train_frames": len(images), "displaced_train_frames": n_displaced,
                   "final_loss": MetadataValue.float(float(np.mean(losses[-50:]))),
-                  **{f"heldout_real_{k}": MetadataValue.float(v) for k, v in floor.items()},
+                  **{f"heldout_real_{k}": MetadataValue.float(float(v)) for k, v in floor.items()},
                   **{f"heldback_displaced_{k}": MetadataValue.float(v) for k, v in displaced_floor.items()},
                   **{f"heldout_finger_pairs_{k}": MetadataValue.float(v) for k, v in pairs_floor.items()},
                   "inputs": MetadataValue.json(inputs)},

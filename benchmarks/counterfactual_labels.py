@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flip", type=float, default=0.5,
                    help="share of samples whose end gripper state is flipped (default 0.5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the offsets and flips (default 0)")
+    p.add_argument("--settle-steps", type=int, default=None,
+                   help="steps the end gripper state is held before the frame (default: the asset's, "
+                   "CounterfactualConfig.settle_steps)")
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = p.parse_args(argv)
 
@@ -43,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from sweet_pipeline.tasks import get_task_spec
 
     store = ArtifactStore(root=args.store or str(sweet_home()))
+    settle = {} if args.settle_steps is None else {"settle_steps": args.settle_steps}
     rows = {}
     for task in args.tasks.split(","):
         episodes, annotations, meta = load_task_data(store, task)
@@ -54,15 +58,22 @@ def main(argv: list[str] | None = None) -> int:
         started = time.perf_counter()
         try:
             arrays, _ = counterfactual_triplets(sim, train, annotations, camera,
-                                                CounterfactualConfig(flip_fraction=args.flip, seed=args.seed))
+                                                CounterfactualConfig(flip_fraction=args.flip, seed=args.seed,
+                                                                     **settle))
         finally:
             sim.close()
         row = {**label_agreement(arrays, CLOSED_WIDTH), "episodes": len(train),
-               "seconds": round(time.perf_counter() - started, 1)}
+               "settle_steps": settle.get("settle_steps", CounterfactualConfig.settle_steps),
+               "seconds": round(time.perf_counter() - started, 1),
+               # the openings of the frames showing the other state: still moving, or held by the object
+               "other_state_openings_m": [round(float(w), 4) for w, c in zip(arrays["target_finger_opening"],
+                                                                            arrays["target_closed"])
+                                          if (w < CLOSED_WIDTH) != (c > 0.5)]}
         rows[task] = row
         print(f"{task:7s} {row['frames'] - row['showing_their_label']}/{row['frames']} frames show the other state "
               f"from their label (labelled closed, open: {row['labelled_closed_showing_open']}; labelled open, "
-              f"closed: {row['labelled_open_showing_closed']}) | {row['seconds']:.0f} s")
+              f"closed: {row['labelled_open_showing_closed']}; openings {row['other_state_openings_m']} m) | "
+              f"{row['seconds']:.0f} s")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

@@ -123,14 +123,16 @@ def _print(label: str, planner, seed: int, rows: dict) -> None:
     print(f"\nplanner: {planner.name} ({label}), seed {seed}; px at the held-out side\n")
     print("| task | cue following px | language only px | nearest keyframe px | shift response | gripper px, "
           "true cue | colour agreement (flipped / true cue) | probe on true keyframes | probe gripper px | probe "
-          "open/closed on real frames | probe gripper px, displaced arms |")
+          "open/closed on real frames (settled / context readout) | probe gripper px, displaced arms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for task, r in rows.items():
         print(f"| {task} | {r['cue_following_px']:.1f} (median {r['cue_following_median_px']:.1f}) | "
               f"{r['language_only_px']:.1f} | {r['nearest_px']:.1f} | {r['shift_response']:.2f} | "
               f"{r['true_cue_gripper_px']:.1f} | {r['colour_agreement_flipped']:.2f} / "
               f"{r['colour_agreement_true_cue']:.2f} | {r['probe_agreement_on_true_keyframes']:.2f} | "
-              f"{r['probe_gripper_px_on_real_frames']:.1f} | {_fmt(r.get('probe_state_agreement_on_real_frames'))} | "
+              f"{r['probe_gripper_px_on_real_frames']:.1f} | {_fmt(r.get('probe_state_agreement_on_real_frames'))} "
+              f"({_fmt(r.get('probe_state_agreement_on_settled_real_frames'))} / "
+              f"{_fmt(r.get('probe_context_state_agreement_on_real_frames'))}) | "
               f"{_fmt(r.get('probe_gripper_px_on_displaced_frames'))} |")
     for task, r in rows.items():
         if r["cue_retrieved_keyframe_px"] is not None:

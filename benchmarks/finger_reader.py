@@ -25,20 +25,6 @@ from pathlib import Path
 import numpy as np
 
 
-def crops(frames: np.ndarray, points: np.ndarray, size: int, jitter: float, rng: np.random.Generator) -> np.ndarray:
-    """(n, size, size, 3) crops of ``frames`` centred on ``points`` (normalised), zero-padded at the edges."""
-    side = frames.shape[1]
-    padded = np.pad(frames, ((0, 0), (size, size), (size, size), (0, 0)))
-    out = np.empty((len(frames), size, size, 3), np.uint8)
-    for i, (frame, point) in enumerate(zip(padded, points)):
-        x, y = point[0] * side + size, point[1] * side + size
-        if jitter:
-            x, y = x + rng.uniform(-jitter, jitter), y + rng.uniform(-jitter, jitter)
-        x0, y0 = int(round(x - size / 2)), int(round(y - size / 2))
-        out[i] = frame[y0:y0 + size, x0:x0 + size]
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--store", default=None, help="artifact store root (default $SWEET_HOME, else ./.sweet)")
@@ -70,7 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     from resources.artifacts import displaced_frames
     from sweet_pipeline.evaluation.probe import (
         CLOSED_WIDTH,
+        FingerReader,
         fingers_show_command,
+        gripper_crops,
         load_probe,
         probe_labels,
         read_task_state,
@@ -84,12 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     store = ArtifactStore(root=args.store or str(sweet_home()))
     c = args.crop_px
 
-    def reader() -> nn.Module:
-        head = (nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(64, 1)) if args.head == "pooled" else (
-            nn.Conv2d(64, 16, 1), nn.GELU(), nn.Flatten(), nn.Linear(16 * (c // 4) ** 2, 1))
-        return nn.Sequential(nn.Conv2d(3, 32, 3, padding=1), nn.GELU(), nn.Conv2d(32, 32, 3, padding=1), nn.GELU(),
-                             nn.MaxPool2d(2), nn.Conv2d(32, 64, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
-                             nn.Conv2d(64, 64, 3, padding=1), nn.GELU(), *head)
+    def reader() -> nn.Module:  # flat: the probe's own finger reader; pooled: its trunk, globally pooled
+        model = FingerReader(c)
+        if args.head == "pooled":
+            model.net = nn.Sequential(*list(model.net)[:10], nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(64, 1))
+        return model
 
     def tensor(x: np.ndarray):
         return torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0
@@ -140,19 +127,19 @@ def main(argv: list[str] | None = None) -> int:
                 img = np.concatenate([train_img[i], pairs["frames"][k], disp_img[j]])
                 pts = np.concatenate([train_pts[i], pairs["points"][k][:, 0], disp_pts[j]])
                 y = np.concatenate([train_closed[i], pairs["closed"][k], disp_closed[j]]).astype(np.float32)
-                x = tensor(crops(img, pts, c, args.jitter_px, rng))
+                x = tensor(gripper_crops(img, pts, c, args.jitter_px, rng))
                 x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)  # as the probe's jitter
-                loss = F.binary_cross_entropy_with_logits(model(x).squeeze(-1), torch.from_numpy(y))
+                loss = F.binary_cross_entropy_with_logits(model(x), torch.from_numpy(y))
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
                 sched.step()
             model.eval()
 
-            def agreement(img, pts, closed, model=model, rng=rng):
+            def agreement(img, pts, closed, model=model):
                 with torch.no_grad():
-                    read = np.concatenate([(model(tensor(crops(img[a:a + 256], pts[a:a + 256], c, 0, rng))) > 0)
-                                           .squeeze(-1).numpy() for a in range(0, len(img), 256)])
+                    read = np.concatenate([(model(tensor(gripper_crops(img[a:a + 256], pts[a:a + 256], c))) > 0)
+                                           .numpy() for a in range(0, len(img), 256)])
                 return float(np.mean(read == (np.asarray(closed) > 0.5)))
 
             row = {"train_s": round(time.perf_counter() - started, 1), "steps": args.steps, "head": args.head}

@@ -211,12 +211,15 @@ def probe_floor(store: ArtifactStore, task: str, frames: str = "real") -> dict:
 
 def probe_resolution(store: ArtifactStore, task: str) -> dict:
     """The probe's own errors as controllability rows: gripper px and open/closed agreement on real held-out
-    frames and on held-back displaced-arm frames, open/closed on finger-swapped held-out pairs (None where it
-    has none)."""
+    frames (also on those whose fingers show the command, and of the context readout) and on held-back
+    displaced-arm frames, open/closed on finger-swapped held-out pairs (None where it has none)."""
     real, displaced = probe_floor(store, task), probe_floor(store, task, "displaced")
     pairs = probe_floor(store, task, "finger_pairs")
     return {"probe_gripper_px_on_real_frames": real.get("gripper_px"),
             "probe_state_agreement_on_real_frames": real.get("gripper_state_agreement"),
+            # None for probes trained before probe-8; settled = fingers show the command
+            "probe_state_agreement_on_settled_real_frames": real.get("gripper_state_agreement_settled"),
+            "probe_context_state_agreement_on_real_frames": real.get("context_state_agreement"),
             "probe_gripper_px_on_displaced_frames": displaced.get("gripper_px"),
             "probe_state_agreement_on_displaced_frames": displaced.get("gripper_state_agreement"),
             "probe_displaced_frames": displaced.get("frames"),

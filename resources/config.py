@@ -150,6 +150,13 @@ class SweetConfig(ConfigurableResource):
                                     "as whole pairs): on real frames the context gives the state away, on these "
                                     "only the fingers do; 0 = none. An eighth as many held-out frames score it "
                                     "(docs/BENCHMARKS.md)")
+    probe_finger_crop_px: int = Field(ge=0, le=512, multiple_of=4, default=32, description="side in pixels (of an "
+                                      "image_size frame) of the crop around the gripper the task-state probe's "
+                                      "finger reader reads open/closed from, at full resolution; edits and "
+                                      "keyframes are scored by it. 0 = no finger reader: open/closed from the "
+                                      "probe's 80 px context readout, which read Can's true keyframes at 0.58 "
+                                      "(docs/BENCHMARKS.md)")
+    probe_finger_steps: int = Field(ge=1, default=3000, description="finger reader training steps (64 crops each)")
     probe_input_size: int = Field(ge=16, le=2048, default=80, description="side in pixels the task-state probe "
                                   "downsamples larger frames to before reading them (positions are still "
                                   "reported at image_size); at 80 px its 1,200 steps cost about what 600 cost at "
@@ -305,7 +312,8 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "keyframe_annotations": ("annotations_dir",),
     "imported_recordings": ("image_size", "drop_folder", "drop_import"),
     "arrow_frames": (),
-    "task_state_probe": ("probe_steps", "probe_input_size", "probe_finger_pairs"),
+    "task_state_probe": ("probe_steps", "probe_input_size", "probe_finger_pairs", "probe_finger_crop_px",
+                         "probe_finger_steps"),
     "counterfactual_exemplars": ("planner_counterfactual_exemplars", "planner_displaced_exemplars", "planner_seed"),
     "planner_base": (*PLANNER_MODEL, "arrow_dropout", "planner_base_steps", "planner_batch_size", "planner_lr",
                      "planner_seed"),

@@ -181,3 +181,61 @@ def test_fingers_show_the_command_except_while_they_move(lift_episodes):
     assert settled.shape == (len(episode),) and np.array_equal(settled, commanded == fingers)
     assert settled.any() and not settled.all()
     assert not settled[np.argmax(commanded)]  # the first closed-command frame: fingers still open
+
+
+def _gripper_frames(rng: np.random.Generator, n: int, mark: str) -> tuple[np.ndarray, np.ndarray]:
+    """32 px frames of dark noise with a grey 4 x 4 "gripper" at a random point and, for ``mark="fingers"``, a
+    2 x 2 white mark just under it (closed); ``"far"`` puts the mark 14 px away; ``"none"`` leaves it out."""
+    frames = rng.integers(0, 40, (n, 32, 32, 3), np.uint8)
+    points = np.zeros((n, 2, 2), np.float32)
+    for i in range(n):
+        x, y = rng.integers(4, 14, 2) if mark == "far" else rng.integers(4, 25, 2)
+        frames[i, y - 2:y + 2, x - 2:x + 2] = 150
+        if mark != "none":
+            mx, my = (x + 14, y + 14) if mark == "far" else (x, y + 3)
+            frames[i, my:my + 2, mx - 1:mx + 1] = 255
+        points[i, 0] = (x / 32, y / 32)
+        points[i, 1] = (0.5, 0.5)
+    return frames, points
+
+
+def test_the_finger_reader_reads_the_fingers_at_the_gripper_and_learns_from_settled_frames_only(tmp_path):
+    """Closed = a small white mark under the gripper. Training frames with the mark but labelled open (as the
+    frames after a command switch while the fingers still move), and outnumbering the closed ones, are marked unsettled and must not teach the
+    reader; a mark away from the gripper is not the fingers. The reader survives saving, and a probe saved
+    without one loads without one."""
+    rng = np.random.default_rng(0)
+    closed_frames, closed_points = _gripper_frames(rng, 120, "fingers")
+    open_frames, open_points = _gripper_frames(rng, 120, "none")
+    moving_frames, moving_points = _gripper_frames(rng, 200, "fingers")
+    frames = np.concatenate([closed_frames, open_frames, moving_frames])
+    points = np.concatenate([closed_points, open_points, moving_points])
+    command = np.concatenate([np.ones(120), np.zeros(320)]).astype(np.float32)
+    settled = np.arange(440) < 240
+    cfg = ProbeConfig(image_size=32, input_size=None, channels=8, steps=300, batch_size=16, lr=5e-3,
+                      displaced_fraction=0.0, finger_crop_px=12, finger_steps=300, finger_batch_size=16)
+    probe, _ = train_probe(frames, points, command, cfg, progress=False, settled=settled)
+    test_closed, test_closed_points = _gripper_frames(rng, 40, "fingers")
+    test_far, _ = _gripper_frames(rng, 40, "far")
+    read = read_task_state(probe, test_closed)
+    assert np.abs(read["points"][:, 0] - test_closed_points[:, 0]).max() * 32 < 3  # the crop is where the gripper is
+    assert read["closed"].mean() > 0.9
+    assert read_task_state(probe, test_far)["closed"].mean() < 0.1
+    assert read_task_state(probe, _gripper_frames(rng, 40, "none")[0])["closed"].mean() < 0.1
+    # every frame labelled, the moving ones too: the mark is more often labelled open than closed
+    unmasked, _ = train_probe(frames, points, command, cfg, progress=False)
+    assert read_task_state(unmasked, test_closed)["closed"].mean() < 0.5
+    # saved and loaded, it reads the same; an older probe's config (no finger_crop_px) loads without a reader
+    save_probe(probe, tmp_path)
+    loaded = load_probe(tmp_path)
+    assert loaded.fingers is not None
+    assert np.array_equal(read_task_state(loaded, test_closed)["closed"], read["closed"])
+    config = json.loads((tmp_path / "probe_config.json").read_text())
+    config.pop("finger_crop_px")
+    (tmp_path / "probe_config.json").write_text(json.dumps(config))
+    (tmp_path / "probe.safetensors").unlink()
+    save_probe(TaskStateProbe(ProbeConfig(image_size=32, channels=8)), tmp_path)  # weights without a reader
+    (tmp_path / "probe_config.json").write_text(json.dumps(config))
+    assert load_probe(tmp_path).fingers is None
+    with pytest.raises(ValueError, match="finger_crop_px"):
+        ProbeConfig(finger_crop_px=30)

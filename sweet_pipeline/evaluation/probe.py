@@ -19,6 +19,15 @@ every ``DISPLACED_CHECK_EVERY``-th training episode are held back to measure tha
 Open/closed is labelled from the commanded gripper (the episode's gripper command), which is also
 what a cue's colour encodes, so the probe's reading of an edit is comparable with the cue it was
 drawn with.
+
+That logit reads the arm's context more than the fingers: at 80 px the fingertips (a ~14 x 3 px strip under
+the hand at 128 px, all that differs between a finger-swapped pair) are nearly gone, and on Can it read
+held-out finger-swapped pairs at chance and true keyframes at 0.58. So a probe with ``finger_crop_px`` also
+has a finger reader (``FingerReader``): a small CNN on a full-resolution crop centred where the heatmap puts
+the gripper, trained on frames whose fingers show their label (settled real frames, finger-swapped pairs,
+displaced-arm frames). Its reading is ``closed``, what every edit and keyframe is scored by; the context
+logit stays as ``closed_context``, which also reads the frames where the fingers are still moving after a
+command switch from the arm's pose (docs/BENCHMARKS.md, thirty-first and thirty-second sessions).
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn as nn
@@ -59,6 +69,16 @@ class ProbeConfig:
     # share of each batch drawn from finger-swapped pairs (``sim.finger_swaps``), both members of a pair
     # together, when any are given: the only frames where nothing but the fingers tells open from closed
     finger_pair_fraction: float = 0.25
+    # the finger reader's crop side in pixels of an ``image_size`` frame (a multiple of 4); None = no finger
+    # reader, open/closed from the context logit (probes saved before it existed)
+    finger_crop_px: int | None = None
+    finger_steps: int = 3000
+    finger_batch_size: int = 64
+    # shares of a finger-reader batch from whole finger-swapped pairs and from displaced-arm frames
+    finger_pair_fraction_of_crops: float = 0.5
+    finger_displaced_fraction_of_crops: float = 0.25
+    # uniform jitter of the crop centre in training: the heatmap reads real grippers 0.5-1.4 px off
+    finger_jitter_px: float = 2.0
 
     def __post_init__(self) -> None:
         if self.closed_readout not in ("gripper", "mean"):
@@ -68,6 +88,45 @@ class ProbeConfig:
         if not 0.0 <= self.finger_pair_fraction < 1.0 - self.displaced_fraction:
             raise ValueError(f"finger_pair_fraction must be in [0, 1 - displaced_fraction), got "
                              f"{self.finger_pair_fraction} with displaced_fraction {self.displaced_fraction}")
+        if self.finger_crop_px is not None and (self.finger_crop_px < 8 or self.finger_crop_px % 4):
+            raise ValueError(f"finger_crop_px must be a multiple of 4 of at least 8, got {self.finger_crop_px}")
+        if not 0.0 <= self.finger_pair_fraction_of_crops + self.finger_displaced_fraction_of_crops < 1.0:
+            raise ValueError("finger_pair_fraction_of_crops + finger_displaced_fraction_of_crops must be in [0, 1), "
+                             f"got {self.finger_pair_fraction_of_crops} + {self.finger_displaced_fraction_of_crops}")
+
+
+class FingerReader(nn.Module):
+    """Open/closed from a ``crop_px`` crop around the gripper: four 3x3 convolutions at full resolution and a
+    flat head over the 1/4-resolution map, which keeps where in the crop the fingertips are (with global pooling
+    instead, one of two Can seeds never found them: docs/BENCHMARKS.md)."""
+
+    def __init__(self, crop_px: int) -> None:
+        super().__init__()
+        self.crop_px = crop_px
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 3, padding=1), nn.GELU(), nn.Conv2d(32, 32, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
+            nn.Conv2d(32, 64, 3, padding=1), nn.GELU(), nn.MaxPool2d(2), nn.Conv2d(64, 64, 3, padding=1), nn.GELU(),
+            nn.Conv2d(64, 16, 1), nn.GELU(), nn.Flatten(), nn.Linear(16 * (crop_px // 4) ** 2, 1))
+
+    def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        """crops (B, 3, crop_px, crop_px) in [0, 1] -> closed logit (B,)."""
+        return self.net(crops).squeeze(-1)
+
+
+def gripper_crops(frames: np.ndarray, points: np.ndarray, size: int, jitter_px: float = 0.0,
+                  rng: np.random.Generator | None = None) -> np.ndarray:
+    """(n, size, size, 3) crops of ``frames`` (n, H, W, 3) centred on ``points`` (n, 2) normalised (x, y), each
+    centre moved by up to ``jitter_px`` at random; zero-padded where a crop leaves the frame."""
+    side = frames.shape[1]
+    padded = np.pad(frames, ((0, 0), (size, size), (size, size), (0, 0)))
+    centres = np.asarray(points, np.float64) * side + size
+    if jitter_px:
+        centres = centres + (rng or np.random.default_rng()).uniform(-jitter_px, jitter_px, centres.shape)
+    corners = np.clip(np.round(centres - size / 2).astype(int), 0, side + size)
+    out = np.empty((len(frames), size, size, 3), np.uint8)
+    for i, (x0, y0) in enumerate(corners):
+        out[i] = padded[i, y0:y0 + size, x0:x0 + size]
+    return out
 
 
 class TaskStateProbe(nn.Module):
@@ -84,6 +143,7 @@ class TaskStateProbe(nn.Module):
         )
         self.heatmaps = nn.Conv2d(2 * c, 2, 1)
         self.closed = nn.Linear(2 * c, 1)
+        self.fingers = FingerReader(cfg.finger_crop_px) if cfg.finger_crop_px else None
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """images (B, 3, H, W) in [0, 1] -> points (B, 2, 2) normalised (x, y), closed logit (B,)."""
@@ -158,13 +218,18 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
                 progress: bool = True, log=None,
                 displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                 finger_pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                settled: np.ndarray | None = None,
                 ) -> tuple[TaskStateProbe, list[float]]:
     """Train on real frames (images (N, H, W, 3) uint8, points (N, 2, 2) normalised, closed (N,) 0/1) and,
     given ``displaced`` (the same three for counterfactual frames), on those for ``cfg.displaced_fraction``
     of each batch; given ``finger_pairs`` (the same three, pairs in adjacent rows: ``sim.finger_swaps``), on
     whole pairs for ``cfg.finger_pair_fraction`` of it. A NaN in a ``closed`` array leaves that frame out of
     the open/closed loss only: e.g. the frames after a gripper command switch while the fingers still move,
-    where the commanded state is not what the frame shows."""
+    where the commanded state is not what the frame shows.
+
+    With ``cfg.finger_crop_px`` the finger reader is trained next (``train_finger_reader``) on the real frames
+    marked in ``settled`` (N,) bool (those whose fingers show their label; all where None), the pairs and the
+    displaced frames. The losses returned are the keypoint-and-context phase's."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = TaskStateProbe(cfg)
@@ -208,32 +273,109 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
         losses.append(loss.item())
         if log and (step + 1) % 250 == 0:
             log(f"probe step {step + 1}/{cfg.steps}: loss {np.mean(losses[-250:]):.3f}")
+    if model.fingers is not None:
+        keep = np.ones(len(images), bool) if settled is None else np.asarray(settled, bool) & ~np.isnan(closed)
+        train_finger_reader(model.fingers, cfg, (images[keep], points[keep, 0], closed[keep]),
+                            finger_pairs=None if finger_pairs is None else
+                            (finger_pairs[0], finger_pairs[1][:, 0], finger_pairs[2]),
+                            displaced=None if displaced is None else (displaced[0], displaced[1][:, 0], displaced[2]),
+                            progress=progress, log=log)
     return model.eval(), losses
+
+
+def train_finger_reader(reader: FingerReader, cfg: ProbeConfig, real: tuple[np.ndarray, np.ndarray, np.ndarray],
+                        finger_pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                        displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                        progress: bool = True, log=None) -> list[float]:
+    """Train ``reader`` in place on crops around the true gripper point (jittered by ``cfg.finger_jitter_px``) of
+    three sources, each (frames (n, H, W, 3) uint8, gripper points (n, 2) normalised, closed (n,) 0/1): real frames
+    whose fingers show their label, finger-swapped pairs (adjacent rows; ``cfg.finger_pair_fraction_of_crops`` of
+    each batch) and displaced-arm frames (``cfg.finger_displaced_fraction_of_crops``). Returns the losses."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    opt = torch.optim.AdamW(reader.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.finger_steps)
+    batch = cfg.finger_batch_size
+    n_pairs = round(batch * cfg.finger_pair_fraction_of_crops / 2) if finger_pairs is not None and len(
+        finger_pairs[0]) else 0
+    if n_pairs and len(finger_pairs[0]) % 2:
+        raise ValueError(f"finger_pairs: {len(finger_pairs[0])} frames, not whole pairs")
+    n_displaced = round(batch * cfg.finger_displaced_fraction_of_crops) if displaced is not None and len(
+        displaced[0]) else 0
+    n_real = batch - 2 * n_pairs - n_displaced if len(real[0]) else 0
+    if n_real + 2 * n_pairs + n_displaced == 0:
+        raise ValueError("train_finger_reader: no frames to train on")
+    losses = []
+    reader.train()
+    for step in tqdm(range(cfg.finger_steps), desc="finger reader", disable=not progress):
+        parts = [(real, rng.integers(0, len(real[0]), n_real))]
+        if n_pairs:
+            first = 2 * rng.integers(0, len(finger_pairs[0]) // 2, n_pairs)
+            parts.append((finger_pairs, np.stack([first, first + 1], 1).ravel()))
+        if n_displaced:
+            parts.append((displaced, rng.integers(0, len(displaced[0]), n_displaced)))
+        frames = np.concatenate([src[0][i] for src, i in parts])
+        centres = np.concatenate([src[1][i] for src, i in parts])
+        closed = np.concatenate([src[2][i] for src, i in parts]).astype(np.float32)
+        x = torch.from_numpy(gripper_crops(frames, centres, reader.crop_px, cfg.finger_jitter_px, rng))
+        x = x.permute(0, 3, 1, 2).float() / 255.0
+        x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)  # the probe's brightness jitter
+        loss = F.binary_cross_entropy_with_logits(reader(x), torch.from_numpy(closed))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+        if log and (step + 1) % 500 == 0:
+            log(f"finger reader step {step + 1}/{cfg.finger_steps}: loss {np.mean(losses[-500:]):.3f}")
+    reader.eval()
+    return losses
 
 
 @torch.no_grad()
 def read_task_state(model: TaskStateProbe, images: np.ndarray, batch: int = 64) -> dict[str, np.ndarray]:
-    pts, closed = [], []
+    """``points`` (N, 2, 2) normalised gripper and object, ``closed`` (N,) bool: what the fingers show where the
+    probe has a finger reader (read from a crop at its own gripper point), else the context logit's reading;
+    ``closed_context`` (N,) bool: the context logit's reading."""
+    fingers = getattr(model, "fingers", None)  # any module returning (points, logit) reads as a probe
+    pts, closed, context = [], [], []
     for i in range(0, len(images), batch):
-        x = torch.from_numpy(np.ascontiguousarray(images[i:i + batch])).permute(0, 3, 1, 2).float() / 255.0
-        p, logit = model(x)
+        chunk = np.ascontiguousarray(images[i:i + batch])
+        p, logit = model(torch.from_numpy(chunk).permute(0, 3, 1, 2).float() / 255.0)
         pts.append(p.numpy())
-        closed.append((logit > 0).numpy())
-    return {"points": np.concatenate(pts), "closed": np.concatenate(closed)}
+        context.append((logit > 0).numpy())
+        if fingers is not None:
+            if chunk.shape[1] != model.cfg.image_size:  # the crop side is in pixels of an image_size frame
+                chunk = np.stack([cv2.resize(f, (model.cfg.image_size,) * 2, interpolation=cv2.INTER_AREA)
+                                  for f in chunk])
+            crops = torch.from_numpy(gripper_crops(chunk, p[:, 0].numpy(), fingers.crop_px))
+            closed.append((fingers(crops.permute(0, 3, 1, 2).float() / 255.0) > 0).numpy())
+    context = np.concatenate(context)
+    return {"points": np.concatenate(pts), "closed": np.concatenate(closed) if closed else context,
+            "closed_context": context}
 
 
 def task_state_error(model: TaskStateProbe, images: np.ndarray, true_points: np.ndarray, true_closed: np.ndarray,
-                     image_size: int) -> dict[str, float]:
-    """Pixel errors of gripper and object positions read from ``images`` against the truth, and
-    gripper open/closed agreement."""
+                     image_size: int, settled: np.ndarray | None = None) -> dict[str, float]:
+    """Pixel errors of gripper and object positions read from ``images`` against the truth, and gripper
+    open/closed agreement: of ``closed`` (the finger reader where there is one) and of the context logit; with
+    ``settled`` (N,) bool (frames whose fingers show their label), both also on those frames only."""
     read = read_task_state(model, images)
     err = np.linalg.norm((read["points"] - true_points) * image_size, axis=-1)  # (N, 2) px
-    return {
+    truth = np.asarray(true_closed) > 0.5
+    out = {
         "gripper_px": float(err[:, 0].mean()),
         "object_px": float(err[:, 1].mean()),
         "task_state_error": float(err.mean()),
-        "gripper_state_agreement": float((read["closed"] == (true_closed > 0.5)).mean()),
+        "gripper_state_agreement": float((read["closed"] == truth).mean()),
+        "context_state_agreement": float((read["closed_context"] == truth).mean()),
     }
+    if settled is not None and np.any(settled):
+        settled = np.asarray(settled, bool)
+        out["settled_frames"] = int(settled.sum())
+        out["gripper_state_agreement_settled"] = float((read["closed"][settled] == truth[settled]).mean())
+        out["context_state_agreement_settled"] = float((read["closed_context"][settled] == truth[settled]).mean())
+    return out
 
 
 def save_probe(model: TaskStateProbe, directory: Path) -> None:
@@ -272,7 +414,9 @@ def load_probe(directory: Path) -> TaskStateProbe | None:
     if probe_unavailable_reason(directory) is not None:
         return None
 
-    cfg = ProbeConfig(**{"closed_readout": "mean", **json.loads((Path(directory) / "probe_config.json").read_text())})
+    # fields absent from an older probe's config take the values it was trained with
+    saved = json.loads((Path(directory) / "probe_config.json").read_text())
+    cfg = ProbeConfig(**{"closed_readout": "mean", "finger_crop_px": None, **saved})
     model = TaskStateProbe(cfg)
     model.load_state_dict(load_file(str(Path(directory) / "probe.safetensors")))
     return model.eval()

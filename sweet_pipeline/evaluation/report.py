@@ -273,7 +273,10 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                      "displacement (1 follows, 0 ignores). Colour: the cue drawn with the other end state; the "
                      "probe's own agreement on the true keyframes says whether that column can be read; its "
                      "open/closed agreement on all real held-out frames (labelled from the gripper command) beside "
-                     "it, and its gripper error on displaced-arm frames it never trained on (counterfactual "
+                     "it, on those whose fingers show the command (settled: for ~6-8 frames after a switch they are "
+                     "still moving), and that of its context readout (from the arm's pose, not the fingers; "
+                     "open/closed is read by the finger reader, a crop around the gripper), and its gripper error "
+                     "on displaced-arm frames it never trained on (counterfactual "
                      "exemplars of held-back episodes): the resolution of the cue-following column. Object once: in "
                      "the held-out episodes' successive plans, keyframes where the object has "
                      "moved and is not found left at its start (template match) while the probe reads it nearer "
@@ -282,7 +285,7 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
         rows = []
         for r in c.controllability:
             if not r.get("available"):
-                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 13 + [_source(r.get("source"))])
+                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 15 + [_source(r.get("source"))])
                 continue
             rows.append([_fmt(r["task"]), _fmt(r["displaced_cues"]), _fmt(r["cue_following_px"], 1),
                          _fmt(r["language_only_px"], 1), _fmt(r["nearest_px"], 1), _fmt(r["shift_response"], 2),
@@ -290,12 +293,15 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                          _fmt(r["probe_agreement_on_true_keyframes"], 2),
                          _fmt(r.get("probe_gripper_px_on_real_frames"), 1),
                          _fmt(r.get("probe_state_agreement_on_real_frames"), 2),
+                         _fmt(r.get("probe_state_agreement_on_settled_real_frames"), 2),
+                         _fmt(r.get("probe_context_state_agreement_on_real_frames"), 2),
                          _fmt(r.get("probe_gripper_px_on_displaced_frames"), 1),
                          *_presence_cells(r.get("plan_objects", {}).get("heldout")), _source(r.get("source"))])
         parts.append(_table(["task", "moved cues", "cue following (px)", "language only (px)",
                              "nearest keyframe (px)", "shift response", "gripper px, true cue",
                              "colour agreement (other colour)", "probe on true keyframes (colour)",
                              "probe gripper px (real frames)", "probe open/closed (real frames)",
+                             "probe open/closed (settled real frames)", "probe context readout (real frames)",
                              "probe gripper px (displaced arms)",
                              "object once (held-out plans)", "duplicated", "once on true keyframes", "from"], rows,
                             "controllability"))
