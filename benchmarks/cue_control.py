@@ -128,7 +128,8 @@ def _print(label: str, planner, seed: int, rows: dict) -> None:
     for task, r in rows.items():
         print(f"| {task} | {r['cue_following_px']:.1f} (median {r['cue_following_median_px']:.1f}) | "
               f"{r['language_only_px']:.1f} | {r['nearest_px']:.1f} | {r['shift_response']:.2f} | "
-              f"{r['true_cue_gripper_px']:.1f} | {r['colour_agreement_flipped']:.2f} / "
+              f"{r['true_cue_gripper_px']:.1f} | {r['colour_agreement_flipped']:.2f} "
+              f"(retrieved {_fmt(r.get('colour_agreement_flipped_retrieved_keyframe'))}) / "
               f"{r['colour_agreement_true_cue']:.2f} | {r['probe_agreement_on_true_keyframes']:.2f} | "
               f"{r['probe_gripper_px_on_real_frames']:.1f} | {_fmt(r.get('probe_state_agreement_on_real_frames'))} "
               f"({_fmt(r.get('probe_state_agreement_on_settled_real_frames'))} / "

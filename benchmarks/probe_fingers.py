@@ -5,12 +5,14 @@ the context instead of the fingers makes the colour row meaningless. This trains
 ``task_state_probe`` asset does (real training frames plus the task's counterfactual exemplars) on a
 materialised store, once without and once with finger-swapped pairs (``sweet_pipeline.sim.finger_swaps``:
 a training frame and the same simulator state with the fingers set to the other end), and scores each
-on four sets: real held-out frames; those of them whose fingers show the commanded state (settled: the
+on five sets: real held-out frames; those of them whose fingers show the commanded state (settled: the
 label is the command, and for ~6-8 frames after each switch the fingers are still moving); the
-counterfactual frames the asset holds back; and finger-swapped pairs of held-out frames, where nothing but
-the fingers tells open from closed (0.5 = chance).
+counterfactual frames the asset holds back; finger-swapped pairs of held-out frames, where nothing but
+the fingers tells open from closed (0.5 = chance); and the held-out transitions' true end keyframes, what
+an edit's colour is compared with. Open/closed is the finger reader's (probe-8, ``--finger-crop-px``),
+the context logit's beside it.
 
-    SWEET_HOME=/tmp/s30/store python -m benchmarks.probe_fingers [--tasks can] [--pairs-per-episode 32]
+    SWEET_HOME=.sweet python -m benchmarks.probe_fingers --tasks can,square --arms with
 
 It renders (MUJOCO_GL=egl or osmesa): ~25 ms a swapped frame at 128 px. One training seed a run.
 """
@@ -21,6 +23,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -57,6 +60,13 @@ def main(argv: list[str] | None = None) -> int:
                    "the asset), or only on frames whose fingers show it, the rest teaching positions only "
                    "(default command)")
     p.add_argument("--seed", type=int, default=0, help="probe training seed (default 0)")
+    p.add_argument("--finger-crop-px", type=int, default=32,
+                   help="crop side of the probe's finger reader, as probe_finger_crop_px (default 32, the asset's "
+                   "probe-8); 0 = none, open/closed from the context logit (probe-7)")
+    p.add_argument("--finger-jitter-px", type=float, default=2.0,
+                   help="jitter of the finger reader's crop centre in training, pixels (default 2)")
+    p.add_argument("--finger-steps", type=int, default=3000,
+                   help="finger reader training steps, as probe_finger_steps (default 3000)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = p.parse_args(argv)
@@ -64,10 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from resources import ArtifactStore
-    from resources.artifacts import (
-        counterfactual_count,
-        displaced_frames,
-    )
+    from resources.artifacts import counterfactual_count, displaced_frames, load_task_data
     from sweet_pipeline.evaluation.probe import (
         CLOSED_WIDTH,
         ProbeConfig,
@@ -75,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         probe_labels,
         task_state_error,
         train_probe,
+        transition_truth,
     )
     from sweet_pipeline.paths import sweet_home
     from sweet_pipeline.sim.env import make_env
@@ -100,9 +108,17 @@ def main(argv: list[str] | None = None) -> int:
                     np.concatenate([lab["closed"] for lab in labels]))
 
         real, held = stack(split["train"]), stack(split["heldout"])
+        settled_train = np.concatenate([fingers_show_command(e) for e in split["train"]])
         if args.closed_labels == "settled":
-            settled_train = np.concatenate([fingers_show_command(e) for e in split["train"]])
             real = (real[0], real[1], np.where(settled_train, real[2], np.nan).astype(np.float32))
+        # the held-out transitions' end keyframes: what an edit's colour is compared with (all settled)
+        _, annotations, _ = load_task_data(store, task)
+        by_index = {e.meta["episode_index"]: e for e in split["heldout"]}
+        ends = [SimpleNamespace(episode_index=a.episode_index, start_frame=t.start_frame, end_frame=t.end_frame)
+                for a in annotations if a.episode_index in by_index for t in a.transitions]
+        truth = transition_truth(split["heldout"], ends, camera, size)
+        keyframes = (np.stack([by_index[t.episode_index].images[t.end_frame] for t in ends]), truth["end_points"],
+                     truth["end_closed"])
         # the label is the command, so a pure finger reader cannot score above the settled share on all frames
         settled = np.concatenate([fingers_show_command(e) for e in split["heldout"]])
         displaced_train = displaced_check = None
@@ -114,27 +130,33 @@ def main(argv: list[str] | None = None) -> int:
             if arm not in ("without", "with"):
                 raise SystemExit(f"--arms: {arm!r} is neither 'without' nor 'with'")
             cfg = ProbeConfig(image_size=size, input_size=args.input_size, steps=args.steps, seed=args.seed,
-                              finger_pair_fraction=args.pair_fraction if arm == "with" else 0.0)
+                              finger_pair_fraction=args.pair_fraction if arm == "with" else 0.0,
+                              finger_crop_px=args.finger_crop_px or None, finger_steps=args.finger_steps,
+                              finger_jitter_px=args.finger_jitter_px)
             t0 = time.perf_counter()
             model, _ = train_probe(*real, cfg, progress=True, displaced=displaced_train,
                                    finger_pairs=(train_pairs["frames"], train_pairs["points"], train_pairs["closed"])
-                                   if arm == "with" else None)
+                                   if arm == "with" else None, settled=settled_train)
             row = {"train_s": time.perf_counter() - t0, "render_s": render_s, "input_size": args.input_size,
+                   "finger_crop_px": args.finger_crop_px, "finger_jitter_px": args.finger_jitter_px,
                    "closed_labels": args.closed_labels, "seed": args.seed, "steps": args.steps,
                    "pairs_train_frames": len(train_pairs["frames"]), "pairs_heldout_frames": len(held_pairs["frames"]),
                    "real_heldout": task_state_error(model, *held, size),
                    "settled_heldout": {**task_state_error(model, *(a[settled] for a in held), size),
                                        "frames": int(settled.sum()), "share": float(settled.mean())},
                    "pairs_heldout": task_state_error(model, held_pairs["frames"], held_pairs["points"],
-                                                     held_pairs["closed"], size)}
+                                                     held_pairs["closed"], size),
+                   "true_keyframes": {**task_state_error(model, *keyframes, size), "frames": len(ends)}}
             if displaced_check is not None:
                 row["displaced_heldback"] = {**task_state_error(model, *displaced_check, size),
                                              "frames": len(displaced_check[0])}
             rows[f"{task}/{arm}"] = row
             print(f"{task:7s} {arm:7s} pairs | " + " | ".join(
                 f"{name}: gripper {row[name]['gripper_px']:.2f} px, "
-                f"open/closed {row[name]['gripper_state_agreement']:.3f}"
-                for name in ("real_heldout", "settled_heldout", "displaced_heldback", "pairs_heldout") if name in row)
+                f"open/closed {row[name]['gripper_state_agreement']:.3f} "
+                f"(context {row[name]['context_state_agreement']:.3f})"
+                for name in ("real_heldout", "settled_heldout", "displaced_heldback", "pairs_heldout",
+                             "true_keyframes") if name in row)
                 + f" | {row['train_s']:.0f} s")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

@@ -201,9 +201,9 @@ def _gripper_frames(rng: np.random.Generator, n: int, mark: str) -> tuple[np.nda
 
 def test_the_finger_reader_reads_the_fingers_at_the_gripper_and_learns_from_settled_frames_only(tmp_path):
     """Closed = a small white mark under the gripper. Training frames with the mark but labelled open (as the
-    frames after a command switch while the fingers still move), and outnumbering the closed ones, are marked unsettled and must not teach the
-    reader; a mark away from the gripper is not the fingers. The reader survives saving, and a probe saved
-    without one loads without one."""
+    frames after a command switch while the fingers still move), outnumbering the closed ones, are marked
+    unsettled and must not teach the reader; a mark away from the gripper is not the fingers. The reader
+    survives saving, and a probe saved without one loads without one."""
     rng = np.random.default_rng(0)
     closed_frames, closed_points = _gripper_frames(rng, 120, "fingers")
     open_frames, open_points = _gripper_frames(rng, 120, "none")

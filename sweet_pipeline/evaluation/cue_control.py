@@ -15,7 +15,9 @@ reads the gripper position from the edit. Rows:
   it ignores it);
 - ``colour``: the cue drawn with the other gripper colour (open <-> closed at the end), and whether the
   probe's open/closed reading of the edit matches the colour. The probe's own agreement on the true
-  keyframes is reported beside it, since a probe that cannot read the gripper makes the row meaningless.
+  keyframes is reported beside it, since a probe that cannot read the gripper makes the row meaningless;
+  for a planner that retrieves by the cue, the same agreement of the keyframe it retrieves for the other
+  colour, before the edit, says whether a miss is the bank's or the edit's.
 
 All distances are in pixels of the held-out frames' side. The probe's own gripper error on real frames
 (its ``heldout_real_frames.json``) is the resolution of every distance here.
@@ -140,13 +142,17 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
         return np.linalg.norm(points - targets, axis=-1)
 
     # a planner that retrieves by the cue: how far its retrieved keyframe alone (before the edit) is
-    retrieved_px, retrieved = None, None
+    retrieved_px, retrieved, closed_retrieved_flipped = None, None, None
     radius = getattr(planner, "cue_retrieval_radius", 0.0)
     if radius and getattr(planner, "retrieval_strength", 0.0):
         retrieved = planner.exemplars.nearest(held_out.sources[idx], [held_out.prompts[i] for i in idx],
                                               cue_end_points=[m.cue.end_point for m in moved], cue_radius=radius,
                                               cue_end_closed=[ends_closed(m.cue.gripper_transition) for m in moved])
         retrieved_px = float(dist(_gripper_px(probe, retrieved)[0]).mean())
+        # the other colour: does the retrieved keyframe alone show it (the bank), before the edit (the LoRA)?
+        _, closed_retrieved_flipped = _gripper_px(probe, planner.exemplars.nearest(
+            held_out.sources, held_out.prompts, cue_end_points=[c.end_point for c in flipped_cues],
+            cue_radius=radius, cue_end_closed=[ends_closed(c.gripper_transition) for c in flipped_cues]))
 
     shift = grip_moved - grip_true_cue[idx]
     response = (shift * displacement).sum(-1) / np.maximum((displacement ** 2).sum(-1), 1e-9)
@@ -170,6 +176,8 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
         "shift_response": float(response.mean()),
         "true_cue_gripper_px": float(np.linalg.norm(grip_true_cue - true_ends, axis=-1).mean()),
         "colour_agreement_flipped": float((closed_flipped == wanted_closed).mean()),
+        "colour_agreement_flipped_retrieved_keyframe": None if closed_retrieved_flipped is None else
+        float((closed_retrieved_flipped == wanted_closed).mean()),
         "colour_agreement_true_cue": float((closed_true_cue == true_closed).mean()),
         "probe_agreement_on_true_keyframes": float((closed_truth_read == true_closed).mean()),
         "by_offset_px": by_offset,

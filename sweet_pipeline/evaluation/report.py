@@ -270,7 +270,8 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                      "where the same subtask's training keyframes end; the task-state probe reads the gripper from "
                      "each edit. Distances in px from the moved end point; language only and the nearest training "
                      "keyframe ignore the cue by construction. Shift response: plan displacement per px of cue "
-                     "displacement (1 follows, 0 ignores). Colour: the cue drawn with the other end state; the "
+                     "displacement (1 follows, 0 ignores). Colour: the cue drawn with the other end state (and the "
+                     "keyframe the planner retrieves for it, before the edit: a miss there is the bank's); the "
                      "probe's own agreement on the true keyframes says whether that column can be read; its "
                      "open/closed agreement on all real held-out frames (labelled from the gripper command) beside "
                      "it, on those whose fingers show the command (settled: for ~6-8 frames after a switch they are "
@@ -285,11 +286,12 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
         rows = []
         for r in c.controllability:
             if not r.get("available"):
-                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 15 + [_source(r.get("source"))])
+                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 16 + [_source(r.get("source"))])
                 continue
             rows.append([_fmt(r["task"]), _fmt(r["displaced_cues"]), _fmt(r["cue_following_px"], 1),
                          _fmt(r["language_only_px"], 1), _fmt(r["nearest_px"], 1), _fmt(r["shift_response"], 2),
                          _fmt(r["true_cue_gripper_px"], 1), _fmt(r["colour_agreement_flipped"], 2),
+                         _fmt(r.get("colour_agreement_flipped_retrieved_keyframe"), 2),
                          _fmt(r["probe_agreement_on_true_keyframes"], 2),
                          _fmt(r.get("probe_gripper_px_on_real_frames"), 1),
                          _fmt(r.get("probe_state_agreement_on_real_frames"), 2),
@@ -299,7 +301,8 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                          *_presence_cells(r.get("plan_objects", {}).get("heldout")), _source(r.get("source"))])
         parts.append(_table(["task", "moved cues", "cue following (px)", "language only (px)",
                              "nearest keyframe (px)", "shift response", "gripper px, true cue",
-                             "colour agreement (other colour)", "probe on true keyframes (colour)",
+                             "colour agreement (other colour)", "retrieved keyframe alone (other colour)",
+                             "probe on true keyframes (colour)",
                              "probe gripper px (real frames)", "probe open/closed (real frames)",
                              "probe open/closed (settled real frames)", "probe context readout (real frames)",
                              "probe gripper px (displaced arms)",
