@@ -264,13 +264,20 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     # cue-aware retrieval, like the strength, changes no weight and travels with the LoRA
     radius = sweet_config.planner_cue_retrieval_px / sweet_config.planner_image_size if bank is not None else 0.0
 
+    # the kept gripper window, like the radius, changes no weight and travels with the LoRA
+    keep_px = sweet_config.planner_keep_gripper_px if radius else 0.0
+    if sweet_config.planner_keep_gripper_px and not radius:
+        raise ValueError(f"planner_keep_gripper_px = {sweet_config.planner_keep_gripper_px} keeps the keyframe "
+                         "retrieved by the cue; it needs planner_cue_retrieval_px > 0 and a backend with retrieval")
+
     def save(directory) -> None:
-        backend.save_lora(directory, bank, strength, radius)
+        backend.save_lora(directory, bank, strength, radius, keep_px)
 
     return training_result(context, store, LORA, None, {**inputs, **bank_inputs}, summary, save,
                            backend.parameter_counts(),
                            extra_metadata={"backend": backend.name, "retrieval_strength": strength,
                                            "cue_retrieval_px": sweet_config.planner_cue_retrieval_px,
+                                           "keep_gripper_px": keep_px,
                                            **({"exemplars": len(bank)} if bank is not None else {})})
 
 

@@ -46,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lora", default=None, help="a planner LoRA directory to score instead of the store's "
                         "planner_lora (e.g. benchmarks.planner_lora_steps' <out>/lora-<step>), on the store's base "
                         "editor, held-out transitions and probe")
+    parser.add_argument("--keep-gripper-px", default=None, help="comma-separated windows (px) in which the edit keeps "
+                        "the keyframe retrieved for the cue around its end (planner_keep_gripper_px; 0 = off), each "
+                        "scored on the stored LoRA instead of its own setting (default: the stored setting)")
     parser.add_argument("--seed", type=int, default=0, help="sampling seed of the edits (default 0)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -82,6 +85,11 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("--retrieval-strengths must lie in (0, 1)")
         planners = {f"cue radius {r:g} px, strength {s:g}": stored.with_cue_retrieval(r / stored.image_size, bank, s)
                     for r in (float(x) for x in args.cue_radius_px.split(",")) for s in strengths}
+    if args.keep_gripper_px:
+        if not hasattr(stored, "with_kept_gripper"):
+            raise SystemExit(f"{stored.name}: no retrieved keyframe to keep")
+        planners = {f"{label}, kept gripper {px:g} px": planner.with_kept_gripper(px) for label, planner in
+                    planners.items() for px in (float(x) for x in args.keep_gripper_px.split(","))}
     results, strips = {}, []
     for label, planner in planners.items():
         results[label] = _run(args, store, planner, offsets)

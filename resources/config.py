@@ -143,6 +143,13 @@ class SweetConfig(ConfigurableResource):
                                               "other-episode keyframe retrieval would pick (cue-aware at "
                                               "planner_cue_retrieval_px) noised below the retrieval strength; 0 = "
                                               "every sample from its own noised target (docs/BENCHMARKS.md)")
+    planner_keep_gripper_px: float = Field(ge=0, le=512, default=0.0, description="kontext-tiny with cue-aware "
+                                           "retrieval: keep the retrieved keyframe's pixels in a square this wide "
+                                           "(px at planner_image_size) around the cue's end point, feathered, "
+                                           "because the edit puts the fingers back in the state the subtask's text "
+                                           "usually ends in while the keyframe retrieved for the cue's colour shows "
+                                           "that colour; changes no weight, travels with the LoRA; 0 = off "
+                                           "(docs/BENCHMARKS.md, thirty-second session)")
     probe_steps: int = Field(ge=1, default=1200, description="task-state probe training steps (batch 32)")
     probe_finger_pairs: int = Field(ge=0, default=512, description="training frames of a task, spread over its "
                                     "training episodes, the task-state probe also sees re-rendered with the fingers "
@@ -319,7 +326,7 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
                      "planner_seed"),
     "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",
                      "planner_seed", "planner_retrieval_strength", "planner_cue_retrieval_px",
-                     "planner_retrieval_fraction", "planner_lora_options"),
+                     "planner_retrieval_fraction", "planner_lora_options", "planner_keep_gripper_px"),
     "video_baseline_model": ("device", "video_backend", "video_options", "planner_image_size",
                              "planner_inference_steps", "video_clip_frames", "arrow_dropout", "video_max_steps",
                              "video_batch_size", "planner_lr", "planner_seed", "video_budget_seconds"),

@@ -24,7 +24,8 @@ def gpu_backends_pipeline(pipeline, tmp_path_factory):
     weights = tmp_path_factory.mktemp("weights")
     overrides = {
         "planner_backend": "flux-kontext", "planner_retrieval_strength": 0.0,
-        "planner_cue_retrieval_px": 0.0, "planner_retrieval_fraction": 0.0, "planner_lora_options": {},
+        "planner_cue_retrieval_px": 0.0, "planner_keep_gripper_px": 0.0, "planner_retrieval_fraction": 0.0,
+        "planner_lora_options": {},
         "planner_options": {"model_path": str(save_tiny_flux_kontext(weights / "flux")), "dtype": "float32",
                             "max_sequence_length": 32},
         "video_backend": "wan2.2-ti2v", "video_clip_frames": 5, "eval_videos": 0,

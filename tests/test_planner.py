@@ -259,6 +259,45 @@ def test_retrieval_init_starts_the_flow_from_the_exemplar(tmp_path, text_encoder
     assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path, retrieval_strength=0.0).retrieval_strength == 0.0
 
 
+
+def test_the_kept_gripper_window_shows_the_retrieved_keyframe_at_the_cue_end_and_travels_with_the_lora(
+        tmp_path, text_encoder):
+    """With ``keep_retrieved_gripper_px`` the edit shows the keyframe retrieved for the cue in a square around the
+    cue's end (the cue colour's gripper state lives there), blended over its outer quarter, and is the plain edit
+    elsewhere and for a frame without a cue. The window is saved with the bank and loaded with the planner."""
+    from sweet_pipeline.planner.kontext_tiny.pipeline_kontext_tiny import keep_window, save_base
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)
+    ends = np.array([[0.25, 0.25], [0.75, 0.75]], np.float32)
+    bank = ExemplarBank(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
+                        rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8), ["a", "a"], episodes=[0, 1],
+                        end_points=ends)
+    torch.manual_seed(0)
+    model = KontextTiny(KontextTinyConfig(**TINY))
+    torch.nn.init.normal_(model.transformer.proj_out.weight, std=0.05)
+    plain = KontextTinyPlanner(model, text_encoder, exemplars=bank, retrieval_strength=0.5, cue_retrieval_radius=0.1)
+    kept = plain.with_kept_gripper(8)
+    cues = [ArrowCue((0.5, 0.5), (0.75, 0.75), "open->closed"), None]
+    a, b = plain.edit_batch(img, ["a", "a"], cues), kept.edit_batch(img, ["a", "a"], cues)
+    target = bank.targets[1]  # the exemplar ending at the cue's end
+    assert np.array_equal(b[0, 21:27, 21:27], target[21:27, 21:27])  # the inner window: the retrieved keyframe
+    assert np.array_equal(b[0, :16], a[0, :16]) and np.array_equal(b[1], a[1])  # elsewhere, and uncued: the edit
+    assert not np.array_equal(a[0, 21:27, 21:27], target[21:27, 21:27])
+    blend = keep_window(np.zeros((1, 32, 32, 3), np.uint8), np.full((1, 32, 32, 3), 200, np.uint8), [(0.5, 0.5)], 8)
+    assert blend[0, 16, 16, 0] == 200 and blend[0, 16, 27, 0] == 0 and 0 < blend[0, 16, 19, 0] < 200
+    with pytest.raises(ValueError, match="keep_retrieved_gripper_px"):
+        plain.with_kept_gripper(-1)
+    add_lora(model)
+    save_lora(model, tmp_path)
+    bank.save(tmp_path, 0.5, cue_radius=0.1, keep_gripper_px=8)
+    base_dir = tmp_path / "base"
+    base_dir.mkdir()
+    save_base(KontextTiny(KontextTinyConfig(**TINY)), base_dir)
+    assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path).keep_retrieved_gripper_px == 8
+    bank.save(tmp_path, 0.5, cue_radius=0.1)  # a bank saved without a window plans without one
+    assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path).keep_retrieved_gripper_px == 0
+
 def test_anchor_on_init_edits_the_retrieved_keyframe_and_travels_with_the_lora(tmp_path, text_encoder):
     """With ``anchor_on_init`` an untrained model's retrieval-initialised edit returns the retrieved
     keyframe (a zero change of it), where the source-anchored one returns the source; from noise both

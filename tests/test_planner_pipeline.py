@@ -34,6 +34,8 @@ def test_planner_artifacts_and_lineage(pipeline):
     # the training transitions of every task, then a task's 4 counterfactual exemplars in the other gripper state
     # and, for Can and Square, 2 displaced ones in the demonstration's own (tiny profile)
     assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2 + 3 * 4 + 2 * 2
+    # the tiny profile's kept gripper window travels with the LoRA
+    assert ExemplarBank.stored_keep_gripper_px(store.path("planner_lora", None)) == 8
     assert set(lora["inputs"]) >= {f"counterfactual_exemplars[{t}]" for t in ("lift", "can", "square")}
     for task, same in (("lift", 0), ("can", 2), ("square", 2)):
         summary = json.loads((store.path("counterfactual_exemplars", task) / "counterfactuals.json").read_text())

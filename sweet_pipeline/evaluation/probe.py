@@ -214,6 +214,15 @@ def displaced_check_mask(episode_indices: list[int] | np.ndarray) -> np.ndarray:
                     bool)
 
 
+def _optimiser_step(opt: torch.optim.Optimizer, sched, loss: torch.Tensor) -> float:
+    """One step of ``opt`` and ``sched`` on ``loss``; returns the loss."""
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    sched.step()
+    return loss.item()
+
+
 def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg: ProbeConfig,
                 progress: bool = True, log=None,
                 displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
@@ -266,15 +275,11 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
             else logit.sum() * 0.0
         loss = F.smooth_l1_loss(p * cfg.image_size, torch.from_numpy(target_points) * cfg.image_size) + \
             5.0 * closed_loss
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(loss.item())
+        losses.append(_optimiser_step(opt, sched, loss))
         if log and (step + 1) % 250 == 0:
             log(f"probe step {step + 1}/{cfg.steps}: loss {np.mean(losses[-250:]):.3f}")
     if model.fingers is not None:
-        keep = np.ones(len(images), bool) if settled is None else np.asarray(settled, bool) & ~np.isnan(closed)
+        keep = (np.ones(len(images), bool) if settled is None else np.asarray(settled, bool)) & ~np.isnan(closed)
         train_finger_reader(model.fingers, cfg, (images[keep], points[keep, 0], closed[keep]),
                             finger_pairs=None if finger_pairs is None else
                             (finger_pairs[0], finger_pairs[1][:, 0], finger_pairs[2]),
@@ -321,11 +326,7 @@ def train_finger_reader(reader: FingerReader, cfg: ProbeConfig, real: tuple[np.n
         x = x.permute(0, 3, 1, 2).float() / 255.0
         x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)  # the probe's brightness jitter
         loss = F.binary_cross_entropy_with_logits(reader(x), torch.from_numpy(closed))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(loss.item())
+        losses.append(_optimiser_step(opt, sched, loss))
         if log and (step + 1) % 500 == 0:
             log(f"finger reader step {step + 1}/{cfg.finger_steps}: loss {np.mean(losses[-500:]):.3f}")
     reader.eval()

@@ -126,8 +126,9 @@ class ExemplarBank:
             out.append(self.targets[candidates[int(np.argmin(d))]])
         return np.stack(out)
 
-    def save(self, directory: Path, strength: float, cue_radius: float = 0.0) -> None:
-        """Write the bank, the retrieval strength and the cue radius the planner was built with."""
+    def save(self, directory: Path, strength: float, cue_radius: float = 0.0, keep_gripper_px: float = 0.0) -> None:
+        """Write the bank, the retrieval strength, the cue radius and the kept gripper window (px) the planner
+        was built with."""
         from safetensors.numpy import save_file
 
         directory = Path(directory)
@@ -139,7 +140,13 @@ class ExemplarBank:
             arrays["end_closed"] = np.ascontiguousarray(self.end_closed.astype(np.uint8))
         save_file(arrays, str(directory / BANK_FILE))
         (directory / INDEX_FILE).write_text(json.dumps({"strength": strength, "cue_radius": cue_radius,
+                                                        "keep_gripper_px": keep_gripper_px,
                                                         "prompts": self.prompts}, indent=1))
+
+    @staticmethod
+    def stored_keep_gripper_px(directory: Path) -> float:
+        """The kept gripper window a bank was saved with (0 for banks saved before it existed: what they had)."""
+        return float(json.loads((Path(directory) / INDEX_FILE).read_text()).get("keep_gripper_px", 0.0))
 
     @classmethod
     def load(cls, directory: Path) -> tuple[ExemplarBank, float, float]:

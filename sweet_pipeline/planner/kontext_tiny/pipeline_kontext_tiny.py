@@ -91,7 +91,8 @@ class KontextTinyPlanner:
 
     def __init__(self, model: KontextTiny, text_encoder: MiniLMTextEncoder | None = None,
                  num_steps: int | None = None, batch_size: int = 16, exemplars: ExemplarBank | None = None,
-                 retrieval_strength: float = 0.0, cue_retrieval_radius: float = 0.0) -> None:
+                 retrieval_strength: float = 0.0, cue_retrieval_radius: float = 0.0,
+                 keep_retrieved_gripper_px: float = 0.0) -> None:
         if not 0.0 <= retrieval_strength < 1.0:
             raise ValueError(f"retrieval_strength must be in [0, 1) (0 = no retrieval), got {retrieval_strength}")
         if retrieval_strength and exemplars is None:
@@ -109,6 +110,12 @@ class KontextTinyPlanner:
             raise ValueError("cue-aware retrieval needs an exemplar bank with end points (re-materialise "
                              "planner_lora)")
         self.cue_retrieval_radius = cue_retrieval_radius
+        if keep_retrieved_gripper_px < 0:
+            raise ValueError(f"keep_retrieved_gripper_px must be >= 0 (0 = off), got {keep_retrieved_gripper_px}")
+        # the retrieved keyframe shows the cue colour's gripper state where the edit tends to put the fingers
+        # back (docs/BENCHMARKS.md, thirty-second session): keep its pixels in a window this wide (px) around
+        # the cue's end point, feathered at the edge; 0 = the edit everywhere
+        self.keep_retrieved_gripper_px = keep_retrieved_gripper_px
 
     @classmethod
     def from_pretrained(cls, base_dir: Path, lora_dir: Path | None = None,
@@ -117,13 +124,15 @@ class KontextTinyPlanner:
         """Base weights, optionally the LoRA, and the LoRA directory's exemplar bank when it has one
         (with the strength stored beside it unless ``retrieval_strength`` overrides it)."""
         model = load_base(base_dir)
-        exemplars, stored_strength, stored_radius = None, 0.0, 0.0
+        exemplars, stored_strength, stored_radius, stored_keep = None, 0.0, 0.0, 0.0
         if lora_dir is not None:
             load_lora(model, lora_dir)
             if ExemplarBank.present(lora_dir):
                 exemplars, stored_strength, stored_radius = ExemplarBank.load(lora_dir)
+                stored_keep = ExemplarBank.stored_keep_gripper_px(lora_dir)
         strength = stored_strength if retrieval_strength is None else retrieval_strength
         radius = stored_radius if cue_retrieval_radius is None else cue_retrieval_radius
+        kwargs.setdefault("keep_retrieved_gripper_px", stored_keep)
         return cls(model, exemplars=exemplars, retrieval_strength=strength, cue_retrieval_radius=radius, **kwargs)
 
     @property
@@ -143,7 +152,13 @@ class KontextTinyPlanner:
         return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size,
                                   exemplars=exemplars or self.exemplars,
                                   retrieval_strength=self.retrieval_strength if strength is None else strength,
-                                  cue_retrieval_radius=radius)
+                                  cue_retrieval_radius=radius, keep_retrieved_gripper_px=self.keep_retrieved_gripper_px)
+
+    def with_kept_gripper(self, side_px: float) -> KontextTinyPlanner:
+        """The same planner keeping the retrieved keyframe in a ``side_px`` window around the cue's end (0 = off)."""
+        return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size,
+                                  exemplars=self.exemplars, retrieval_strength=self.retrieval_strength,
+                                  cue_retrieval_radius=self.cue_retrieval_radius, keep_retrieved_gripper_px=side_px)
 
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                    seed: int = 0, exclude_episodes: list[int | None] | None = None) -> np.ndarray:
@@ -170,4 +185,25 @@ class KontextTinyPlanner:
                                       num_steps=self.num_steps, seed=seed + i, init=init,
                                       strength=self.retrieval_strength or 1.0)
             out.append(from_model_space(x))
-        return np.concatenate(out)
+        edits = np.concatenate(out)
+        if retrieved is not None and self.keep_retrieved_gripper_px:
+            edits = keep_window(edits, retrieved, [None if a is None else a.end_point for a in arrows],
+                                self.keep_retrieved_gripper_px)
+        return edits
+
+
+def keep_window(edits: np.ndarray, kept: np.ndarray, centres: list[tuple[float, float] | None],
+                side_px: float) -> np.ndarray:
+    """``edits`` (N, S, S, 3) uint8 with ``kept``'s pixels in a ``side_px`` square around each centre
+    (normalised (x, y); None = leave that edit), blended linearly over its outer quarter."""
+    size = edits.shape[1]
+    ys, xs = np.mgrid[0:size, 0:size] + 0.5
+    out = edits.copy()
+    half = side_px / 2
+    for i, centre in enumerate(centres):
+        if centre is None:
+            continue
+        d = np.maximum(np.abs(xs - centre[0] * size), np.abs(ys - centre[1] * size))
+        w = np.clip((half - d) / max(half / 4, 1e-6), 0.0, 1.0)[..., None]
+        out[i] = np.round(w * kept[i] + (1 - w) * edits[i]).astype(np.uint8)
+    return out
