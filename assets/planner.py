@@ -229,6 +229,10 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
         raise ValueError(f"planner_retrieval_strength = {strength}, planner_cue_retrieval_px = "
                          f"{sweet_config.planner_cue_retrieval_px}: backend {backend.name} has no retrieval-"
                          "initialised editing; set both to 0")
+    keep_px = sweet_config.planner_keep_gripper_px
+    if keep_px and not (backend.supports_retrieval and sweet_config.planner_cue_retrieval_px):
+        raise ValueError(f"planner_keep_gripper_px = {keep_px} keeps the keyframe retrieved by the cue; it needs "
+                         "planner_cue_retrieval_px > 0 and a backend with retrieval")
     inputs = {BASE: store.data_version(BASE, None), **all_task_inputs(store, [ARROWS])}
     # the counterfactual exemplars join the bank only (no weight depends on them), so they are the artifact's
     # inputs but not its training run's: new ones re-save the finished run with the new bank
@@ -264,12 +268,7 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
     # cue-aware retrieval, like the strength, changes no weight and travels with the LoRA
     radius = sweet_config.planner_cue_retrieval_px / sweet_config.planner_image_size if bank is not None else 0.0
 
-    # the kept gripper window, like the radius, changes no weight and travels with the LoRA
-    keep_px = sweet_config.planner_keep_gripper_px if radius else 0.0
-    if sweet_config.planner_keep_gripper_px and not radius:
-        raise ValueError(f"planner_keep_gripper_px = {sweet_config.planner_keep_gripper_px} keeps the keyframe "
-                         "retrieved by the cue; it needs planner_cue_retrieval_px > 0 and a backend with retrieval")
-
+    # the kept gripper window (checked above), like the radius, changes no weight and travels with the LoRA
     def save(directory) -> None:
         backend.save_lora(directory, bank, strength, radius, keep_px)
 

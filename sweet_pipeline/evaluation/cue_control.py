@@ -145,14 +145,11 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
     retrieved_px, retrieved, closed_retrieved_flipped = None, None, None
     radius = getattr(planner, "cue_retrieval_radius", 0.0)
     if radius and getattr(planner, "retrieval_strength", 0.0):
-        retrieved = planner.exemplars.nearest(held_out.sources[idx], [held_out.prompts[i] for i in idx],
-                                              cue_end_points=[m.cue.end_point for m in moved], cue_radius=radius,
-                                              cue_end_closed=[ends_closed(m.cue.gripper_transition) for m in moved])
+        retrieved = planner.retrieve(held_out.sources[idx], [held_out.prompts[i] for i in idx], [m.cue for m in moved])
         retrieved_px = float(dist(_gripper_px(probe, retrieved)[0]).mean())
         # the other colour: does the retrieved keyframe alone show it (the bank), before the edit (the LoRA)?
-        _, closed_retrieved_flipped = _gripper_px(probe, planner.exemplars.nearest(
-            held_out.sources, held_out.prompts, cue_end_points=[c.end_point for c in flipped_cues],
-            cue_radius=radius, cue_end_closed=[ends_closed(c.gripper_transition) for c in flipped_cues]))
+        _, closed_retrieved_flipped = _gripper_px(probe, planner.retrieve(held_out.sources, held_out.prompts,
+                                                                          flipped_cues))
 
     shift = grip_moved - grip_true_cue[idx]
     response = (shift * displacement).sum(-1) / np.maximum((displacement ** 2).sum(-1), 1e-9)

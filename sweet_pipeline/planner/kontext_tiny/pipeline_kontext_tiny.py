@@ -140,25 +140,40 @@ class KontextTinyPlanner:
         """Side the editor works at; frames must be resized to it."""
         return self.model.config.image_size
 
+    def _with(self, **changes) -> KontextTinyPlanner:
+        """The same editor with some of its retrieval settings changed."""
+        settings = dict(exemplars=self.exemplars, retrieval_strength=self.retrieval_strength,
+                        cue_retrieval_radius=self.cue_retrieval_radius,
+                        keep_retrieved_gripper_px=self.keep_retrieved_gripper_px)
+        return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size,
+                                  **{**settings, **changes})
+
     def without_retrieval(self) -> KontextTinyPlanner:
         """The same editor sampling every edit from pure noise (the paper's; the retrieval ablation)."""
-        return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size)
+        return self._with(exemplars=None, retrieval_strength=0.0, cue_retrieval_radius=0.0,
+                          keep_retrieved_gripper_px=0.0)
 
     def with_cue_retrieval(self, radius: float, exemplars: ExemplarBank | None = None,
                            strength: float | None = None) -> KontextTinyPlanner:
         """The same editor with cue-aware retrieval at ``radius`` (normalised; 0 = by the frame only), over
         ``exemplars`` (default: its own bank), at retrieval ``strength`` (default: its own), e.g. to compare
         settings on one LoRA."""
-        return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size,
-                                  exemplars=exemplars or self.exemplars,
-                                  retrieval_strength=self.retrieval_strength if strength is None else strength,
-                                  cue_retrieval_radius=radius, keep_retrieved_gripper_px=self.keep_retrieved_gripper_px)
+        return self._with(exemplars=exemplars or self.exemplars, cue_retrieval_radius=radius,
+                          retrieval_strength=self.retrieval_strength if strength is None else strength)
 
     def with_kept_gripper(self, side_px: float) -> KontextTinyPlanner:
         """The same planner keeping the retrieved keyframe in a ``side_px`` window around the cue's end (0 = off)."""
-        return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size,
-                                  exemplars=self.exemplars, retrieval_strength=self.retrieval_strength,
-                                  cue_retrieval_radius=self.cue_retrieval_radius, keep_retrieved_gripper_px=side_px)
+        return self._with(keep_retrieved_gripper_px=side_px)
+
+    def retrieve(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
+                 exclude_episodes: list[int | None] | None = None) -> np.ndarray:
+        """The training keyframe each edit starts from: by the frame, and with cue-aware retrieval by each cue's
+        end point and colour (``ExemplarBank.nearest``)."""
+        return self.exemplars.nearest(images, prompts, exclude_episodes,
+                                      cue_end_points=[None if a is None else a.end_point for a in arrows],
+                                      cue_radius=self.cue_retrieval_radius,
+                                      cue_end_closed=[None if a is None else ends_closed(a.gripper_transition)
+                                                      for a in arrows])
 
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                    seed: int = 0, exclude_episodes: list[int | None] | None = None) -> np.ndarray:
@@ -169,12 +184,7 @@ class KontextTinyPlanner:
         if images.shape[1:] != (size, size, 3):
             raise ValueError(f"kontext-tiny was trained at {size} px; got frames of shape {images.shape[1:]}")
         conditions = cue_frames(images, arrows)
-        retrieved = None
-        if self.retrieval_strength:
-            cue_ends = [None if a is None else a.end_point for a in arrows]
-            cue_states = [None if a is None else ends_closed(a.gripper_transition) for a in arrows]
-            retrieved = self.exemplars.nearest(images, prompts, exclude_episodes, cue_end_points=cue_ends,
-                                               cue_radius=self.cue_retrieval_radius, cue_end_closed=cue_states)
+        retrieved = self.retrieve(images, prompts, arrows, exclude_episodes) if self.retrieval_strength else None
         out = []
         for i in range(0, len(images), self.batch_size):
             sl = slice(i, i + self.batch_size)
