@@ -349,7 +349,7 @@ def _plan(args: argparse.Namespace) -> int:
     with reading(base, "planner directory", field="--planner"):
         planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
                                num_steps=args.steps, retrieval_strength=args.retrieval_strength)
-    planner = _with_cue_retrieval(planner, args.cue_retrieval_px, lora)
+    planner = _with_kept_gripper(_with_cue_retrieval(planner, args.cue_retrieval_px, lora), args.keep_gripper_px, lora)
     size = planner.image_size
     o0 = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA) if w != size else frame
     keyframes = plan(planner, o0, steps, seed=args.seed)
@@ -401,7 +401,8 @@ def _rollout(args: argparse.Namespace) -> int:
         with reading(base, "planner directory", field="--planner"):
             planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
                                    retrieval_strength=args.retrieval_strength)
-        planner = _with_cue_retrieval(planner, args.cue_retrieval_px, lora)
+        planner = _with_kept_gripper(_with_cue_retrieval(planner, args.cue_retrieval_px, lora), args.keep_gripper_px,
+                                     lora)
     sim = make_env(spec, args.image_size)
     result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
                        video=Path(args.video) if args.video else None, expert_noise=args.expert_noise,
@@ -451,6 +452,26 @@ def _with_cue_retrieval(planner, pixels: float | None, lora: Path):
         return planner.with_cue_retrieval(pixels / planner.image_size)
     except ValueError as err:
         raise InputError(lora, str(err), field="--cue-retrieval-px") from None
+
+
+def _with_kept_gripper(planner, side_px: float | None, lora: Path):
+    """``planner`` keeping the retrieved keyframe in a ``side_px`` window around each cue's end, or unchanged
+    when not asked."""
+    if side_px is None:
+        return planner
+    if not hasattr(planner, "with_kept_gripper"):
+        raise InputError(lora, f"the {planner.name} planner has no retrieval, so no retrieved gripper to keep",
+                         field="--keep-gripper-px")
+    if side_px and getattr(planner, "exemplars", None) is None:
+        raise InputError(lora, "this LoRA has no exemplar bank, so there is no retrieved keyframe to keep",
+                         field="--keep-gripper-px")
+    return planner.with_kept_gripper(side_px)
+
+
+KEEP_GRIPPER_HELP = ("side in pixels, at the planner's side, of the square around each arrow's end where the plan "
+                     "keeps the retrieved training keyframe (its gripper shows the arrow colour's state; the edit "
+                     "tends to put the fingers back), feathered over its outer quarter; 0 = the edit everywhere; "
+                     "default: the side stored with the LoRA (the profile's planner_keep_gripper_px)")
 
 
 CUE_RETRIEVAL_HELP = ("cue-aware retrieval radius in pixels at the planner's side: only exemplars whose gripper "
@@ -612,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "the model's; retrieval-initialised edits run that fraction of them)")
     pl.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
     pl.add_argument("--cue-retrieval-px", type=bounded_float(0.0, 2048.0), default=None, help=CUE_RETRIEVAL_HELP)
+    pl.add_argument("--keep-gripper-px", type=bounded_float(0.0, 2048.0), default=None, help=KEEP_GRIPPER_HELP)
     pl.set_defaults(func=_plan)
 
     ro = verbs.add_parser(
@@ -631,6 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--lora", default=None, help="planner LoRA directory (default: latest planner_lora)")
     ro.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
     ro.add_argument("--cue-retrieval-px", type=bounded_float(0.0, 2048.0), default=None, help=CUE_RETRIEVAL_HELP)
+    ro.add_argument("--keep-gripper-px", type=bounded_float(0.0, 2048.0), default=None, help=KEEP_GRIPPER_HELP)
     ro.add_argument("--target", default="generated", choices=["generated", "real"],
                     help="track the planner's keyframes (generated, default) or the expert's (real)")
     ro.add_argument("--mode", default="one-shot", choices=["one-shot", "feedback"],

@@ -314,6 +314,41 @@ def test_two_user_arrows_on_one_frame_plan_keyframes_that_follow_them(pipeline, 
         assert distance[k] < distance[1 - k], (k, distance)
 
 
+def test_sweet_plan_keep_gripper_px_overrides_the_window_stored_with_the_lora(pipeline, tmp_path, monkeypatch,
+                                                                             capsys):
+    """--keep-gripper-px reaches the planner that makes the plan (default: the window stored with the LoRA), and
+    a negative side is refused by name. The tiny graph's edit equals its retrieved keyframe, so its pixels cannot
+    tell windows apart; test_planner checks what a window does to the pixels."""
+    import sweet_pipeline.planner.base as planner_base
+    from sweet_pipeline.cli import main as sweet
+    from sweet_pipeline.keyframes.triplets import load_triplets
+
+    real_plan, windows = planner_base.plan, []
+
+    def spy(planner, *args, **kwargs):
+        windows.append(planner.keep_retrieved_gripper_px)
+        return real_plan(planner, *args, **kwargs)
+
+    monkeypatch.setattr(planner_base, "plan", spy)
+    store, _ = pipeline
+    lora = store.path("planner_lora", None)
+    arrays, infos = load_triplets(store.path("arrow_frames", "lift"))
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), arrays["source_frames"][0][:, :, ::-1])
+    arrow = ",".join(f"{64 * v:.2f}" for v in (*infos[0].start_point, *infos[0].end_point))
+    dirs = ["--planner", str(store.path("planner_base", None)), "--lora", str(lora)]
+    for side in (None, "24", "0"):
+        option = [] if side is None else ["--keep-gripper-px", side]
+        assert sweet(["plan", "--image", str(image), "--task", "lift", "--arrow", arrow, *option,
+                      "--out", str(tmp_path / f"plan{side}.png"), *dirs]) == 0
+    stored = ExemplarBank.stored_keep_gripper_px(lora)
+    assert stored > 0 and windows == [stored, 24.0, 0.0], windows
+    with pytest.raises(SystemExit) as refused:
+        sweet(["plan", "--image", str(image), "--task", "lift", "--keep-gripper-px", "-1",
+               "--out", str(tmp_path / "x.png"), *dirs])
+    assert refused.value.code == 2 and "--keep-gripper-px" in capsys.readouterr().err
+
+
 # --- configuration changes: exactly the assets that read a setting go stale -----------------------------
 
 def test_changing_nothing_marks_nothing_stale(pipeline):
