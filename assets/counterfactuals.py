@@ -50,7 +50,8 @@ from sweet_pipeline.keyframes.triplets import save_triplets
 
 ASSET = COUNTERFACTUALS
 # 4: carries lift over the walls; the end gripper state is commanded even where the arm stalls
-CODE_VERSION = "counterfactual-exemplars-4"
+# 5: displaced ends stay 6 px inside the frame (a gripper past the edge is cut off); samples that end there drop
+CODE_VERSION = "counterfactual-exemplars-5"
 PREVIEW = 4
 
 
@@ -99,6 +100,7 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
         sim = make_env(get_task_spec(task), meta["image_size"])
         started = time.perf_counter()
         parts, configs, counts, agreement = [], [], {"other_state": 0, "same_state": 0}, {}
+        dropped: dict[str, int] = {}  # samples whose gripper would end at the frame's edge
         try:
             for label, n, flip, low, seed in sets:
                 # more than the task has transitions: several samples of each (math.ceil of the ratio)
@@ -107,11 +109,12 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
                 parts.append(counterfactual_triplets(sim, episodes, annotations, camera_matrix_of(meta), cfg,
                                                      log=context.log.info))
                 counts[label] = len(parts[-1][1])
+                dropped[label] = min(n, cfg.per_transition * transitions) - counts[label]
                 # a frame showing the other state from its label teaches the probe and the bank the wrong
                 # colour: 14 of 24 Can frames did before the end state was commanded on a stall
                 agreement[label] = label_agreement(parts[-1][0], CLOSED_WIDTH)
                 configs.append({k: getattr(cfg, k) for k in ("per_transition", "min_offset_px", "max_offset_px",
-                                                             "flip_fraction", "max_samples", "seed")})
+                                                             "border_px", "flip_fraction", "max_samples", "seed")})
         finally:
             sim.close()
         arrays = {k: np.concatenate([a[k] for a, _ in parts]) for k in parts[0][0]}
@@ -119,7 +122,8 @@ def counterfactual_exemplars(context: AssetExecutionContext, sweet_config: Sweet
         summary = {"exemplars": len(infos), **counts, "reason": None,
                    "seconds": round(time.perf_counter() - started, 1),
                    "gripper_transitions": dict(Counter(i.gripper_transition for i in infos)), "configs": configs,
-                   "label_agreement": agreement, "closed_width": CLOSED_WIDTH}
+                   "label_agreement": agreement, "closed_width": CLOSED_WIDTH,
+                   "dropped_at_frame_edge": dropped}
         showing = sum(a["showing_their_label"] for a in agreement.values())
         summary["showing_their_label"] = showing
         context.log.info(f"{task}: {len(infos)} counterfactual exemplars ({summary['other_state']} other state, "

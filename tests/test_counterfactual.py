@@ -13,6 +13,7 @@ from sweet_pipeline.sim.counterfactual import (
     CounterfactualConfig,
     counterfactual_triplets,
     displaced_world_target,
+    draw_offset,
     drive_to,
     label_agreement,
     route,
@@ -192,3 +193,20 @@ def test_a_long_carry_goes_over_the_scene_and_a_reach_goes_straight():
     assert np.allclose(across[:2], target[:2]) and np.array_equal(down, target)
     assert len(route(start, target, False, cfg)) == 1  # not carrying: straight, as the experts reach
     assert len(route(start, start + [0.02, 0.02, 0.0], True, cfg)) == 1  # a short carry: straight
+
+
+def test_displaced_ends_stay_inside_the_frame_and_an_end_off_it_draws_none():
+    # a gripper at or past the frame's edge is cut off: neither the bank nor the probe can use that frame
+    cfg = CounterfactualConfig(min_offset_px=20.0, max_offset_px=28.0, border_px=6.0, seed=0)
+    rng = np.random.default_rng(0)
+    for end in ([8.0, 8.0], [120.0, 64.0], [64.0, 125.0]):  # near a corner and two edges, at 128 px
+        for _ in range(50):
+            offset = draw_offset(rng, np.array(end), 128, cfg)
+            assert offset is not None
+            assert 20.0 - 1e-9 <= np.linalg.norm(offset) <= 28.0 + 1e-9
+            assert np.all(np.array(end) + offset >= 6.0) and np.all(np.array(end) + offset <= 122.0)
+    assert draw_offset(rng, np.array([-40.0, -40.0]), 128, cfg) is None  # no 20-28 px move gets it 6 px inside
+    half = draw_offset(rng, np.array([4.0, 32.0]), 64, cfg)  # at 64 px offsets and border halve
+    assert 10.0 - 1e-9 <= np.linalg.norm(half) <= 14.0 + 1e-9 and 4.0 + half[0] >= 3.0
+    with pytest.raises(ValueError, match="border_px"):
+        CounterfactualConfig(border_px=-1.0)

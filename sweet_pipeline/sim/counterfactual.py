@@ -37,6 +37,11 @@ class CounterfactualConfig:
     per_transition: int = 1  # counterfactual samples drawn from each training transition
     min_offset_px: float = 6.0  # image displacement of the end point, pixels at 128 px
     max_offset_px: float = 28.0
+    # the displaced end (and the point the arm reached) stays this far inside the frame, pixels at 128 px: a
+    # gripper at or past the edge is cut off, and the probe read such Square frames 10-20 px off and learned
+    # nothing from them (13 of Can's 208 ends and 7 of Square's were outside the frame, docs/BENCHMARKS.md)
+    border_px: float = 6.0
+    offset_draws: int = 16  # (radius, direction) draws to find a displaced end inside the frame
     flip_fraction: float = 0.25  # samples whose end gripper state is the other one (the cue's colour)
     max_steps: int = 160  # control steps to reach the displaced point (a Can demo carries ~80 cm in 67-82)
     # a carry (gripper closed at the start) longer than lift_min_m across goes via this far above its higher end:
@@ -59,6 +64,9 @@ class CounterfactualConfig:
                              f"{self.min_offset_px}, {self.max_offset_px}")
         if not 0.0 <= self.flip_fraction <= 1.0:
             raise ValueError(f"flip_fraction must be in [0, 1], got {self.flip_fraction}")
+        if self.border_px < 0 or self.offset_draws < 1:
+            raise ValueError(f"border_px must be >= 0 and offset_draws >= 1, got {self.border_px}, "
+                             f"{self.offset_draws}")
         if self.per_transition < 0:
             raise ValueError(f"per_transition must be >= 0, got {self.per_transition}")
         if self.max_samples < 0:
@@ -87,6 +95,27 @@ def displaced_world_target(end_pos: np.ndarray, offset_px: np.ndarray, camera_ma
         residual = wanted - project_points(goal[None], camera_matrix, image_size)[0]
         goal[:2] += np.linalg.solve(image_jacobian(goal, camera_matrix, image_size), residual)
     return goal
+
+
+def inside_frame(point_px: np.ndarray, image_size: int, border_px: float) -> bool:
+    """Whether an image point (pixels) lies at least ``border_px`` inside an ``image_size`` frame."""
+    point_px = np.asarray(point_px, float)
+    return bool(np.all(point_px >= border_px) and np.all(point_px <= image_size - border_px))
+
+
+def draw_offset(rng: np.random.Generator, end_px: np.ndarray, image_size: int, cfg: CounterfactualConfig
+                ) -> np.ndarray | None:
+    """An image offset (pixels at ``image_size``) of ``cfg.min_offset_px``-``cfg.max_offset_px`` (at 128 px) in
+    a random direction that keeps ``end_px`` + offset ``cfg.border_px`` inside the frame; None when
+    ``cfg.offset_draws`` draws found none (an end in a corner)."""
+    scale = image_size / 128
+    for _ in range(cfg.offset_draws):
+        radius = rng.uniform(cfg.min_offset_px, cfg.max_offset_px) * scale
+        theta = rng.uniform(0, 2 * np.pi)
+        offset = radius * np.array([np.cos(theta), np.sin(theta)])
+        if inside_frame(np.asarray(end_px, float) + offset, image_size, cfg.border_px * scale):
+            return offset
+    return None
 
 
 def route(start: np.ndarray, target: np.ndarray, carrying: bool, cfg: CounterfactualConfig) -> list[np.ndarray]:
@@ -156,13 +185,14 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
     label says can be counted (``label_agreement``)."""
     rng = np.random.default_rng(cfg.seed)
     size = sim.image_size
-    scale = size / 128
+    border = cfg.border_px * size / 128
     jobs = [job for job in training_transitions(episodes, annotations) for _ in range(cfg.per_transition)]
     if cfg.max_samples and len(jobs) > cfg.max_samples:  # in episode order, so each episode resets once
         jobs = [jobs[k] for k in np.sort(rng.choice(len(jobs), cfg.max_samples, replace=False))]
     arrow, plain, target, points, closed, opening, infos = [], [], [], [], [], [], []
     object_key = sim.spec.object_obs[0]
     reset_for = None
+    dropped = 0
     for n, (episode, tr) in enumerate(tqdm(jobs, desc=f"{sim.spec.name}: counterfactual keyframes",
                                            disable=not progress)):
         states = episode.require("sim_states", "counterfactual keyframes")
@@ -175,18 +205,23 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
         start_closed, end_closed = command[tr.start_frame] > 0, command[tr.end_frame] > 0
         if rng.random() < cfg.flip_fraction:
             end_closed = not end_closed
-        radius = rng.uniform(cfg.min_offset_px, cfg.max_offset_px) * scale
-        theta = rng.uniform(0, 2 * np.pi)
         end_pos = np.asarray(episode.eef_pos[tr.end_frame], float)
-        goal = displaced_world_target(end_pos, radius * np.array([np.cos(theta), np.sin(theta)]), camera_matrix, size)
+        offset = draw_offset(rng, project_points(end_pos[None], camera_matrix, size)[0], size, cfg)
+        if offset is None:
+            dropped += 1
+            continue
+        goal = displaced_world_target(end_pos, offset, camera_matrix, size)
         goal[2] = max(goal[2], end_pos[2] - cfg.min_height_m)
         sim.set_flat_state(states[tr.start_frame])
         obs = drive_to(sim, goal, np.asarray(episode.eef_quat[tr.end_frame], float), 1.0 if start_closed else -1.0,
                        1.0 if end_closed else -1.0, cfg)
-        frame = sim.render()
         reached = np.asarray(obs["robot0_eef_pos"], float)
-        start_point = np.asarray(tr.start_point, float)
         end_point = project_points(reached[None], camera_matrix, size)[0] / size
+        if not inside_frame(end_point * size, size, border):  # stalled near the edge: no gripper to see
+            dropped += 1
+            continue
+        frame = sim.render()
+        start_point = np.asarray(tr.start_point, float)
         cue = "circle" if np.linalg.norm(end_point - start_point) < CIRCLE_THRESHOLD else "arrow"
         colour = gripper_transition(bool(start_closed), bool(end_closed))
         source = episode.images[tr.start_frame]
@@ -202,8 +237,12 @@ def counterfactual_triplets(sim: SimEnv, episodes: list[Episode], annotations: l
                                  (float(end_point[0]), float(end_point[1])), COUNTERFACTUAL_SPLIT))
         if log and (n + 1) % 50 == 0:
             log(f"{sim.spec.name}: {n + 1}/{len(jobs)} counterfactual keyframes")
+    if dropped and log:
+        log(f"{sim.spec.name}: {dropped} of {len(jobs)} counterfactual samples dropped: their gripper would end "
+            f"within {cfg.border_px:g} px (at 128 px) of the frame's edge")
     if not infos:
-        raise ValueError(f"{sim.spec.name}: no training transitions to draw counterfactual keyframes from")
+        raise ValueError(f"{sim.spec.name}: no training transitions to draw counterfactual keyframes from"
+                         + (f" ({dropped} samples ended at the frame's edge)" if dropped else ""))
     return {"arrow_frames": np.stack(arrow), "source_frames": np.stack(plain), "target_frames": np.stack(target),
             "target_points": np.stack(points).astype(np.float32), "target_closed": np.array(closed, np.float32),
             "target_finger_opening": np.array(opening, np.float32)}, infos
