@@ -49,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--keep-gripper-px", default=None, help="comma-separated windows (px) in which the edit keeps "
                         "the keyframe retrieved for the cue around its end (planner_keep_gripper_px; 0 = off), each "
                         "scored on the stored LoRA instead of its own setting (default: the stored setting)")
+    parser.add_argument("--keep-window-on", default=None, help="with --keep-gripper-px: comma-separated centres of "
+                        "the kept window, 'retrieved' (the retrieved exemplar's gripper) and/or 'cue' (the cue's "
+                        "end); default: the planner's own")
     parser.add_argument("--seed", type=int, default=0, help="sampling seed of the edits (default 0)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -88,8 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.keep_gripper_px:
         if not hasattr(stored, "with_kept_gripper"):
             raise SystemExit(f"{stored.name}: no retrieved keyframe to keep")
-        planners = {f"{label}, kept gripper {px:g} px": planner.with_kept_gripper(px) for label, planner in
-                    planners.items() for px in (float(x) for x in args.keep_gripper_px.split(","))}
+        centres = args.keep_window_on.split(",") if args.keep_window_on else [None]
+        planners = {f"{label}, kept gripper {px:g} px" + (f" on the {on}" if on else ""):
+                    planner.with_kept_gripper(px, on) for label, planner in planners.items()
+                    for px in (float(x) for x in args.keep_gripper_px.split(",")) for on in centres}
     results, strips = {}, []
     for label, planner in planners.items():
         results[label] = _run(args, store, planner, offsets)

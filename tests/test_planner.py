@@ -432,3 +432,29 @@ def test_a_lora_that_trains_the_change_head_saves_it_and_loads_it_back(tmp_path,
     (lora_dir / CHANGE_HEAD_WEIGHTS).unlink()
     with pytest.raises(FileNotFoundError, match="change head"):
         KontextTinyPlanner.from_pretrained(base_dir, lora_dir)
+
+
+def test_the_kept_window_sits_on_the_retrieved_exemplars_gripper_unless_told_the_cue(text_encoder):
+    """The exemplar retrieved for a cue may end several pixels from the cue's end (the bank's ends are where
+    demonstrations and counterfactual arms went, not where a user draws), and its gripper is what the window
+    keeps: ``on="retrieved"`` puts the window on the exemplar's own end, ``on="cue"`` (the default) on the cue's."""
+    rng = np.random.default_rng(4)
+    img = rng.integers(0, 255, (1, 32, 32, 3), dtype=np.uint8)
+    bank = ExemplarBank(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8),
+                        rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8), ["a", "a"], episodes=[0, 1],
+                        end_points=np.array([[0.25, 0.25], [0.75, 0.75]], np.float32))
+    torch.manual_seed(0)
+    model = KontextTiny(KontextTinyConfig(**TINY))
+    torch.nn.init.normal_(model.transformer.proj_out.weight, std=0.05)
+    plain = KontextTinyPlanner(model, text_encoder, exemplars=bank, retrieval_strength=0.5, cue_retrieval_radius=0.1)
+    cue = [ArrowCue((0.3, 0.3), (0.6, 0.6), "open->closed")]  # nearest exemplar end: 0.75, 4.8 px away at 32 px
+    edit = plain.edit_batch(img, ["a"], cue)
+    on_exemplar, on_cue = (plain.with_kept_gripper(8, on).edit_batch(img, ["a"], cue) for on in ("retrieved", "cue"))
+    target = bank.targets[1]
+    assert np.array_equal(on_exemplar[0, 22:26, 22:26], target[22:26, 22:26])
+    assert np.array_equal(on_cue[0, 18:21, 18:21], target[18:21, 18:21])  # the cue's end is at 19.2 px
+    assert np.array_equal(on_cue[0, 25:28, 25:28], edit[0, 25:28, 25:28])  # the exemplar's gripper: the edit's
+    assert not np.array_equal(edit[0, 22:26, 22:26], target[22:26, 22:26])
+    assert plain.with_kept_gripper(8).keep_window_on == "cue"
+    with pytest.raises(ValueError, match="keep_window_on"):
+        plain.with_kept_gripper(8, "middle")

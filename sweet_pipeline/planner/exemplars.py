@@ -80,8 +80,16 @@ class ExemplarBank:
                 exclude_episodes: list[int | None] | None = None,
                 cue_end_points: list[tuple[float, float] | None] | None = None, cue_radius: float = 0.0,
                 cue_end_closed: list[bool | None] | None = None) -> np.ndarray:
-        """For each frame, the end keyframe of the same-prompt exemplar whose source is nearest
-        (squared pixel distance). A prompt the bank has never seen is an error, not a silent guess.
+        """The end keyframes of ``nearest_indices``' exemplars, (N, S, S, 3)."""
+        return self.targets[self.nearest_indices(images, prompts, exclude_episodes, cue_end_points, cue_radius,
+                                                 cue_end_closed)]
+
+    def nearest_indices(self, images: np.ndarray, prompts: list[str],
+                        exclude_episodes: list[int | None] | None = None,
+                        cue_end_points: list[tuple[float, float] | None] | None = None, cue_radius: float = 0.0,
+                        cue_end_closed: list[bool | None] | None = None) -> np.ndarray:
+        """For each frame, the index of the same-prompt exemplar whose source is nearest (squared pixel
+        distance). A prompt the bank has never seen is an error, not a silent guess.
 
         Cue-aware retrieval (``cue_radius`` > 0, normalised): for a frame with a cue end point, only the
         exemplars whose own end point lies within ``cue_radius`` of the closest one to the cue's end
@@ -123,8 +131,8 @@ class ExemplarBank:
                 to_cue = np.linalg.norm(self.end_points[candidates] - np.asarray(cue_end, np.float32), axis=1)
                 candidates = candidates[to_cue <= to_cue.min() + cue_radius]
             d = ((self._flat[candidates] - image.reshape(-1).astype(np.float32)) ** 2).sum(1)
-            out.append(self.targets[candidates[int(np.argmin(d))]])
-        return np.stack(out)
+            out.append(int(candidates[int(np.argmin(d))]))
+        return np.array(out, dtype=np.int64)
 
     def save(self, directory: Path, strength: float, cue_radius: float = 0.0, keep_gripper_px: float = 0.0) -> None:
         """Write the bank, the retrieval strength, the cue radius and the kept gripper window (px) the planner

@@ -21,6 +21,9 @@ BASE_WEIGHTS = "kontext_tiny.safetensors"
 LORA_WEIGHTS = "kontext_tiny_lora.safetensors"
 CHANGE_HEAD_WEIGHTS = "kontext_tiny_change_head.safetensors"  # with lora_trains_change_head
 CONFIG = "config.json"
+# where the kept window (keep_retrieved_gripper_px) sits: on the cue's end (measured, the default), or on the
+# retrieved exemplar's own gripper (not yet measured through the graph: docs/BENCHMARKS.md, thirty-fourth session)
+KEEP_WINDOW_CENTRES = ("cue", "retrieved")
 
 
 def add_lora(model: KontextTiny) -> None:
@@ -92,7 +95,7 @@ class KontextTinyPlanner:
     def __init__(self, model: KontextTiny, text_encoder: MiniLMTextEncoder | None = None,
                  num_steps: int | None = None, batch_size: int = 16, exemplars: ExemplarBank | None = None,
                  retrieval_strength: float = 0.0, cue_retrieval_radius: float = 0.0,
-                 keep_retrieved_gripper_px: float = 0.0) -> None:
+                 keep_retrieved_gripper_px: float = 0.0, keep_window_on: str = "cue") -> None:
         if not 0.0 <= retrieval_strength < 1.0:
             raise ValueError(f"retrieval_strength must be in [0, 1) (0 = no retrieval), got {retrieval_strength}")
         if retrieval_strength and exemplars is None:
@@ -116,6 +119,9 @@ class KontextTinyPlanner:
         # back (docs/BENCHMARKS.md, thirty-second session): keep its pixels in a window this wide (px) around
         # the cue's end point, feathered at the edge; 0 = the edit everywhere
         self.keep_retrieved_gripper_px = keep_retrieved_gripper_px
+        if keep_window_on not in KEEP_WINDOW_CENTRES:
+            raise ValueError(f"keep_window_on must be one of {KEEP_WINDOW_CENTRES}, got {keep_window_on!r}")
+        self.keep_window_on = keep_window_on
 
     @classmethod
     def from_pretrained(cls, base_dir: Path, lora_dir: Path | None = None,
@@ -144,7 +150,7 @@ class KontextTinyPlanner:
         """The same editor with some of its retrieval settings changed."""
         settings = dict(exemplars=self.exemplars, retrieval_strength=self.retrieval_strength,
                         cue_retrieval_radius=self.cue_retrieval_radius,
-                        keep_retrieved_gripper_px=self.keep_retrieved_gripper_px)
+                        keep_retrieved_gripper_px=self.keep_retrieved_gripper_px, keep_window_on=self.keep_window_on)
         return KontextTinyPlanner(self.model, self.text_encoder, num_steps=self.num_steps, batch_size=self.batch_size,
                                   **{**settings, **changes})
 
@@ -161,19 +167,34 @@ class KontextTinyPlanner:
         return self._with(exemplars=exemplars or self.exemplars, cue_retrieval_radius=radius,
                           retrieval_strength=self.retrieval_strength if strength is None else strength)
 
-    def with_kept_gripper(self, side_px: float) -> KontextTinyPlanner:
-        """The same planner keeping the retrieved keyframe in a ``side_px`` window around the cue's end (0 = off)."""
-        return self._with(keep_retrieved_gripper_px=side_px)
+    def with_kept_gripper(self, side_px: float, on: str | None = None) -> KontextTinyPlanner:
+        """The same planner keeping the retrieved keyframe in a ``side_px`` window (0 = off) centred ``on`` the
+        retrieved exemplar's gripper or the cue's end (``KEEP_WINDOW_CENTRES``; default: its own)."""
+        return self._with(keep_retrieved_gripper_px=side_px, keep_window_on=on or self.keep_window_on)
 
     def retrieve(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                  exclude_episodes: list[int | None] | None = None) -> np.ndarray:
         """The training keyframe each edit starts from: by the frame, and with cue-aware retrieval by each cue's
         end point and colour (``ExemplarBank.nearest``)."""
-        return self.exemplars.nearest(images, prompts, exclude_episodes,
-                                      cue_end_points=[None if a is None else a.end_point for a in arrows],
-                                      cue_radius=self.cue_retrieval_radius,
-                                      cue_end_closed=[None if a is None else ends_closed(a.gripper_transition)
-                                                      for a in arrows])
+        return self.exemplars.targets[self.retrieve_indices(images, prompts, arrows, exclude_episodes)]
+
+    def retrieve_indices(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
+                         exclude_episodes: list[int | None] | None = None) -> np.ndarray:
+        """``retrieve``'s exemplars, as indices into the bank."""
+        return self.exemplars.nearest_indices(images, prompts, exclude_episodes,
+                                              cue_end_points=[None if a is None else a.end_point for a in arrows],
+                                              cue_radius=self.cue_retrieval_radius,
+                                              cue_end_closed=[None if a is None else ends_closed(a.gripper_transition)
+                                                              for a in arrows])
+
+    def kept_window_centres(self, arrows: list[ArrowCue | None], retrieved: np.ndarray) -> list:
+        """Where the kept window sits for each edit (normalised (x, y); None = no window): on the retrieved
+        exemplar's own gripper with ``keep_window_on="retrieved"`` where the bank knows its end point (an exemplar
+        of the cue's colour may end several pixels from the cue: the other-state ones are drawn 6-28 px off the
+        demonstrations' ends), else on the cue's end."""
+        ends = self.exemplars.end_points if self.keep_window_on == "retrieved" else None
+        return [None if a is None else (a.end_point if ends is None else tuple(float(v) for v in ends[k]))
+                for a, k in zip(arrows, retrieved)]
 
     def edit_batch(self, images: np.ndarray, prompts: list[str], arrows: list[ArrowCue | None],
                    seed: int = 0, exclude_episodes: list[int | None] | None = None) -> np.ndarray:
@@ -184,7 +205,8 @@ class KontextTinyPlanner:
         if images.shape[1:] != (size, size, 3):
             raise ValueError(f"kontext-tiny was trained at {size} px; got frames of shape {images.shape[1:]}")
         conditions = cue_frames(images, arrows)
-        retrieved = self.retrieve(images, prompts, arrows, exclude_episodes) if self.retrieval_strength else None
+        chosen = self.retrieve_indices(images, prompts, arrows, exclude_episodes) if self.retrieval_strength else None
+        retrieved = None if chosen is None else self.exemplars.targets[chosen]
         out = []
         for i in range(0, len(images), self.batch_size):
             sl = slice(i, i + self.batch_size)
@@ -197,7 +219,7 @@ class KontextTinyPlanner:
             out.append(from_model_space(x))
         edits = np.concatenate(out)
         if retrieved is not None and self.keep_retrieved_gripper_px:
-            edits = keep_window(edits, retrieved, [None if a is None else a.end_point for a in arrows],
+            edits = keep_window(edits, retrieved, self.kept_window_centres(arrows, chosen),
                                 self.keep_retrieved_gripper_px)
         return edits
 
