@@ -46,6 +46,7 @@ from sweet_pipeline.evaluation.metrics import LpipsScorer
 from sweet_pipeline.evaluation.probe import (
     CLOSED_WIDTH,
     ProbeConfig,
+    finger_reader_frames,
     fingers_show_command,
     load_probe,
     mark_probe_unavailable,
@@ -66,7 +67,7 @@ from sweet_pipeline.tasks import TASK_NAMES, get_task_spec
 # code versions: bump when the code changes what an asset writes; configuration is versioned apart
 # (resources.config.ASSET_SETTINGS, folded in by assets.definitions)
 # 7: and on finger-swapped pairs of training frames; 8: open/closed from a finger reader on a full-resolution crop
-PROBE_CODE_VERSION = "probe-8"
+PROBE_CODE_VERSION = "probe-9"  # 9: the finger reader also learns the reset frames (finger_reader_frames)
 BASE_CODE_VERSION = "base-2"
 LORA_CODE_VERSION = "lora-4"
 EDITS_CODE_VERSION = "edits-5"  # 5: unseen-scene rows; task-state unavailable for recorded tasks
@@ -107,7 +108,7 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
         return (np.concatenate([e.images for e in eps]), np.concatenate([lab["points"] for lab in labels]),
                 np.concatenate([lab["closed"] for lab in labels]))
 
-    def settled(eps) -> np.ndarray:  # frames whose fingers show the command: what the finger reader learns from
+    def settled(eps) -> np.ndarray:  # frames whose fingers show the command
         return np.concatenate([fingers_show_command(e) for e in eps])
 
     images, points, closed = stack(split["train"])
@@ -144,7 +145,7 @@ def task_state_probe(context: AssetExecutionContext, sweet_config: SweetConfig, 
     model, losses = train_probe(images, points, closed, probe_config, log=context.log.info, displaced=displaced_train,
                                 finger_pairs=None if train_pairs is None else
                                 (train_pairs["frames"], train_pairs["points"], train_pairs["closed"]),
-                                settled=settled(split["train"]))
+                                settled=np.concatenate([finger_reader_frames(e) for e in split["train"]]))
     held_episodes = split["heldout"] or split["train"]
     # the probe's own error on real held-out frames, and on those whose fingers show the command
     floor = task_state_error(model, *stack(held_episodes), size, settled=settled(held_episodes))

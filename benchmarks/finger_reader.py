@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     from sweet_pipeline.evaluation.probe import (
         CLOSED_WIDTH,
         FingerReader,
+        finger_reader_frames,
         fingers_show_command,
         gripper_crops,
         load_probe,
@@ -95,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
                     np.concatenate([lab["closed"] for lab in labels]),
                     np.concatenate([fingers_show_command(e) for e in eps]))
 
-        train_img, train_pts, train_closed, train_settled = stack(split["train"])
-        train_img, train_pts, train_closed = (a[train_settled] for a in (train_img, train_pts, train_closed))
+        train_img, train_pts, train_closed, _ = stack(split["train"])
+        train_frames = np.concatenate([finger_reader_frames(e) for e in split["train"]])  # as the probe asset does
+        train_img, train_pts, train_closed = (a[train_frames] for a in (train_img, train_pts, train_closed))
         held_img, held_pts, held_closed, held_settled = stack(split["heldout"])
         (disp_img, disp_pts, disp_closed), check = displaced_frames(store, task)
         disp_pts = disp_pts[:, 0]

@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     from sweet_pipeline.evaluation.probe import (
         CLOSED_WIDTH,
         ProbeConfig,
+        finger_reader_frames,
         fingers_show_command,
         probe_labels,
         task_state_error,
@@ -111,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         settled_train = np.concatenate([fingers_show_command(e) for e in split["train"]])
         if args.closed_labels == "settled":
             real = (real[0], real[1], np.where(settled_train, real[2], np.nan).astype(np.float32))
+        reader_train = np.concatenate([finger_reader_frames(e) for e in split["train"]])  # the asset's
         # the held-out transitions' end keyframes: what an edit's colour is compared with (all settled)
         _, annotations, _ = load_task_data(store, task)
         by_index = {e.meta["episode_index"]: e for e in split["heldout"]}
@@ -136,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             model, _ = train_probe(*real, cfg, progress=True, displaced=displaced_train,
                                    finger_pairs=(train_pairs["frames"], train_pairs["points"], train_pairs["closed"])
-                                   if arm == "with" else None, settled=settled_train)
+                                   if arm == "with" else None, settled=reader_train)
             row = {"train_s": time.perf_counter() - t0, "render_s": render_s, "input_size": args.input_size,
                    "finger_crop_px": args.finger_crop_px, "finger_jitter_px": args.finger_jitter_px,
                    "closed_labels": args.closed_labels, "seed": args.seed, "steps": args.steps,

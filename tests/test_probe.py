@@ -111,6 +111,11 @@ def test_finger_swapped_frames_differ_from_the_real_one_only_at_the_fingers(lift
         changed = np.argwhere(np.abs(frames[k].astype(int) - frames[k + 1].astype(int)).max(-1) > 20)
         assert 0 < len(changed) < 0.05 * size * size  # the fingers moved, and little else did
         assert np.abs(changed[:, ::-1] - grip).max() < 0.25 * size  # all of it near the gripper
+    # every frame but the half-open reset ones, which the command calls open and the width closed
+    reset = (np.cumsum(np.asarray(episode.gripper_command) > 0) == 0) & shows_closed
+    assert reset.any()
+    everything = finger_swap_pairs(lift_sim, [episode], len(episode), camera, CLOSED_WIDTH, seed=0, progress=False)
+    assert len(everything["frames"]) == 2 * (len(episode) - reset.sum())
 
 
 def test_finger_pairs_take_their_share_of_each_batch_as_whole_pairs():
@@ -239,3 +244,18 @@ def test_the_finger_reader_reads_the_fingers_at_the_gripper_and_learns_from_sett
     assert load_probe(tmp_path).fingers is None
     with pytest.raises(ValueError, match="finger_crop_px"):
         ProbeConfig(finger_crop_px=30)
+
+
+def test_the_finger_reader_also_learns_the_reset_frames(lift_episodes):
+    """The reader's real frames: the settled ones and the frames before the first close command, whose
+    half-open reset fingers the 0.07 m width calls closed while the command is open; not the frames after a
+    command switch while the fingers move."""
+    from sweet_pipeline.evaluation.probe import finger_reader_frames, fingers_show_command
+
+    episode = lift_episodes[0]
+    frames, settled = finger_reader_frames(episode), fingers_show_command(episode)
+    commanded = np.asarray(episode.gripper_command) > 0
+    reset = np.arange(len(episode)) < np.argmax(commanded)
+    assert np.array_equal(frames, settled | reset)
+    assert frames[0] and not settled[0]  # the reset fingers are half-open: closed by width, open by command
+    assert not frames[np.argmax(commanded)]  # the first closed-command frame: fingers still open

@@ -34,6 +34,12 @@ def finger_opening(gripper_qpos: np.ndarray) -> np.ndarray:
     return gripper_qpos[..., 0] - gripper_qpos[..., 1]
 
 
+def before_first_close(gripper_command: np.ndarray) -> np.ndarray:
+    """(T,) bool: the frames before the first close command (> 0), an episode's reset frames, where the Panda's
+    fingers are still opening from half-open (~0.04 m) under an open command."""
+    return np.cumsum(np.asarray(gripper_command) > 0.0) == 0
+
+
 @dataclass
 class Episode:
     """One demonstration. Step t holds the observation before action t (T frames, T actions)."""

@@ -25,7 +25,8 @@ the hand at 128 px, all that differs between a finger-swapped pair) are nearly g
 held-out finger-swapped pairs at chance and true keyframes at 0.58. So a probe with ``finger_crop_px`` also
 has a finger reader (``FingerReader``): a small CNN on a full-resolution crop centred where the heatmap puts
 the gripper, trained on frames whose fingers show their label (settled real frames, finger-swapped pairs,
-displaced-arm frames). Its reading is ``closed``, what every edit and keyframe is scored by; the context
+displaced-arm frames) and on each episode's reset frames, half-open and labelled open, before any close is
+commanded (``finger_reader_frames``). Its reading is ``closed``, what every edit and keyframe is scored by; the context
 logit stays as ``closed_context``, which also reads the frames where the fingers are still moving after a
 command switch from the arm's pose (docs/BENCHMARKS.md, thirty-first and thirty-second sessions).
 """
@@ -42,7 +43,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from sweet_pipeline.data.schema import Episode, finger_opening
+from sweet_pipeline.data.schema import Episode, before_first_close, finger_opening
 from sweet_pipeline.sim.env import project_points
 
 CLOSED_WIDTH = 0.07  # finger opening (m) below which the gripper counts as closed (open ~0.08)
@@ -187,6 +188,15 @@ def fingers_show_command(episode: Episode) -> np.ndarray:
     return (finger_opening(episode.gripper_qpos) < CLOSED_WIDTH) == commanded
 
 
+def finger_reader_frames(episode: Episode) -> np.ndarray:
+    """(T,) bool: the real frames the finger reader learns open/closed from: those whose fingers show the command
+    (``fingers_show_command``) and the reset frames before the episode's first close command. At reset the
+    fingers are half-open (~0.04 m, under ``CLOSED_WIDTH``) and open over ~6 frames; the command is open and the
+    hand holds nothing. Left out, the reader read those frames closed (24 of Can's 80 unsettled real held-out
+    frames; docs/BENCHMARKS.md, thirty-fourth session)."""
+    return fingers_show_command(episode) | before_first_close(episode.gripper_command)
+
+
 def transition_truth(episodes: list[Episode], transitions: list, camera_matrix: np.ndarray,
                      image_size: int) -> dict[str, np.ndarray]:
     """The truth a generated keyframe is scored against, for each transition (anything with
@@ -237,8 +247,9 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
     where the commanded state is not what the frame shows.
 
     With ``cfg.finger_crop_px`` the finger reader is trained next (``train_finger_reader``) on the real frames
-    marked in ``settled`` (N,) bool (those whose fingers show their label; all where None), the pairs and the
-    displaced frames. The losses returned are the keypoint-and-context phase's."""
+    marked in ``settled`` (N,) bool (``finger_reader_frames``: those whose fingers show their label, and the reset
+    frames; all where None), the pairs and the displaced frames. The losses returned are the keypoint-and-context
+    phase's."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = TaskStateProbe(cfg)

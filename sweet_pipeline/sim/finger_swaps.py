@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from sweet_pipeline.data.schema import Episode, finger_opening
+from sweet_pipeline.data.schema import Episode, before_first_close, finger_opening
 from sweet_pipeline.sim.env import SimEnv, project_points
 
 OPEN_FINGERS = (0.04, -0.04)  # the Panda's finger joints fully open (opening 0.08 m) and fully closed
@@ -32,9 +32,9 @@ def finger_joint_indexes(sim: SimEnv) -> np.ndarray:
 
 def finger_swap_pairs(sim: SimEnv, episodes: list[Episode], per_episode: int, camera_matrix: np.ndarray,
                       closed_width: float, seed: int = 0, progress: bool = True) -> dict[str, np.ndarray]:
-    """For ``per_episode`` random frames of each episode: the frame as recorded, then its simulator state
-    re-rendered with the fingers set to the other end. Returns ``frames`` (2n, H, W, 3) uint8, pairs
-    adjacent (real at even rows); ``points`` (2n, 2, 2) gripper and object image points, normalised (the
+    """For ``per_episode`` random frames of each episode (not its half-open reset frames): the frame as recorded,
+    then its simulator state re-rendered with the fingers set to the other end. Returns ``frames`` (2n, H, W, 3)
+    uint8, pairs adjacent (real at even rows); ``points`` (2n, 2, 2) gripper and object image points, normalised (the
     same for both members); ``closed`` (2n,) what each frame shows: the real frame's finger opening below
     ``closed_width``, the swapped frame the other state."""
     rng = np.random.default_rng(seed)
@@ -45,8 +45,11 @@ def finger_swap_pairs(sim: SimEnv, episodes: list[Episode], per_episode: int, ca
         states = episode.require("sim_states", "finger-swapped frames")
         obj = episode.require("object_pos", "finger-swapped frames")
         shows_closed = finger_opening(episode.gripper_qpos) < closed_width
+        # not the reset frames (half-open fingers, ~0.04 m, before the first close command): closed by the width,
+        # open by the command the probe's finger reader learns them as (``evaluation.probe.finger_reader_frames``)
+        candidates = np.flatnonzero(~(before_first_close(episode.gripper_command) & shows_closed))
         sim.reset(episode.seed)  # as for the episode's own frames: a reset hides robosuite's visualisation sites
-        for f in np.sort(rng.choice(len(episode), min(per_episode, len(episode)), replace=False)):
+        for f in np.sort(rng.choice(candidates, min(per_episode, len(candidates)), replace=False)):
             sim.set_flat_state(states[f])
             qpos = sim.env.sim.data.qpos
             qpos[joints] = OPEN_FINGERS if shows_closed[f] else CLOSED_FINGERS
