@@ -29,8 +29,9 @@ from sweet_pipeline.backends import load_planner
 from sweet_pipeline.evaluation.cue_control import task_controllability
 
 # 2: the probe's open/closed agreement on real frames; 3: object presence in the held-out plans; 4: the probe's
-# error on held-back displaced-arm frames
-CODE_VERSION = "cue-control-4"
+# error on held-back displaced-arm frames; 5: the cue-retrieved keyframe's distance split into the bank's gap and the
+# probe's error
+CODE_VERSION = "cue-control-5"
 OFFSETS_PX = (8, 16, 24)  # at 128 px; task_controllability scales them to the frames' side
 DIRECTIONS = 8
 MARGIN_PX = 4.0

@@ -150,7 +150,12 @@ def _print(label: str, planner, seed: int, rows: dict) -> None:
               f"{_fmt(r.get('probe_gripper_px_on_displaced_frames'))} |")
     for task, r in rows.items():
         if r["cue_retrieved_keyframe_px"] is not None:
-            print(f"{task}: the cue-retrieved keyframe alone, before the edit: {r['cue_retrieved_keyframe_px']:.1f} px")
+            split = ""
+            if r.get("cue_retrieved_recorded_end_px") is not None:
+                split = (f" (the exemplar's recorded end {r['cue_retrieved_recorded_end_px']:.1f} px from the cue's "
+                         f"end; the probe reads that keyframe {r['probe_error_on_retrieved_px']:.1f} px from it)")
+            print(f"{task}: the cue-retrieved keyframe alone, before the edit: {r['cue_retrieved_keyframe_px']:.1f} px"
+                  + split)
 
 
 def _fmt(value) -> str:

@@ -104,6 +104,40 @@ def test_a_cue_following_planner_scores_near_zero_and_an_ignoring_one_does_not()
     assert follow["probe_agreement_on_true_keyframes"] == 1.0
 
 
+class RetrievingFollower(CueFollower):
+    """Retrieves, by the cue's end, from a bank whose exemplars' dots sit 6 px right of their recorded ends."""
+    cue_retrieval_radius, retrieval_strength = 0.01, 0.3
+
+    def __init__(self):
+        from sweet_pipeline.planner.exemplars import ExemplarBank
+
+        self.recorded = np.array([[x, y] for x in np.linspace(0.3, 0.7, 9) for y in np.linspace(0.3, 0.7, 9)],
+                                 np.float32)
+        drawn = [(x + 6 / SIZE, y) for x, y in self.recorded]
+        self.exemplars = ExemplarBank(np.stack([_dot((0.3, 0.3), False)] * len(drawn)),
+                                      np.stack([_dot(d, True) for d in drawn]), ["grasp"] * len(drawn),
+                                      np.arange(len(drawn)), self.recorded)
+
+    def retrieve_indices(self, images, prompts, arrows, exclude_episodes=None):
+        return self.exemplars.nearest_indices(images, prompts, cue_end_points=[a.end_point for a in arrows],
+                                              cue_radius=self.cue_retrieval_radius)
+
+    def retrieve(self, images, prompts, arrows, exclude_episodes=None):
+        return self.exemplars.targets[self.retrieve_indices(images, prompts, arrows)]
+
+
+def test_the_retrieved_keyframes_distance_splits_into_the_banks_gap_and_the_probes_error():
+    """The bank's share is measured against the exemplars' recorded ends, the probe's against its reading of
+    the retrieved keyframe: here the recorded ends lie on a 3.2 px grid and every drawn gripper 6 px off its (the
+    toy probe reads a 3 px dot by its top-left pixel, so to within 1.5 px)."""
+    held = HeldOut()
+    boxes = subtask_workspaces(held, [1, 1], np.array([[0.3, 0.3], [0.7, 0.7]]), margin=0.0)
+    rows = controllability(held, RetrievingFollower(), BrightestPixelProbe(), boxes, offsets_px=(6, 12), directions=8)
+    assert rows["probe_error_on_retrieved_px"] == pytest.approx(6.0, abs=1.5)
+    assert 0.0 <= rows["cue_retrieved_recorded_end_px"] < 2.5  # the grid's nearest node, at most half a diagonal
+    assert rows["cue_retrieved_keyframe_px"] > rows["cue_retrieved_recorded_end_px"]
+
+
 def test_two_arrows_on_one_frame_move_a_cue_aware_retrieval_plan_their_way():
     """Cue-aware retrieval (the kontext-tiny planner's ``cue_retrieval_radius``): the same frame and text
     with the arrow pointing left or right retrieves exemplars whose gripper ends left or right."""

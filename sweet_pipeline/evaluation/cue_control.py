@@ -143,10 +143,22 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
 
     # a planner that retrieves by the cue: how far its retrieved keyframe alone (before the edit) is
     retrieved_px, retrieved, closed_retrieved_flipped = None, None, None
+    bank_gap_px, probe_on_retrieved_px = None, None
     radius = getattr(planner, "cue_retrieval_radius", 0.0)
     if radius and getattr(planner, "retrieval_strength", 0.0):
-        retrieved = planner.retrieve(held_out.sources[idx], [held_out.prompts[i] for i in idx], [m.cue for m in moved])
-        retrieved_px = float(dist(_gripper_px(probe, retrieved)[0]).mean())
+        chosen = planner.retrieve_indices(held_out.sources[idx], [held_out.prompts[i] for i in idx],
+                                          [m.cue for m in moved])
+        retrieved = planner.exemplars.targets[chosen]
+        grip_retrieved = _gripper_px(probe, retrieved)[0]
+        retrieved_px = float(dist(grip_retrieved).mean())
+        ends = planner.exemplars.end_points
+        if ends is not None:
+            # split the retrieved keyframe's distance into the bank's share (the cue's end to where the chosen
+            # exemplar's gripper really ended, from the simulator) and the probe's (its reading of that keyframe
+            # against the same recorded end): the probe's share is the resolution of every row here
+            recorded = ends[chosen].astype(float) * size
+            bank_gap_px = float(dist(recorded).mean())
+            probe_on_retrieved_px = float(np.linalg.norm(grip_retrieved - recorded, axis=-1).mean())
         # the other colour: does the retrieved keyframe alone show it (the bank), before the edit (the LoRA)?
         _, closed_retrieved_flipped = _gripper_px(probe, planner.retrieve(held_out.sources, held_out.prompts,
                                                                           flipped_cues))
@@ -170,6 +182,8 @@ def controllability(held_out, planner, probe: TaskStateProbe, workspaces: list[t
         "language_only_px": float(dist(grip_language[idx]).mean()),
         "nearest_px": float(dist(grip_nearest[idx]).mean()),
         "cue_retrieved_keyframe_px": retrieved_px,
+        "cue_retrieved_recorded_end_px": bank_gap_px,
+        "probe_error_on_retrieved_px": probe_on_retrieved_px,
         "shift_response": float(response.mean()),
         "true_cue_gripper_px": float(np.linalg.norm(grip_true_cue - true_ends, axis=-1).mean()),
         "colour_agreement_flipped": float((closed_flipped == wanted_closed).mean()),

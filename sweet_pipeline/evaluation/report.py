@@ -269,8 +269,11 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                      "<p class='note'>Each cue's end point moved by 8 / 16 / 24 px (at 128 px) in 8 directions, inside "
                      "where the same subtask's training keyframes end; the task-state probe reads the gripper from "
                      "each edit. Distances in px from the moved end point; language only and the nearest training "
-                     "keyframe ignore the cue by construction. Shift response: plan displacement per px of cue "
-                     "displacement (1 follows, 0 ignores). Colour: the cue drawn with the other end state (and the "
+                     "keyframe ignore the cue by construction. The keyframe retrieved for the moved cue, before the "
+                     "edit: its distance as the probe reads it, split into the bank's gap (the cue's end to where "
+                     "that exemplar's gripper ended in the simulator) and the probe's error on it. Shift "
+                     "response: plan displacement per px of cue displacement (1 follows, 0 ignores). Colour: the "
+                     "cue drawn with the other end state (and the "
                      "keyframe the planner retrieves for it, before the edit: a miss there is the bank's); the "
                      "probe's own agreement on the true keyframes says whether that column can be read; its "
                      "open/closed agreement on all real held-out frames (labelled from the gripper command) beside "
@@ -286,10 +289,11 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
         rows = []
         for r in c.controllability:
             if not r.get("available"):
-                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 16 + [_source(r.get("source"))])
+                rows.append([_fmt(r["task"]), "n/a: " + _fmt(r.get("reason"))] + [""] * 17 + [_source(r.get("source"))])
                 continue
             rows.append([_fmt(r["task"]), _fmt(r["displaced_cues"]), _fmt(r["cue_following_px"], 1),
-                         _fmt(r["language_only_px"], 1), _fmt(r["nearest_px"], 1), _fmt(r["shift_response"], 2),
+                         _fmt(r["language_only_px"], 1), _fmt(r["nearest_px"], 1), _retrieved_cell(r),
+                         _fmt(r["shift_response"], 2),
                          _fmt(r["true_cue_gripper_px"], 1), _fmt(r["colour_agreement_flipped"], 2),
                          _fmt(r.get("colour_agreement_flipped_retrieved_keyframe"), 2),
                          _fmt(r["probe_agreement_on_true_keyframes"], 2),
@@ -300,7 +304,8 @@ def render_html(content: ReportContent, figures: list[Figure]) -> str:
                          _fmt(r.get("probe_gripper_px_on_displaced_frames"), 1),
                          *_presence_cells(r.get("plan_objects", {}).get("heldout")), _source(r.get("source"))])
         parts.append(_table(["task", "moved cues", "cue following (px)", "language only (px)",
-                             "nearest keyframe (px)", "shift response", "gripper px, true cue",
+                             "nearest keyframe (px)", "cue-retrieved keyframe alone (px: read; bank gap, probe error)",
+                             "shift response", "gripper px, true cue",
                              "colour agreement (other colour)", "retrieved keyframe alone (other colour)",
                              "probe on true keyframes (colour)",
                              "probe gripper px (real frames)", "probe open/closed (real frames)",
@@ -392,6 +397,15 @@ def write_report(home: Path, content: ReportContent, figures: list[Figure]) -> P
     link_tmp.symlink_to(content.run_id)
     link_tmp.replace(reports / "latest")
     return final
+
+
+def _retrieved_cell(row: dict) -> str:
+    """The cue-retrieved keyframe's distance, with its bank gap and probe error where the bank recorded ends."""
+    read = row.get("cue_retrieved_keyframe_px")
+    if read is None:
+        return "n/a"
+    gap, probe = row.get("cue_retrieved_recorded_end_px"), row.get("probe_error_on_retrieved_px")
+    return f"{read:.1f}" + ("" if gap is None else f" ({gap:.1f}, {probe:.1f})")
 
 
 def _presence_cells(p: dict | None) -> list[str]:
