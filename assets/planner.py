@@ -230,7 +230,7 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
         raise ValueError(f"planner_retrieval_strength = {strength}, planner_cue_retrieval_px = "
                          f"{sweet_config.planner_cue_retrieval_px}: backend {backend.name} has no retrieval-"
                          "initialised editing; set both to 0")
-    keep_px = sweet_config.planner_keep_gripper_px
+    keep_px, keep_on = sweet_config.planner_keep_gripper_px, sweet_config.planner_keep_window_on
     if keep_px and not (backend.supports_retrieval and sweet_config.planner_cue_retrieval_px):
         raise ValueError(f"planner_keep_gripper_px = {keep_px} keeps the keyframe retrieved by the cue; it needs "
                          "planner_cue_retrieval_px > 0 and a backend with retrieval")
@@ -271,13 +271,14 @@ def planner_lora(context: AssetExecutionContext, sweet_config: SweetConfig, stor
 
     # the kept gripper window (checked above), like the radius, changes no weight and travels with the LoRA
     def save(directory) -> None:
-        backend.save_lora(directory, bank, strength, radius, keep_px)
+        backend.save_lora(directory, bank, strength, radius, keep_px, keep_on)
 
     return training_result(context, store, LORA, None, {**inputs, **bank_inputs}, summary, save,
                            backend.parameter_counts(),
                            extra_metadata={"backend": backend.name, "retrieval_strength": strength,
                                            "cue_retrieval_px": sweet_config.planner_cue_retrieval_px,
                                            "keep_gripper_px": keep_px,
+                                           "keep_window_on": keep_on,
                                            **({"exemplars": len(bank)} if bank is not None else {})})
 
 

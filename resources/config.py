@@ -145,11 +145,18 @@ class SweetConfig(ConfigurableResource):
                                               "every sample from its own noised target (docs/BENCHMARKS.md)")
     planner_keep_gripper_px: float = Field(ge=0, le=512, default=0.0, description="kontext-tiny with cue-aware "
                                            "retrieval: keep the retrieved keyframe's pixels in a square this wide "
-                                           "(px at planner_image_size) around the cue's end point, feathered, "
+                                           "(px at planner_image_size) around the cue's end point (or the "
+                                           "retrieved exemplar's gripper: planner_keep_window_on), feathered, "
                                            "because the edit puts the fingers back in the state the subtask's text "
                                            "usually ends in while the keyframe retrieved for the cue's colour shows "
                                            "that colour; changes no weight, travels with the LoRA; 0 = off "
                                            "(docs/BENCHMARKS.md, thirty-second session)")
+    planner_keep_window_on: Literal["cue", "retrieved"] = Field(default="cue", description="where the kept "
+                                                              "window (planner_keep_gripper_px) is centred: on the "
+                                                              "cue's end point, or on the retrieved exemplar's own "
+                                                              "recorded gripper end, which may lie a few pixels "
+                                                              "from the cue's end; travels with the LoRA "
+                                                              "(docs/BENCHMARKS.md, thirty-sixth session)")
     probe_steps: int = Field(ge=1, default=1200, description="task-state probe training steps (batch 32)")
     probe_finger_pairs: int = Field(ge=0, default=512, description="training frames of a task, spread over its "
                                     "training episodes, the task-state probe also sees re-rendered with the fingers "
@@ -326,7 +333,8 @@ ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
                      "planner_seed"),
     "planner_lora": (*PLANNER_MODEL, "arrow_dropout", "planner_lora_steps", "planner_batch_size", "lora_lr",
                      "planner_seed", "planner_retrieval_strength", "planner_cue_retrieval_px",
-                     "planner_retrieval_fraction", "planner_lora_options", "planner_keep_gripper_px"),
+                     "planner_retrieval_fraction", "planner_lora_options", "planner_keep_gripper_px",
+                     "planner_keep_window_on"),
     "video_baseline_model": ("device", "video_backend", "video_options", "planner_image_size",
                              "planner_inference_steps", "video_clip_frames", "arrow_dropout", "video_max_steps",
                              "video_batch_size", "planner_lr", "planner_seed", "video_budget_seconds"),

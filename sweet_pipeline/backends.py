@@ -108,7 +108,8 @@ class PlannerBackend(EditorBackend):
 
     @abstractmethod
     def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0,
-                  cue_retrieval_radius: float = 0.0, keep_gripper_px: float = 0.0) -> None: ...
+                  cue_retrieval_radius: float = 0.0, keep_gripper_px: float = 0.0,
+                  keep_window_on: str = "cue") -> None: ...
 
 
 class VideoBackend(EditorBackend):

@@ -349,7 +349,8 @@ def _plan(args: argparse.Namespace) -> int:
     with reading(base, "planner directory", field="--planner"):
         planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
                                num_steps=args.steps, retrieval_strength=args.retrieval_strength)
-    planner = _with_kept_gripper(_with_cue_retrieval(planner, args.cue_retrieval_px, lora), args.keep_gripper_px, lora)
+    planner = _with_kept_gripper(_with_cue_retrieval(planner, args.cue_retrieval_px, lora), args.keep_gripper_px, lora,
+                                 args.keep_window_on)
     size = planner.image_size
     o0 = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA) if w != size else frame
     keyframes = plan(planner, o0, steps, seed=args.seed)
@@ -402,7 +403,7 @@ def _rollout(args: argparse.Namespace) -> int:
             planner = load_planner(base, lora if (lora / "backend.json").exists() else None, device=args.device,
                                    retrieval_strength=args.retrieval_strength)
         planner = _with_kept_gripper(_with_cue_retrieval(planner, args.cue_retrieval_px, lora), args.keep_gripper_px,
-                                     lora)
+                                     lora, args.keep_window_on)
     sim = make_env(spec, args.image_size)
     result = run_trial(sim, policy, args.seed, args.target, planner, args.mode,
                        video=Path(args.video) if args.video else None, expert_noise=args.expert_noise,
@@ -454,24 +455,31 @@ def _with_cue_retrieval(planner, pixels: float | None, lora: Path):
         raise InputError(lora, str(err), field="--cue-retrieval-px") from None
 
 
-def _with_kept_gripper(planner, side_px: float | None, lora: Path):
-    """``planner`` keeping the retrieved keyframe in a ``side_px`` window around each cue's end, or unchanged
-    when not asked."""
-    if side_px is None:
+def _with_kept_gripper(planner, side_px: float | None, lora: Path, on: str | None = None):
+    """``planner`` keeping the retrieved keyframe in a ``side_px`` window centred ``on`` the cue's end or the
+    retrieved exemplar's gripper, or unchanged when neither is asked (each left None keeps the LoRA's own)."""
+    if side_px is None and on is None:
         return planner
+    field = "--keep-gripper-px" if side_px is not None else "--keep-window-on"
     if not hasattr(planner, "with_kept_gripper"):
         raise InputError(lora, f"the {planner.name} planner has no retrieval, so no retrieved gripper to keep",
-                         field="--keep-gripper-px")
+                         field=field)
+    side_px = planner.keep_retrieved_gripper_px if side_px is None else side_px
     if side_px and getattr(planner, "exemplars", None) is None:
         raise InputError(lora, "this LoRA has no exemplar bank, so there is no retrieved keyframe to keep",
-                         field="--keep-gripper-px")
-    return planner.with_kept_gripper(side_px)
+                         field=field)
+    return planner.with_kept_gripper(side_px, on)
 
 
 KEEP_GRIPPER_HELP = ("side in pixels, at the planner's side, of the square around each arrow's end where the plan "
                      "keeps the retrieved training keyframe (its gripper shows the arrow colour's state; the edit "
                      "tends to put the fingers back), feathered over its outer quarter; 0 = the edit everywhere; "
                      "default: the side stored with the LoRA (the profile's planner_keep_gripper_px)")
+
+KEEP_WINDOW_ON_HELP = ("where that square is centred: 'cue' (the arrow's end) or 'retrieved' (the retrieved "
+                       "exemplar's own gripper end, a few pixels from the arrow's end where the bank has no exemplar "
+                       "exactly there); default: the centre stored with the LoRA (the profile's "
+                       "planner_keep_window_on)")
 
 
 CUE_RETRIEVAL_HELP = ("cue-aware retrieval radius in pixels at the planner's side: only exemplars whose gripper "
@@ -634,6 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
     pl.add_argument("--cue-retrieval-px", type=bounded_float(0.0, 2048.0), default=None, help=CUE_RETRIEVAL_HELP)
     pl.add_argument("--keep-gripper-px", type=bounded_float(0.0, 2048.0), default=None, help=KEEP_GRIPPER_HELP)
+    pl.add_argument("--keep-window-on", choices=["cue", "retrieved"], default=None, help=KEEP_WINDOW_ON_HELP)
     pl.set_defaults(func=_plan)
 
     ro = verbs.add_parser(
@@ -654,6 +663,7 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--retrieval-strength", type=bounded_float(0.0, 1.0), default=None, help=RETRIEVAL_HELP)
     ro.add_argument("--cue-retrieval-px", type=bounded_float(0.0, 2048.0), default=None, help=CUE_RETRIEVAL_HELP)
     ro.add_argument("--keep-gripper-px", type=bounded_float(0.0, 2048.0), default=None, help=KEEP_GRIPPER_HELP)
+    ro.add_argument("--keep-window-on", choices=["cue", "retrieved"], default=None, help=KEEP_WINDOW_ON_HELP)
     ro.add_argument("--target", default="generated", choices=["generated", "real"],
                     help="track the planner's keyframes (generated, default) or the expert's (real)")
     ro.add_argument("--mode", default="one-shot", choices=["one-shot", "feedback"],

@@ -294,7 +294,10 @@ def test_the_kept_gripper_window_shows_the_retrieved_keyframe_at_the_cue_end_and
     base_dir = tmp_path / "base"
     base_dir.mkdir()
     save_base(KontextTiny(KontextTinyConfig(**TINY)), base_dir)
-    assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path).keep_retrieved_gripper_px == 8
+    loaded = KontextTinyPlanner.from_pretrained(base_dir, tmp_path)
+    assert loaded.keep_retrieved_gripper_px == 8 and loaded.keep_window_on == "cue"
+    bank.save(tmp_path, 0.5, cue_radius=0.1, keep_gripper_px=8, keep_window_on="retrieved")  # the centre travels too
+    assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path).keep_window_on == "retrieved"
     bank.save(tmp_path, 0.5, cue_radius=0.1)  # a bank saved without a window plans without one
     assert KontextTinyPlanner.from_pretrained(base_dir, tmp_path).keep_retrieved_gripper_px == 0
 

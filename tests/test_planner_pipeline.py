@@ -326,7 +326,7 @@ def test_sweet_plan_keep_gripper_px_overrides_the_window_stored_with_the_lora(pi
     real_plan, windows = planner_base.plan, []
 
     def spy(planner, *args, **kwargs):
-        windows.append(planner.keep_retrieved_gripper_px)
+        windows.append((planner.keep_retrieved_gripper_px, planner.keep_window_on))
         return real_plan(planner, *args, **kwargs)
 
     monkeypatch.setattr(planner_base, "plan", spy)
@@ -337,12 +337,15 @@ def test_sweet_plan_keep_gripper_px_overrides_the_window_stored_with_the_lora(pi
     cv2.imwrite(str(image), arrays["source_frames"][0][:, :, ::-1])
     arrow = ",".join(f"{64 * v:.2f}" for v in (*infos[0].start_point, *infos[0].end_point))
     dirs = ["--planner", str(store.path("planner_base", None)), "--lora", str(lora)]
-    for side in (None, "24", "0"):
-        option = [] if side is None else ["--keep-gripper-px", side]
+    for side, on in ((None, None), ("24", None), ("0", None), (None, "cue")):
+        option = ([] if side is None else ["--keep-gripper-px", side]) + \
+            ([] if on is None else ["--keep-window-on", on])
         assert sweet(["plan", "--image", str(image), "--task", "lift", "--arrow", arrow, *option,
-                      "--out", str(tmp_path / f"plan{side}.png"), *dirs]) == 0
-    stored = ExemplarBank.stored_keep_gripper_px(lora)
-    assert stored > 0 and windows == [stored, 24.0, 0.0], windows
+                      "--out", str(tmp_path / f"plan{side}{on}.png"), *dirs]) == 0
+    stored, stored_on = ExemplarBank.stored_keep_gripper_px(lora), ExemplarBank.stored_keep_window_on(lora)
+    # the tiny profile, like the cpu one, centres the window on the retrieved exemplar's gripper
+    assert stored > 0 and stored_on == "retrieved"
+    assert windows == [(stored, stored_on), (24.0, stored_on), (0.0, stored_on), (stored, "cue")], windows
     with pytest.raises(SystemExit) as refused:
         sweet(["plan", "--image", str(image), "--task", "lift", "--keep-gripper-px", "-1",
                "--out", str(tmp_path / "x.png"), *dirs])

@@ -134,9 +134,10 @@ class ExemplarBank:
             out.append(int(candidates[int(np.argmin(d))]))
         return np.array(out, dtype=np.int64)
 
-    def save(self, directory: Path, strength: float, cue_radius: float = 0.0, keep_gripper_px: float = 0.0) -> None:
-        """Write the bank, the retrieval strength, the cue radius and the kept gripper window (px) the planner
-        was built with."""
+    def save(self, directory: Path, strength: float, cue_radius: float = 0.0, keep_gripper_px: float = 0.0,
+             keep_window_on: str = "cue") -> None:
+        """Write the bank, the retrieval strength, the cue radius and the kept gripper window (side in px, and
+        where it is centred) the planner was built with."""
         from safetensors.numpy import save_file
 
         directory = Path(directory)
@@ -149,12 +150,18 @@ class ExemplarBank:
         save_file(arrays, str(directory / BANK_FILE))
         (directory / INDEX_FILE).write_text(json.dumps({"strength": strength, "cue_radius": cue_radius,
                                                         "keep_gripper_px": keep_gripper_px,
+                                                        "keep_window_on": keep_window_on,
                                                         "prompts": self.prompts}, indent=1))
 
     @staticmethod
     def stored_keep_gripper_px(directory: Path) -> float:
         """The kept gripper window a bank was saved with (0 for banks saved before it existed: what they had)."""
         return float(json.loads((Path(directory) / INDEX_FILE).read_text()).get("keep_gripper_px", 0.0))
+
+    @staticmethod
+    def stored_keep_window_on(directory: Path) -> str:
+        """Where a bank's kept window is centred ("cue" for banks saved before the choice existed: what they had)."""
+        return str(json.loads((Path(directory) / INDEX_FILE).read_text()).get("keep_window_on", "cue"))
 
     @classmethod
     def load(cls, directory: Path) -> tuple[ExemplarBank, float, float]:

@@ -43,7 +43,8 @@ class FluxKontextBackend(LocalDiffusersLora, PlannerBackend):
         return self._train_lora(sample_batch, train_config, checkpoint_dir, log, on_step)
 
     def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0,
-                  cue_retrieval_radius: float = 0.0, keep_gripper_px: float = 0.0) -> None:
+                  cue_retrieval_radius: float = 0.0, keep_gripper_px: float = 0.0,
+                  keep_window_on: str = "cue") -> None:
         if retrieval_strength:
             raise ValueError("flux-kontext samples every edit from noise; set planner_retrieval_strength = 0")
         self.planner.save_lora(directory)

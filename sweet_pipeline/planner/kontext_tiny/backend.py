@@ -68,10 +68,11 @@ class KontextTinyBackend(PlannerBackend):
         return self._train(sample_batch, train_config, checkpoint_dir, log, on_step)
 
     def save_lora(self, directory: Path, exemplars=None, retrieval_strength: float = 0.0,
-                  cue_retrieval_radius: float = 0.0, keep_gripper_px: float = 0.0) -> None:
+                  cue_retrieval_radius: float = 0.0, keep_gripper_px: float = 0.0,
+                  keep_window_on: str = "cue") -> None:
         save_lora(self.module, directory)
         if exemplars is not None:
-            exemplars.save(directory, retrieval_strength, cue_retrieval_radius, keep_gripper_px)
+            exemplars.save(directory, retrieval_strength, cue_retrieval_radius, keep_gripper_px, keep_window_on)
         self._write_backend_file(directory)
 
     def _train(self, sample_batch, train_config, checkpoint_dir: Path, log, on_step) -> dict:

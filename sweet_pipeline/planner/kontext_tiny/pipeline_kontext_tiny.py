@@ -130,15 +130,17 @@ class KontextTinyPlanner:
         """Base weights, optionally the LoRA, and the LoRA directory's exemplar bank when it has one
         (with the strength stored beside it unless ``retrieval_strength`` overrides it)."""
         model = load_base(base_dir)
-        exemplars, stored_strength, stored_radius, stored_keep = None, 0.0, 0.0, 0.0
+        exemplars, stored_strength, stored_radius, stored_keep, stored_on = None, 0.0, 0.0, 0.0, "cue"
         if lora_dir is not None:
             load_lora(model, lora_dir)
             if ExemplarBank.present(lora_dir):
                 exemplars, stored_strength, stored_radius = ExemplarBank.load(lora_dir)
                 stored_keep = ExemplarBank.stored_keep_gripper_px(lora_dir)
+                stored_on = ExemplarBank.stored_keep_window_on(lora_dir)
         strength = stored_strength if retrieval_strength is None else retrieval_strength
         radius = stored_radius if cue_retrieval_radius is None else cue_retrieval_radius
         kwargs.setdefault("keep_retrieved_gripper_px", stored_keep)
+        kwargs.setdefault("keep_window_on", stored_on)
         return cls(model, exemplars=exemplars, retrieval_strength=strength, cue_retrieval_radius=radius, **kwargs)
 
     @property
