@@ -35,7 +35,7 @@ def test_planner_artifacts_and_lineage(pipeline):
     # and, for Can and Square, 2 displaced ones in the demonstration's own (tiny profile)
     assert strength == 0.3 and len(bank) == 2 * 2 + 3 * 2 + 3 * 2 + 3 * 4 + 2 * 2
     # the tiny profile's kept gripper window travels with the LoRA
-    assert ExemplarBank.stored_keep_gripper_px(store.path("planner_lora", None)) == 8
+    assert ExemplarBank.stored_kept_window(store.path("planner_lora", None))[0] == 8
     assert set(lora["inputs"]) >= {f"counterfactual_exemplars[{t}]" for t in ("lift", "can", "square")}
     for task, same in (("lift", 0), ("can", 2), ("square", 2)):
         summary = json.loads((store.path("counterfactual_exemplars", task) / "counterfactuals.json").read_text())
@@ -342,7 +342,7 @@ def test_sweet_plan_keep_gripper_px_overrides_the_window_stored_with_the_lora(pi
             ([] if on is None else ["--keep-window-on", on])
         assert sweet(["plan", "--image", str(image), "--task", "lift", "--arrow", arrow, *option,
                       "--out", str(tmp_path / f"plan{side}{on}.png"), *dirs]) == 0
-    stored, stored_on = ExemplarBank.stored_keep_gripper_px(lora), ExemplarBank.stored_keep_window_on(lora)
+    stored, stored_on = ExemplarBank.stored_kept_window(lora)
     # the tiny profile, like the cpu one, centres the window on the retrieved exemplar's gripper
     assert stored > 0 and stored_on == "retrieved"
     assert windows == [(stored, stored_on), (24.0, stored_on), (0.0, stored_on), (stored, "cue")], windows

@@ -154,14 +154,11 @@ class ExemplarBank:
                                                         "prompts": self.prompts}, indent=1))
 
     @staticmethod
-    def stored_keep_gripper_px(directory: Path) -> float:
-        """The kept gripper window a bank was saved with (0 for banks saved before it existed: what they had)."""
-        return float(json.loads((Path(directory) / INDEX_FILE).read_text()).get("keep_gripper_px", 0.0))
-
-    @staticmethod
-    def stored_keep_window_on(directory: Path) -> str:
-        """Where a bank's kept window is centred ("cue" for banks saved before the choice existed: what they had)."""
-        return str(json.loads((Path(directory) / INDEX_FILE).read_text()).get("keep_window_on", "cue"))
+    def stored_kept_window(directory: Path) -> tuple[float, str]:
+        """(side in px, centre) of the kept gripper window a bank was saved with; banks saved before either
+        existed get what they had: no window (0), centred on the cue."""
+        index = json.loads((Path(directory) / INDEX_FILE).read_text())
+        return float(index.get("keep_gripper_px", 0.0)), str(index.get("keep_window_on", "cue"))
 
     @classmethod
     def load(cls, directory: Path) -> tuple[ExemplarBank, float, float]:

@@ -135,8 +135,7 @@ class KontextTinyPlanner:
             load_lora(model, lora_dir)
             if ExemplarBank.present(lora_dir):
                 exemplars, stored_strength, stored_radius = ExemplarBank.load(lora_dir)
-                stored_keep = ExemplarBank.stored_keep_gripper_px(lora_dir)
-                stored_on = ExemplarBank.stored_keep_window_on(lora_dir)
+                stored_keep, stored_on = ExemplarBank.stored_kept_window(lora_dir)
         strength = stored_strength if retrieval_strength is None else retrieval_strength
         radius = stored_radius if cue_retrieval_radius is None else cue_retrieval_radius
         kwargs.setdefault("keep_retrieved_gripper_px", stored_keep)
