@@ -107,6 +107,9 @@ def main() -> None:
                    help="weight of the auxiliary state loss: a linear head on the image features regresses the "
                         "object's position now and the goal keyframe's end-effector and object positions and "
                         "finger opening (sim labels, training only); default 0 = the diffusion loss alone")
+    p.add_argument("--state-normalisation", default="mean_std", choices=["mean_std", "positive"],
+                   help="proprioception normalisation: mean_std (lerobot's) or positive (training min -> 0, "
+                        "max -> 2, so the U-Net's Mish-first FiLM conditioning sees no negative inputs)")
     p.add_argument("--wrist-camera", action="store_true",
                    help="also observe robosuite's eye-in-hand camera (Diffusion Policy's robomimic setting): its "
                         "frames are rendered from the episodes' simulator states at --image-size")
@@ -178,6 +181,7 @@ def main() -> None:
                                      goal_fusion=args.goal_fusion, prediction_type=args.prediction_type,
                                      final_interval_tail=args.final_interval_tail,
                                      aux_state_weight=args.aux_state_weight,
+                                     state_normalisation=args.state_normalisation,
                                      **({"n_action_steps": args.n_action_steps} if args.n_action_steps else {}))
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")

@@ -238,6 +238,38 @@ def test_lerobot_save_load_and_samplers(dataset, tmp_path, lift_episodes):
         GoalPolicy.from_pretrained(tmp_path)
 
 
+def test_positive_state_normalisation_feeds_the_unet_states_in_0_2_and_round_trips(lift_episodes, annotations,
+                                                                                      tmp_path):
+    """state_normalisation = positive: lerobot's own preprocessor maps the training states' min to 0 and max
+    to 2 (the U-Net's FiLM conditioning starts with a Mish, nearly flat below 0); mean_std leaves about half
+    of them negative; the saved predictor normalises a live state the same way."""
+    from sweet_pipeline.predictor.configuration_goal_diffusion import STATE
+
+    states = np.concatenate([e.state for e in lift_episodes])
+    normalised = {}
+    for mode in ("mean_std", "positive"):
+        settings = replace(TINY, state_normalisation=mode)
+        data = GoalChunkDataset(lift_episodes, annotations, settings, stride=4)
+        _, pre, _ = build_policy(settings, data.stats())
+        batch = data.sample(np.random.default_rng(0), 64, "real")
+        normalised[mode] = pre(batch)[STATE]
+        whole = pre({**batch, STATE: torch.as_tensor(states, dtype=torch.float32)[:, None]})[STATE]
+        if mode == "positive":
+            assert float(whole.min()) == pytest.approx(0, abs=1e-4) and float(whole.max()) == pytest.approx(2, abs=1e-3)
+            assert torch.allclose(whole.amin(0), torch.zeros(1, states.shape[1]), atol=1e-4)
+    assert float((normalised["mean_std"] < -0.1).float().mean()) > 0.2  # what the Mish would flatten
+    assert float(normalised["positive"].min()) >= 0 and float(normalised["positive"].max()) <= 2 + 1e-3
+    settings = replace(TINY, state_normalisation="positive")
+    data = GoalChunkDataset(lift_episodes, annotations, settings, stride=4)
+    torch.manual_seed(0)
+    policy, pre, post = build_policy(settings, data.stats())
+    save_predictor(tmp_path / "p", policy, pre, post, settings)
+    loaded = GoalPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.settings.state_normalisation == "positive"
+    live = torch.as_tensor(lift_episodes[0].state[:1], dtype=torch.float32)[None]
+    assert torch.allclose(loaded.pre({**batch, STATE: live})[STATE], pre({**batch, STATE: live})[STATE])
+
+
 def test_a_cut_backbone_has_a_finer_map_and_round_trips(dataset, tmp_path, lift_episodes):
     cut = replace(TINY, backbone_stages=3)
     torch.manual_seed(0)

@@ -65,6 +65,14 @@ class PredictorSettings:
                                       "and object's positions and the finger opening at the goal keyframe "
                                       "(labels from simulated episodes, standardised; training only, the "
                                       "policy's inputs are unchanged); 0 = lerobot's diffusion loss alone", ge=0)
+    # lerobot's U-Net takes the global conditioning through FiLM encoders that start with a Mish, which is
+    # nearly flat (and not monotonic) below zero: a mean/std-normalised eef position on the negative side
+    # of its range barely reaches the U-Net. On Can with the true object position as input, the policy
+    # ignored the can (3/20 trials); with inputs in [0, 2], 9/20 (docs/BENCHMARKS.md, thirty-seventh session)
+    state_normalisation: str = setting("mean_std", "how proprioception is normalised before the U-Net: mean_std "
+                                       "(lerobot's) or positive (min -> 0, max -> 2 over the training data, so "
+                                       "the conditioning's first Mish sees no negative inputs)",
+                                       choices=("mean_std", "positive"))
     n_obs_steps: int = setting(1, "observation frames per action chunk", ge=1)
     horizon: int = setting(16, "actions per predicted chunk", ge=1)
     n_action_steps: int = setting(8, "actions of each chunk executed before predicting again", ge=1)
@@ -95,12 +103,16 @@ class PredictorSettings:
     def training_json(self) -> dict:
         """The settings that change the trained weights: ``to_json`` without the inference-only ones, so
         a checkpoint trained once serves any chunk length or sampler."""
-        return {k: v for k, v in self.to_json().items() if k not in INFERENCE_ONLY_SETTINGS}
+        return {k: v for k, v in self.to_json().items() if k not in INFERENCE_ONLY_SETTINGS
+                and not (k in ADDED_LATER and v == ADDED_LATER[k])}
 
 
 # read at inference only (lerobot's training loss uses horizon and n_obs_steps, and this house's chunk
 # sampler ignores DiffusionConfig.drop_n_last_frames): changing one must not retrain a predictor
 INFERENCE_ONLY_SETTINGS = ("n_action_steps", "inference_sampler", "num_inference_steps")
+# settings added after predictors were trained, with the value those predictors had: left out of the
+# training key at that value, so checkpoints and stores from before keep their key (and stay fresh)
+ADDED_LATER = {"state_normalisation": "mean_std"}
 
 
 @dataclass

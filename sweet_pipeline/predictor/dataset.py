@@ -228,10 +228,17 @@ class GoalChunkDataset:
             return {k: torch.tensor(v, dtype=torch.float32) for k, v in
                     {"mean": x.mean(0), "std": x.std(0) + 1e-6, "min": x.min(0), "max": x.max(0)}.items()}
 
+        def positive_stats(x: np.ndarray) -> dict[str, torch.Tensor]:
+            # lerobot's MEAN_STD step computes (x - mean) / std: with mean = min and std = (max - min) / 2
+            # the training data lands in [0, 2] (PredictorSettings.state_normalisation)
+            stats = vector_stats(x)
+            return {**stats, "mean": stats["min"], "std": torch.clamp((stats["max"] - stats["min"]) / 2, min=1e-6)}
+
+        state_stats = positive_stats if self.settings.state_normalisation == "positive" else vector_stats
         frames = np.concatenate(self.frames)
         goals = np.concatenate([np.stack(list(self.real_goal.values()))] + list(self.edited_goal.values()))
         stats = {CURRENT_IMAGE: image_stats(frames), GOAL_IMAGE: image_stats(goals),
-                 STATE: vector_stats(np.concatenate(self.states)), ACTION: vector_stats(np.concatenate(self.actions))}
+                 STATE: state_stats(np.concatenate(self.states)), ACTION: vector_stats(np.concatenate(self.actions))}
         if self.wrist_frames is not None:
             stats[WRIST_IMAGE] = image_stats(np.concatenate(self.wrist_frames))
         if self.aux_labels is not None:
