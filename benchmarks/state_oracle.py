@@ -31,38 +31,11 @@ from sweet_pipeline.evaluation.closed_loop import proprioception
 from sweet_pipeline.evaluation.stats import LIFTED_M
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
 from sweet_pipeline.sim.env import make_env
-from sweet_pipeline.sim.experts import make_expert
 from sweet_pipeline.sim.rollout import observation_arrays, run_expert, warm_up
 from sweet_pipeline.tasks import get_task_spec
 
 STATE_DIM = 9
 HORIZON = 16
-
-
-def expert_with_clean_labels(sim, seed: int, noise_std: float) -> tuple[Episode, bool]:
-    """DART-style demonstration: the expert's action plus noise is executed, its noise-free action is
-    recorded as the label."""
-    obs = warm_up(sim, seed)
-    expert = make_expert(sim, seed, noise_std=0.0)
-    rng = np.random.default_rng(20_000 + seed)
-    rows: dict[str, list] = {k: [] for k in ("eef_pos", "eef_quat", "gripper_qpos", "object_pos", "object_quat")}
-    actions, phases, states = [], [], []
-    for _ in range(sim.spec.max_expert_steps):
-        for k, v in observation_arrays(sim, obs).items():
-            rows[k].append(v)
-        states.append(sim.flat_state())
-        step = expert.act(obs)
-        actions.append(step.action)
-        phases.append(step.phase)
-        executed = step.action.copy()
-        executed[:3] = np.clip(executed[:3] + rng.normal(0.0, noise_std, 3), -1, 1)
-        obs = sim.step(executed)
-        if expert.finished:
-            break
-    episode = Episode(task=sim.spec.name, seed=seed, images=np.zeros((len(actions), 0, 0, 3), dtype=np.uint8),
-                      actions=np.asarray(actions), phases=np.asarray(phases, dtype=np.int64),
-                      sim_states=np.asarray(states), source="expert", **{k: np.asarray(v) for k, v in rows.items()})
-    return episode, sim.success()
 
 
 def goal_vector(episode: Episode, k: int) -> np.ndarray:
@@ -105,12 +78,11 @@ def main() -> None:
     spec = get_task_spec(args.task)
     tail = args.task == "can" if args.final_tail == "auto" else args.final_tail == "on"
     sim = make_env(spec, 64)
-    collect = expert_with_clean_labels if args.clean_labels else run_expert
     t0 = time.perf_counter()
     demos, seed = [], 1000
     with tqdm(total=args.demos, desc=f"{args.task} demos") as bar:
         while len(demos) < args.demos:
-            episode, ok = collect(sim, seed, noise_std=args.expert_noise)
+            episode, ok = run_expert(sim, seed, noise_std=args.expert_noise, clean_labels=args.clean_labels)
             seed += 1
             if ok:
                 demos.append((episode, annotate_from_phases(spec, episode, len(demos), sim.camera_matrix(),

@@ -80,6 +80,22 @@ def test_the_careful_grasp_slows_the_last_centimetres_and_waits_before_closing()
         sim.close()
 
 
+def test_clean_labels_execute_the_noise_and_record_the_experts_own_action():
+    """run_expert(clean_labels=True), DART-style: the noise moves the arm (the states leave the noise-free
+    run's) but the recorded actions are the expert's noise-free ones (the first equals the noise-free run's,
+    where the default records the noise)."""
+    sim = make_env(get_task_spec("lift"), 64)
+    try:
+        clean, ok_clean = run_expert(sim, 1002, noise_std=0.0)
+        dart, ok_dart = run_expert(sim, 1002, noise_std=0.2, clean_labels=True)
+        noisy, _ = run_expert(sim, 1002, noise_std=0.2)
+    finally:
+        sim.close()
+    assert ok_clean and ok_dart
+    assert np.allclose(dart.actions[0], clean.actions[0]) and not np.allclose(noisy.actions[0], clean.actions[0])
+    assert not np.allclose(dart.eef_pos[5], clean.eef_pos[5], atol=1e-4)
+
+
 @pytest.mark.parametrize("task", ["lift", "can", "square"])
 def test_scene_cues_point_where_the_expert_goes(task):
     """The user-specified cue mode in simulation: cues computed from the object and target poses end

@@ -35,15 +35,18 @@ def warm_up(sim: SimEnv, seed: int, initial_state: np.ndarray | None = None) -> 
     return obs
 
 
-def run_expert(sim: SimEnv, seed: int, noise_std: float = 0.08, **expert_options) -> tuple[Episode, bool]:
+def run_expert(sim: SimEnv, seed: int, noise_std: float = 0.08, clean_labels: bool = False,
+               **expert_options) -> tuple[Episode, bool]:
     """Run the task's scripted expert from the initial state of ``seed``; no rendering. ``expert_options``
-    set the expert's fields (``sim.experts``).
+    set the expert's fields (``sim.experts``). ``clean_labels`` (DART-style): the position noise is added
+    to the executed action only and the expert's noise-free action is recorded.
 
     Returns the episode (``images`` empty, shape (T, 0, 0, 3)) and whether the env's own success
     check held at the end.
     """
     obs = warm_up(sim, seed)
-    expert = make_expert(sim, seed, noise_std=noise_std, **expert_options)
+    expert = make_expert(sim, seed, noise_std=0.0 if clean_labels else noise_std, **expert_options)
+    execution_noise = np.random.default_rng(20_000 + seed) if clean_labels else None
     rows: dict[str, list] = {k: [] for k in ("eef_pos", "eef_quat", "gripper_qpos", "object_pos", "object_quat")}
     actions, phases, states = [], [], []
     for _ in range(sim.spec.max_expert_steps):
@@ -53,7 +56,11 @@ def run_expert(sim: SimEnv, seed: int, noise_std: float = 0.08, **expert_options
         step = expert.act(obs)
         actions.append(step.action)
         phases.append(step.phase)
-        obs = sim.step(step.action)
+        executed = step.action
+        if execution_noise is not None:
+            executed = step.action.copy()
+            executed[:3] = np.clip(executed[:3] + execution_noise.normal(0.0, noise_std, 3), -1, 1)
+        obs = sim.step(executed)
         if expert.finished:
             break
     success = sim.success()
