@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sweet_pipeline.data.schema import Episode
+from sweet_pipeline.data.schema import Episode, EpisodeFormatError
 from sweet_pipeline.evaluation.closed_loop import proprioception
 from sweet_pipeline.evaluation.stats import LIFTED_M
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
@@ -163,7 +163,11 @@ def main() -> None:
         if not ok:
             trials.append({"seed": trial_seed, "excluded": "the expert failed from this state"})
             continue
-        annotation = annotate_from_phases(spec, reference, 0, sim.camera_matrix(), sim.image_size)
+        try:
+            annotation = annotate_from_phases(spec, reference, 0, sim.camera_matrix(), sim.image_size)
+        except EpisodeFormatError as err:  # the closed loop excludes such a seed too (_prepare_seed)
+            trials.append({"seed": trial_seed, "excluded": f"no reference: {err}"})
+            continue
         goals = [goal_vector(reference, tr.end_frame) for tr in annotation.transitions]
         obs = warm_up(sim, trial_seed)
         noise = torch.Generator().manual_seed(trial_seed)
