@@ -30,6 +30,7 @@ from sweet_pipeline.data.schema import Episode, EpisodeFormatError
 from sweet_pipeline.evaluation.closed_loop import proprioception
 from sweet_pipeline.evaluation.stats import LIFTED_M
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
+from sweet_pipeline.predictor.dataset import interval_chunks
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.sim.rollout import observation_arrays, run_expert, warm_up
 from sweet_pipeline.tasks import get_task_spec
@@ -90,18 +91,15 @@ def main() -> None:
                 bar.update()
     demo_seconds = time.perf_counter() - t0
     rows, labels, pads = [], [], []
-    for episode, annotation in demos:
-        state = np.concatenate([episode.eef_pos, episode.eef_quat, episode.gripper_qpos], 1)
-        last = len(annotation.transitions) - 1
-        for i, tr in enumerate(annotation.transitions):
-            end = len(episode.actions) if tail and i == last else tr.end_frame
-            goal = goal_vector(episode, tr.end_frame)
-            for t in range(tr.start_frame, end):
-                idx = np.arange(t, t + HORIZON)
-                pads.append(idx >= end)
-                labels.append(episode.actions[np.minimum(idx, end - 1)])
-                rows.append(observation_vector(state[t], episode.object_pos[t], episode.object_quat[t], goal,
-                                               args.relative))
+    # the image predictor's own windows: interval-end copy padding, the last subgoal's tail where set
+    for chunk in interval_chunks([annotation for _, annotation in demos], 1, tail):
+        episode = demos[chunk.episode][0]
+        idx = np.arange(chunk.start, chunk.start + HORIZON)
+        pads.append(idx >= chunk.action_end)
+        labels.append(episode.actions[np.minimum(idx, chunk.action_end - 1)])
+        rows.append(observation_vector(episode.state[chunk.start], episode.object_pos[chunk.start],
+                                       episode.object_quat[chunk.start], goal_vector(episode, chunk.interval_end),
+                                       args.relative))
     x = torch.tensor(np.array(rows), dtype=torch.float32)
     a = torch.tensor(np.array(labels), dtype=torch.float32)
     pad = torch.tensor(np.array(pads))
