@@ -259,3 +259,28 @@ def test_the_finger_reader_also_learns_the_reset_frames(lift_episodes):
     assert np.array_equal(frames, settled | reset)
     assert frames[0] and not settled[0]  # the reset fingers are half-open: closed by width, open by command
     assert not frames[np.argmax(commanded)]  # the first closed-command frame: fingers still open
+
+
+def test_the_reader_trained_beside_the_keypoints_is_bit_for_bit_the_reader_trained_after_them():
+    """``train_probe`` trains the finger reader in a second thread: every weight must equal training the keypoints
+    and then the reader in one thread, and the global generator must end where that order left it."""
+    rng = np.random.default_rng(0)
+    closed_frames, closed_points = _gripper_frames(rng, 60, "fingers")
+    open_frames, open_points = _gripper_frames(rng, 60, "none")
+    frames, points = np.concatenate([closed_frames, open_frames]), np.concatenate([closed_points, open_points])
+    command = np.concatenate([np.ones(60), np.zeros(60)]).astype(np.float32)
+    cfg = ProbeConfig(image_size=32, input_size=None, channels=8, steps=40, batch_size=16, lr=5e-3,
+                      displaced_fraction=0.0, finger_crop_px=12, finger_steps=60, finger_batch_size=16)
+    beside, _ = train_probe(frames, points, command, cfg, progress=False)
+    after_beside = torch.rand(4)
+    after, _ = train_probe(frames, points, command, cfg, progress=False, reader_in_thread=False)
+    after_after = torch.rand(4)
+    weights = after.state_dict()
+    assert any(name.startswith("fingers.") for name in weights)
+    for name, weight in beside.state_dict().items():
+        assert torch.equal(weight, weights[name]), name
+    assert torch.equal(after_beside, after_after)
+    # and the reader did learn: it is not its initial weights
+    torch.manual_seed(cfg.seed)
+    initial = TaskStateProbe(cfg).fingers.state_dict()
+    assert not all(torch.equal(w, beside.fingers.state_dict()[n]) for n, w in initial.items())

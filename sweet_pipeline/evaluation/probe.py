@@ -33,6 +33,7 @@ command switch from the arm's pose (docs/BENCHMARKS.md, thirty-first and thirty-
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -237,7 +238,7 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
                 progress: bool = True, log=None,
                 displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                 finger_pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                settled: np.ndarray | None = None,
+                settled: np.ndarray | None = None, reader_in_thread: bool = True,
                 ) -> tuple[TaskStateProbe, list[float]]:
     """Train on real frames (images (N, H, W, 3) uint8, points (N, 2, 2) normalised, closed (N,) 0/1) and,
     given ``displaced`` (the same three for counterfactual frames), on those for ``cfg.displaced_fraction``
@@ -246,14 +247,36 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
     the open/closed loss only: e.g. the frames after a gripper command switch while the fingers still move,
     where the commanded state is not what the frame shows.
 
-    With ``cfg.finger_crop_px`` the finger reader is trained next (``train_finger_reader``) on the real frames
+    With ``cfg.finger_crop_px`` the finger reader is also trained (``train_finger_reader``) on the real frames
     marked in ``settled`` (N,) bool (``finger_reader_frames``: those whose fingers show their label, and the reset
-    frames; all where None), the pairs and the displaced frames. The losses returned are the keypoint-and-context
-    phase's."""
+    frames; all where None), the pairs and the displaced frames. The two share no weights and no random stream,
+    so the reader trains in a second thread beside the keypoints (a lone data worker's probe otherwise left a
+    core idle for ~15 min) and the weights are bit for bit those of training them one after the other
+    (``reader_in_thread=False``, the order before). The losses returned are the keypoint-and-context phase's."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = TaskStateProbe(cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    reader_job = reader_rng = None
+
+    def train_reader(generator: torch.Generator | None) -> list[float]:
+        keep = (np.ones(len(images), bool) if settled is None else np.asarray(settled, bool)) & ~np.isnan(closed)
+        return train_finger_reader(
+            model.fingers, cfg, (images[keep], points[keep, 0], closed[keep]),
+            finger_pairs=None if finger_pairs is None else (finger_pairs[0], finger_pairs[1][:, 0], finger_pairs[2]),
+            displaced=None if displaced is None else (displaced[0], displaced[1][:, 0], displaced[2]),
+            progress=progress, log=log, generator=generator)
+
+    if model.fingers is not None and reader_in_thread:
+        # the reader's own generator, seeded as train_finger_reader seeds the global one when run alone
+        reader_rng = torch.Generator().manual_seed(cfg.seed)
+        reader_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="finger-reader")
+        reader_job = reader_pool.submit(train_reader, reader_rng)
+        reader_pool.shutdown(wait=False)
+    # the keypoint phase's optimiser leaves the reader alone (it had no gradient here anyway): its zero_grad and
+    # step must not touch the weights the reader's thread is training
+    reader_ids = {id(q) for q in model.fingers.parameters()} if model.fingers is not None else set()
+    opt = torch.optim.AdamW([q for q in model.parameters() if id(q) not in reader_ids], lr=cfg.lr,
+                            weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps)
     n_displaced = round(cfg.batch_size * cfg.displaced_fraction) if displaced is not None and len(displaced[0]) else 0
     n_pairs = round(cfg.batch_size * cfg.finger_pair_fraction / 2) if finger_pairs is not None and len(
@@ -289,25 +312,27 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
         losses.append(_optimiser_step(opt, sched, loss))
         if log and (step + 1) % 250 == 0:
             log(f"probe step {step + 1}/{cfg.steps}: loss {np.mean(losses[-250:]):.3f}")
-    if model.fingers is not None:
-        keep = (np.ones(len(images), bool) if settled is None else np.asarray(settled, bool)) & ~np.isnan(closed)
-        train_finger_reader(model.fingers, cfg, (images[keep], points[keep, 0], closed[keep]),
-                            finger_pairs=None if finger_pairs is None else
-                            (finger_pairs[0], finger_pairs[1][:, 0], finger_pairs[2]),
-                            displaced=None if displaced is None else (displaced[0], displaced[1][:, 0], displaced[2]),
-                            progress=progress, log=log)
+    if reader_job is not None:
+        reader_job.result()  # re-raises the reader's error, if any
+        # leave the global generator where the sequential reader left it
+        torch.set_rng_state(reader_rng.get_state())
+    elif model.fingers is not None:
+        train_reader(None)
     return model.eval(), losses
 
 
 def train_finger_reader(reader: FingerReader, cfg: ProbeConfig, real: tuple[np.ndarray, np.ndarray, np.ndarray],
                         finger_pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                         displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                        progress: bool = True, log=None) -> list[float]:
+                        progress: bool = True, log=None, generator: torch.Generator | None = None) -> list[float]:
     """Train ``reader`` in place on crops around the true gripper point (jittered by ``cfg.finger_jitter_px``) of
     three sources, each (frames (n, H, W, 3) uint8, gripper points (n, 2) normalised, closed (n,) 0/1): real frames
     whose fingers show their label, finger-swapped pairs (adjacent rows; ``cfg.finger_pair_fraction_of_crops`` of
-    each batch) and displaced-arm frames (``cfg.finger_displaced_fraction_of_crops``). Returns the losses."""
-    torch.manual_seed(cfg.seed)
+    each batch) and displaced-arm frames (``cfg.finger_displaced_fraction_of_crops``). Its torch random draws come
+    from ``generator`` (for training beside another model), else from the global generator seeded with
+    ``cfg.seed``. Returns the losses."""
+    if generator is None:
+        torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     opt = torch.optim.AdamW(reader.parameters(), lr=cfg.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.finger_steps)
@@ -335,7 +360,7 @@ def train_finger_reader(reader: FingerReader, cfg: ProbeConfig, real: tuple[np.n
         closed = np.concatenate([src[2][i] for src, i in parts]).astype(np.float32)
         x = torch.from_numpy(gripper_crops(frames, centres, reader.crop_px, cfg.finger_jitter_px, rng))
         x = x.permute(0, 3, 1, 2).float() / 255.0
-        x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1)).clamp(0, 1)  # the probe's brightness jitter
+        x = (x * torch.empty(len(x), 1, 1, 1).uniform_(0.9, 1.1, generator=generator)).clamp(0, 1)  # as the probe's
         loss = F.binary_cross_entropy_with_logits(reader(x), torch.from_numpy(closed))
         losses.append(_optimiser_step(opt, sched, loss))
         if log and (step + 1) % 500 == 0:
