@@ -72,6 +72,12 @@ def main() -> None:
     p.add_argument("--expert-noise", type=float, default=0.08, help="expert action noise (default 0.08, the stores')")
     p.add_argument("--clean-labels", action="store_true",
                    help="DART-style demos: execute the noisy action, record the expert's noise-free one")
+    p.add_argument("--budget-scale", type=float, default=1.0,
+                   help="multiply each subgoal's scripted step budget (default 1: the closed loop's); a diagnostic "
+                        "of whether the policy runs out of time")
+    p.add_argument("--padding", choices=["copy", "hold"], default="copy",
+                   help="labels past an interval's end: copy its last action (lerobot's copy padding, the "
+                        "predictor's; default) or hold: zero arm motion, the last gripper command")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary and every trial here")
     args = p.parse_args()
@@ -96,7 +102,10 @@ def main() -> None:
         episode = demos[chunk.episode][0]
         idx = np.arange(chunk.start, chunk.start + HORIZON)
         pads.append(idx >= chunk.action_end)
-        labels.append(episode.actions[np.minimum(idx, chunk.action_end - 1)])
+        label = episode.actions[np.minimum(idx, chunk.action_end - 1)].copy()
+        if args.padding == "hold":  # OSC_POSE deltas of zero hold the pose; the gripper keeps its command
+            label[idx >= chunk.action_end, :6] = 0.0
+        labels.append(label)
         rows.append(observation_vector(episode.state[chunk.start], episode.object_pos[chunk.start],
                                        episode.object_quat[chunk.start], goal_vector(episode, chunk.interval_end),
                                        args.relative))
@@ -152,7 +161,7 @@ def main() -> None:
                                                      clip_sample=True, clip_sample_range=1.0, prediction_type="sample")
     policy.diffusion.num_inference_steps = 10
 
-    budgets = spec.step_budgets(scripted=True)
+    budgets = [round(b * args.budget_scale) for b in spec.step_budgets(scripted=True)]
     object_key = spec.object_obs[0]
     trials = []
     t0 = time.perf_counter()
@@ -169,7 +178,7 @@ def main() -> None:
         goals = [goal_vector(reference, tr.end_frame) for tr in annotation.transitions]
         obs = warm_up(sim, trial_seed)
         noise = torch.Generator().manual_seed(trial_seed)
-        z0, lift, success = float(obs[object_key][2]), 0.0, False
+        z0, lift, success, object_at_end = float(obs[object_key][2]), 0.0, False, []
         for m, budget in enumerate(budgets):
             t = 0
             while t < budget and not success:
@@ -190,13 +199,19 @@ def main() -> None:
                     if m == len(budgets) - 1 and sim.success():
                         success = True
                         break
-        trials.append({"seed": trial_seed, "success": success, "object_lift_m": lift})
+            # every subgoal but the last runs its whole budget: where the object is when the next goal is shown
+            object_at_end.append([round(float(c), 3) for c in obs[object_key][:3]])
+        trials.append({"seed": trial_seed, "success": success, "object_lift_m": lift,
+                       "object_at_subgoal_end": object_at_end,
+                       "goal_object": [[round(float(c), 3) for c in reference.object_pos[tr.end_frame]]
+                                       for tr in annotation.transitions]})
     sim.close()
     run = [r for r in trials if "success" in r]
     summary = {"task": args.task, "demos": args.demos, "chunks": len(xn), "steps": args.steps,
                "batch_size": args.batch_size, "seed": args.seed, "n_action_steps": args.n_action_steps,
                "final_tail": tail, "state_normalisation": args.state_normalisation, "relative": args.relative,
-               "expert_noise": args.expert_noise, "clean_labels": args.clean_labels,
+               "expert_noise": args.expert_noise, "clean_labels": args.clean_labels, "budgets": budgets,
+               "padding": args.padding,
                "success": sum(r["success"] for r in run), "trials": len(run),
                "failed_never_lifted": sum(not r["success"] and r["object_lift_m"] < LIFTED_M for r in run),
                "final_loss": float(np.mean(losses[-100:])) if losses else None,
