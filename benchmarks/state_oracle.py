@@ -53,6 +53,11 @@ def observation_vector(state: np.ndarray, object_pos: np.ndarray, object_quat: n
     return np.concatenate([state, object_pos, object_quat, goal])
 
 
+def _mm(position: np.ndarray) -> list[float]:
+    """A position for the trial record, in metres to the millimetre."""
+    return [round(float(c), 3) for c in position]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="can", help="lift, can or square (default can)")
@@ -101,10 +106,11 @@ def main() -> None:
     for chunk in interval_chunks([annotation for _, annotation in demos], 1, tail):
         episode = demos[chunk.episode][0]
         idx = np.arange(chunk.start, chunk.start + HORIZON)
-        pads.append(idx >= chunk.action_end)
+        pad = idx >= chunk.action_end
+        pads.append(pad)
         label = episode.actions[np.minimum(idx, chunk.action_end - 1)].copy()
         if args.padding == "hold":  # OSC_POSE deltas of zero hold the pose; the gripper keeps its command
-            label[idx >= chunk.action_end, :6] = 0.0
+            label[pad, :6] = 0.0
         labels.append(label)
         rows.append(observation_vector(episode.state[chunk.start], episode.object_pos[chunk.start],
                                        episode.object_quat[chunk.start], goal_vector(episode, chunk.interval_end),
@@ -200,11 +206,10 @@ def main() -> None:
                         success = True
                         break
             # every subgoal but the last runs its whole budget: where the object is when the next goal is shown
-            object_at_end.append([round(float(c), 3) for c in obs[object_key][:3]])
+            object_at_end.append(_mm(obs[object_key][:3]))
         trials.append({"seed": trial_seed, "success": success, "object_lift_m": lift,
                        "object_at_subgoal_end": object_at_end,
-                       "goal_object": [[round(float(c), 3) for c in reference.object_pos[tr.end_frame]]
-                                       for tr in annotation.transitions]})
+                       "goal_object": [_mm(reference.object_pos[tr.end_frame]) for tr in annotation.transitions]})
     sim.close()
     run = [r for r in trials if "success" in r]
     summary = {"task": args.task, "demos": args.demos, "chunks": len(xn), "steps": args.steps,
