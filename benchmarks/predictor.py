@@ -110,6 +110,9 @@ def main() -> None:
     p.add_argument("--state-normalisation", default="mean_std", choices=["mean_std", "positive"],
                    help="proprioception normalisation: mean_std (lerobot's) or positive (training min -> 0, "
                         "max -> 2, so the U-Net's Mish-first FiLM conditioning sees no negative inputs)")
+    p.add_argument("--interval-padding", default="copy", choices=["copy", "hold"],
+                   help="action labels past an interval's end: copy (its last action repeated, lerobot's copy "
+                        "padding) or hold (zero motion, the gripper's last command)")
     p.add_argument("--wrist-camera", action="store_true",
                    help="also observe robosuite's eye-in-hand camera (Diffusion Policy's robomimic setting): its "
                         "frames are rendered from the episodes' simulator states at --image-size")
@@ -182,6 +185,7 @@ def main() -> None:
                                      final_interval_tail=args.final_interval_tail,
                                      aux_state_weight=args.aux_state_weight,
                                      state_normalisation=args.state_normalisation,
+                                     interval_padding=args.interval_padding,
                                      **({"n_action_steps": args.n_action_steps} if args.n_action_steps else {}))
         if args.variant == "real":
             episodes, annotations = _episodes(args.task, args.home, "train")

@@ -3,8 +3,9 @@
 lerobot's Diffusion Policy with no camera: proprioception as ``observation.state`` and the object's true
 pose plus the goal keyframe's eef position, finger opening and object position as
 ``observation.environment_state``. Everything else is the image predictor's: the chunks (interval-end
-copy padding, the last subgoal's tail on Can), the U-Net sizes, the clean-chunk target at lr 1e-3, DDIM 10,
-the scripted step budgets and the env's own success check. So it measures what the data, the protocol and
+padding, copy or hold as ``PredictorSettings.interval_padding``; the last subgoal's tail on Can), the
+U-Net sizes, the clean-chunk target at lr 1e-3, DDIM 10, the scripted step budgets and the env's own
+success check. So it measures what the data, the protocol and
 the U-Net can reach when perception is perfect: if this fails, no image encoder will fix it.
 
     python -m benchmarks.state_oracle --task can --demos 100 --steps 3000 --trials 20 \\
@@ -30,7 +31,7 @@ from sweet_pipeline.data.schema import Episode, EpisodeFormatError
 from sweet_pipeline.evaluation.closed_loop import proprioception
 from sweet_pipeline.evaluation.stats import LIFTED_M
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
-from sweet_pipeline.predictor.dataset import interval_chunks
+from sweet_pipeline.predictor.dataset import interval_chunks, padded_chunk_actions
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.sim.rollout import observation_arrays, run_expert, warm_up
 from sweet_pipeline.tasks import get_task_spec
@@ -102,15 +103,11 @@ def main() -> None:
                 bar.update()
     demo_seconds = time.perf_counter() - t0
     rows, labels, pads = [], [], []
-    # the image predictor's own windows: interval-end copy padding, the last subgoal's tail where set
+    # the image predictor's own windows and padding (copy or hold), the last subgoal's tail where set
     for chunk in interval_chunks([annotation for _, annotation in demos], 1, tail):
         episode = demos[chunk.episode][0]
-        idx = np.arange(chunk.start, chunk.start + HORIZON)
-        pad = idx >= chunk.action_end
+        label, pad = padded_chunk_actions(episode.actions, chunk.start, HORIZON, chunk.action_end, args.padding)
         pads.append(pad)
-        label = episode.actions[np.minimum(idx, chunk.action_end - 1)].copy()
-        if args.padding == "hold":  # OSC_POSE deltas of zero hold the pose; the gripper keeps its command
-            label[pad, :6] = 0.0
         labels.append(label)
         rows.append(observation_vector(episode.state[chunk.start], episode.object_pos[chunk.start],
                                        episode.object_quat[chunk.start], goal_vector(episode, chunk.interval_end),

@@ -50,6 +50,27 @@ def test_chunks_stop_at_the_interval_end_and_see_its_keyframe(dataset, lift_epis
         assert c.interval_start <= c.start < c.interval_end
 
 
+def test_hold_padding_stays_put_past_the_interval_end_and_keeps_the_training_key(lift_episodes, annotations):
+    """interval_padding = hold: the padded labels are zero motion with the interval's last gripper command,
+    the real ones unchanged; copy, the default, stays out of the training key (old predictors stay fresh)."""
+    hold = GoalChunkDataset(lift_episodes, annotations, replace(TINY, interval_padding="hold"), stride=4)
+    plain = GoalChunkDataset(lift_episodes, annotations, TINY, stride=4)
+    padded_chunks = 0
+    for cid, c in enumerate(hold.chunks):
+        held, copied = hold.item(cid, edited=False), plain.item(cid, edited=False)
+        pad = held["action_is_pad"]
+        assert np.array_equal(pad, copied["action_is_pad"])
+        assert np.array_equal(held[ACTION][~pad], copied[ACTION][~pad])
+        last = lift_episodes[c.episode].actions[c.action_end - 1]
+        assert (held[ACTION][pad, :6] == 0).all() and np.allclose(held[ACTION][pad, 6], last[6])
+        padded_chunks += bool(pad.any() and np.abs(last[:6]).max() > 0)
+    assert padded_chunks > 0  # some padded chunk did move in its last real action: the two modes differ there
+    assert "interval_padding" not in TINY.training_json()
+    assert replace(TINY, interval_padding="hold").training_json()["interval_padding"] == "hold"
+    with pytest.raises(ValueError, match="interval_padding"):
+        PredictorSettings(interval_padding="zero")
+
+
 def test_the_final_tail_runs_the_last_subgoal_on_to_the_episode_end(lift_episodes, annotations):
     """final_interval_tail: the last subgoal's windows start up to the episode's end with real actions
     past its keyframe, goal still k_M; every other interval is cut at its keyframe as before."""

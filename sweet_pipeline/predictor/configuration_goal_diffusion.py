@@ -69,6 +69,15 @@ class PredictorSettings:
     # nearly flat (and not monotonic) below zero: a mean/std-normalised eef position on the negative side
     # of its range barely reaches the U-Net. On Can with the true object position as input, the policy
     # ignored the can (3/20 trials); with inputs in [0, 2], 9/20 (docs/BENCHMARKS.md, thirty-seventh session)
+    # lerobot trains on its padded labels (do_mask_loss_for_padding = False): with copy padding a chunk
+    # that starts near its keyframe teaches "keep making the last move", and the Can state policy
+    # overshot the goal by 2 cm (28/40 + 16/40); with hold, 39/40 + 40/40 (docs/BENCHMARKS.md, 39th session)
+    interval_padding: str = setting("copy", "action labels past an interval's end (marked action_is_pad): "
+                                    "copy (the interval's last action repeated, lerobot's copy padding) or "
+                                    "hold (every action dimension but the last, the gripper, zeroed: stay "
+                                    "put with the gripper's last command; for delta or velocity actions "
+                                    "such as robosuite's OSC_POSE, not absolute ones)",
+                                    choices=("copy", "hold"))
     state_normalisation: str = setting("mean_std", "how proprioception is normalised before the U-Net: mean_std "
                                        "(lerobot's) or positive (min -> 0, max -> 2 over the training data, so "
                                        "the conditioning's first Mish sees no negative inputs)",
@@ -112,7 +121,7 @@ class PredictorSettings:
 INFERENCE_ONLY_SETTINGS = ("n_action_steps", "inference_sampler", "num_inference_steps")
 # settings added after predictors were trained, with the value those predictors had: left out of the
 # training key at that value, so checkpoints and stores from before keep their key (and stay fresh)
-ADDED_LATER = {"state_normalisation": "mean_std"}
+ADDED_LATER = {"state_normalisation": "mean_std", "interval_padding": "copy"}
 
 
 @dataclass

@@ -7,7 +7,9 @@ t = k_{m-1}, k_{m-1} + stride, ... < k_m.
 Interval-end rule: action i of a chunk is the demonstration's action t+i while t+i < k_m; beyond
 the interval's end it is a copy of the interval's last action a_{k_m - 1} and is marked
 ``action_is_pad`` (lerobot's copy-padding, applied at the interval end instead of the episode end),
-so a chunk never contains actions that already head for the next subgoal.
+so a chunk never contains actions that already head for the next subgoal. With
+``PredictorSettings.interval_padding = "hold"`` the padded actions instead hold still: every dimension
+but the gripper's (the last) is zero, the gripper keeps its last command (``padded_chunk_actions``).
 
 Final tail (``PredictorSettings.final_interval_tail``): the last subgoal has no next one, and in the
 scripted Can demonstrations the task's success only holds after its keyframe (robosuite's
@@ -118,6 +120,21 @@ def interval_chunks(annotations: list[EpisodeAnnotation], stride: int, final_tai
     return chunks
 
 
+def padded_chunk_actions(actions: np.ndarray, start: int, horizon: int, action_end: int,
+                         padding: str = "copy") -> tuple[np.ndarray, np.ndarray]:
+    """The ``horizon`` action labels of a chunk starting at frame ``start`` and its ``action_is_pad`` mask:
+    real actions while ``t < action_end``, then the last real action copied (``copy``) or, with
+    ``hold``, that action with every dimension but the last (the gripper) zeroed."""
+    if padding not in ("copy", "hold"):
+        raise ValueError(f"interval padding {padding!r}: expected copy or hold")
+    frames = np.arange(start, start + horizon)
+    pad = frames >= action_end
+    labels = actions[np.minimum(frames, action_end - 1)].copy()
+    if padding == "hold":
+        labels[pad, :-1] = 0.0
+    return labels, pad
+
+
 class GoalChunkDataset:
     """In-memory chunks of one task's training episodes, with real and (optionally) edited goals.
 
@@ -163,16 +180,15 @@ class GoalChunkDataset:
         c = self.chunks[chunk_id]
         s = self.settings
         obs_t = observation_frames(c.start, s.n_obs_steps)
-        act_t = np.arange(c.start, c.start + s.horizon)
-        pad = act_t >= c.action_end
-        act_t = np.minimum(act_t, c.action_end - 1)
+        actions, pad = padded_chunk_actions(self.actions[c.episode], c.start, s.horizon, c.action_end,
+                                            s.interval_padding)
         if edited:
             goals = self.edited_goal[(c.episode, c.step)]
             goal = goals[int(rng.integers(len(goals))) if rng is not None and len(goals) > 1 else 0]
         else:
             goal = self.real_goal[(c.episode, c.step)]
         item = {CURRENT_IMAGE: self.frames[c.episode][obs_t], GOAL_IMAGE: np.repeat(goal[None], len(obs_t), 0),
-                STATE: self.states[c.episode][obs_t], ACTION: self.actions[c.episode][act_t], "action_is_pad": pad}
+                STATE: self.states[c.episode][obs_t], ACTION: actions, "action_is_pad": pad}
         if self.wrist_frames is not None:
             item[WRIST_IMAGE] = self.wrist_frames[c.episode][obs_t]
         if self.aux_labels is not None:
