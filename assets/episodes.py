@@ -3,7 +3,10 @@
 `sweet import` output; sweet_pipeline.data.sources)."""
 
 
+import hashlib
+import json
 import time
+from dataclasses import asdict
 
 import numpy as np
 from dagster import (
@@ -28,7 +31,7 @@ from resources.pools import SIMULATION_POOL
 from sweet_pipeline.data.lerobot_io import read_episodes, read_sweet_meta, update_sweet_meta, write_episodes
 from sweet_pipeline.data.sources import in_split_order, read_source
 from sweet_pipeline.keyframes.arrows import keyframe_strip
-from sweet_pipeline.sim.collect import CollectionStats, Quota, collect_expert_episodes
+from sweet_pipeline.sim.collect import CollectionStats, EpisodeJournal, Quota, collect_expert_episodes
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.tasks import get_task_spec
 
@@ -88,23 +91,29 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
               Quota("unseen", UNSEEN_SEED_BASE, sweet_config.unseen_per_task, scene=sweet_config.unseen_scene)]
     quotas = [q for q in quotas if q.episodes]
     total = sum(q.episodes for q in quotas)
+    # finished attempts outlive a killed or failed run; a rerun of the same setup replays them
+    setup = {"code_version": version_of(context), "quotas": [asdict(q) for q in quotas],
+             "noise_std": sweet_config.expert_noise, "image_size": sweet_config.image_size,
+             "max_attempts_factor": sweet_config.max_attempts_factor}
+    journal_key = hashlib.sha256(json.dumps(setup, sort_keys=True).encode()).hexdigest()[:16]
+    journal = EpisodeJournal(store.journal_dir(ASSET, task, journal_key))
+    if len(journal):
+        context.log.info(f"{task}: resuming a collection: {len(journal)} finished attempts in {journal.directory}")
     episodes_in = collect_expert_episodes(sim, quotas, stats, noise_std=sweet_config.expert_noise,
-                                          max_attempts_factor=sweet_config.max_attempts_factor, log=context.log.info)
+                                          max_attempts_factor=sweet_config.max_attempts_factor, log=context.log.info,
+                                          journal=journal)
 
     started = time.perf_counter()
-    with store.write(ASSET, task, code_version=version_of(context)) as tmp:
-        write_episodes(episodes_in, tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
-                       extra_meta={"task": task, "camera_matrix": sim.camera_matrix(),
-                                   "image_size": sweet_config.image_size, "camera": "agentview"})
-        if stats.kept < total:
-            raise Failure(f"{task}: only {stats.kept} successful episodes in {stats.attempts} attempts")
-        success_rate = stats.kept / stats.attempts
-        # held-out episodes (seeds from HELD_OUT_SEED_BASE) are never used for training
-        update_sweet_meta(tmp / DATASET_DIR, success_rate=success_rate, attempts=stats.attempts,
-                          seeds=stats.seeds, splits=stats.splits, scenes=stats.scenes)
-        passed, check_meta, preview = _check_written(tmp, task, stats.lengths)
+    try:
+        passed, check_meta, preview = _write_collected(context, store, task, spec, sim, sweet_config, stats,
+                                                       episodes_in, total)
+    except Failure:
+        store.drop_journals(ASSET, task)  # a refused collection would be refused again from its journal
+        raise
+    store.drop_journals(ASSET, task)
     sim.close()
     elapsed = time.perf_counter() - started
+    success_rate = stats.kept / stats.attempts
     version = store.data_version(ASSET, task)
     size_mb = sum(p.stat().st_size for p in store.path(ASSET, task).rglob("*") if p.is_file()) / 1e6
     return MaterializeResult(
@@ -115,6 +124,7 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
             "unseen_episodes": stats.splits.count("unseen"),
             "unseen_scene": sweet_config.unseen_scene if sweet_config.unseen_per_task else "none",
             "attempts": stats.attempts,
+            "attempts_from_journal": stats.resumed,
             "expert_success_rate": MetadataValue.float(round(success_rate, 4)),
             "frames": int(sum(stats.lengths)),
             "mean_episode_steps": MetadataValue.float(float(np.mean(stats.lengths))),
@@ -132,6 +142,22 @@ def raw_episodes(context: AssetExecutionContext, sweet_config: SweetConfig, stor
                              severity=AssetCheckSeverity.ERROR)
         ],
     )
+
+
+def _write_collected(context: AssetExecutionContext, store: ArtifactStore, task: str, spec, sim, sweet_config,
+                     stats: CollectionStats, episodes_in, total: int) -> tuple[bool, dict, dict]:
+    """Write the collected episodes as a new version (the collection runs as they are written), refuse a
+    short collection, and check what was written."""
+    with store.write(ASSET, task, code_version=version_of(context)) as tmp:
+        write_episodes(episodes_in, tmp / DATASET_DIR, repo_id=f"sweet/{task}", task_text=spec.task_text,
+                       extra_meta={"task": task, "camera_matrix": sim.camera_matrix(),
+                                   "image_size": sweet_config.image_size, "camera": "agentview"})
+        if stats.kept < total:
+            raise Failure(f"{task}: only {stats.kept} successful episodes in {stats.attempts} attempts")
+        # held-out episodes (seeds from HELD_OUT_SEED_BASE) are never used for training
+        update_sweet_meta(tmp / DATASET_DIR, success_rate=stats.kept / stats.attempts, attempts=stats.attempts,
+                          seeds=stats.seeds, splits=stats.splits, scenes=stats.scenes)
+        return _check_written(tmp, task, stats.lengths)
 
 
 def _from_source(context: AssetExecutionContext, sweet_config, store: ArtifactStore, source) -> MaterializeResult:

@@ -58,6 +58,7 @@ class ArtifactMissing(FileNotFoundError):
 
 VERSION_TAG = ".v-"  # .<leaf>.v-<id>: a version directory
 TMP_TAG = ".tmp-"  # .<leaf>.tmp-<id>: a version being written, or a link being swapped in
+JOURNAL_TAG = ".journal-"  # .<leaf>.journal-<key>: resumable work towards a version, kept across failures
 KEEP_VERSIONS = 2  # the current one and the one before (a reader may have resolved it just before a switch)
 
 
@@ -146,6 +147,24 @@ class ArtifactStore(ConfigurableResource):
 
     def input_versions(self, inputs: list[str], partition: str | None) -> dict[str, str]:
         return {name: self.data_version(name, partition) for name in inputs}
+
+    def journal_dir(self, asset: str, partition: str | None, key: str) -> Path:
+        """A directory for resumable work towards this artifact (``raw_episodes``' finished demonstrations),
+        named by ``key``, a hash of what the work is for. Unlike a version being written it outlives a
+        failed or killed materialisation; journals of any other key (a changed setup) are removed here,
+        and ``drop_journals`` removes this one once its work is committed."""
+        final = artifact_dir(asset, partition, self.root)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        journal = final.parent / f".{final.name}{JOURNAL_TAG}{key}"
+        for entry in final.parent.glob(f".{final.name}{JOURNAL_TAG}*"):
+            if entry != journal:
+                shutil.rmtree(entry, ignore_errors=True)
+        return journal
+
+    def drop_journals(self, asset: str, partition: str | None) -> None:
+        final = artifact_dir(asset, partition, self.root)
+        for entry in final.parent.glob(f".{final.name}{JOURNAL_TAG}*") if final.parent.is_dir() else []:
+            shutil.rmtree(entry, ignore_errors=True)
 
     @contextmanager
     def write(self, asset: str, partition: str | None = None, inputs: dict[str, str] | None = None,

@@ -30,6 +30,25 @@ def test_write_is_atomic_and_failures_keep_the_last_good_artifact(tmp_path):
     assert store.data_version("thing", "lift") != good
 
 
+def test_a_journal_outlives_writes_until_its_setup_changes_or_it_is_dropped(tmp_path):
+    store = ArtifactStore(root=str(tmp_path))
+    journal = store.journal_dir("thing", "lift", "setup-a")
+    journal.mkdir()
+    (journal / "1.npz").write_text("done")
+    with pytest.raises(RuntimeError):
+        with store.write("thing", "lift"):
+            raise RuntimeError("killed")
+    with store.write("thing", "lift") as tmp:  # a write sweeps temporaries, not the journal
+        (tmp / "a.txt").write_text("good")
+    assert store.journal_dir("thing", "lift", "setup-a") == journal and (journal / "1.npz").exists()
+    assert store.partitions("thing") == ["lift"]
+    other = store.journal_dir("thing", "lift", "setup-b")  # the setup changed: the old journal is no use
+    assert not journal.exists() and other.name.endswith("setup-b")
+    other.mkdir()
+    store.drop_journals("thing", "lift")
+    assert not other.exists() and (store.path("thing", "lift") / "a.txt").read_text() == "good"
+
+
 def test_missing_artifact_says_what_to_do(tmp_path):
     with pytest.raises(ArtifactMissing, match="materialise it first"):
         ArtifactStore(root=str(tmp_path)).manifest("raw_episodes", "can")

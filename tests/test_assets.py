@@ -1,11 +1,14 @@
 """The asset graph on the tiny profile, materialised in process (Dagster's `materialize`)."""
 
+import numpy as np
 import pytest
 from dagster import AssetKey, DagsterInstance
 
 from assets.definitions import ALL_ASSETS, build_definitions
 from assets.stale import rebuild, stale_partitions
 from resources import ArtifactStore
+from resources.artifacts import DATASET_DIR
+from sweet_pipeline.data.lerobot_io import read_episodes
 from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.keyframes.triplets import load_triplets
 
@@ -34,6 +37,9 @@ def test_graph_materialises_with_checks_metadata_and_versions(materialised):
     assert meta["unseen_scene"].value == "unseen-tinted"
     assert 0 < meta["expert_success_rate"].value <= 1
     assert "preview" in meta and meta["episodes_per_minute"].value > 0
+    # the collection's journal is gone once its episodes are committed
+    assert meta["attempts_from_journal"].value == 0
+    assert not list((home / "artifacts" / "raw_episodes").glob(".lift.journal-*"))
     store = ArtifactStore(root=str(home))
     for name, event in events.items():
         manifest = store.manifest(name, "lift")
@@ -87,6 +93,41 @@ def test_failed_materialisation_keeps_the_last_good_artifact(materialised, monke
     result = job.execute_in_process(instance=instance, partition_key="lift", raise_on_error=False)
     assert not result.success
     assert store.data_version("arrow_frames", "lift") == before
+
+
+def test_a_killed_episode_collection_resumes_where_it_stopped(materialised, monkeypatch):
+    """raw_episodes keeps each finished demonstration in a journal beside the artifact: a run that dies
+    part-way keeps the last good episodes, and the next run replays the journal instead of re-simulating."""
+    home, instance, _ = materialised
+    store = ArtifactStore(root=str(home))
+    before = store.data_version("raw_episodes", "lift")
+    episodes_before = read_episodes(store.path("raw_episodes", "lift") / DATASET_DIR, "lift")
+    import assets.episodes as stage
+
+    real_write = stage.write_episodes
+
+    def dies_after_two(episodes, *args, **kwargs):
+        next(episodes), next(episodes)
+        raise RuntimeError("killed")
+
+    monkeypatch.setattr(stage, "write_episodes", dies_after_two)
+    defs = build_definitions("tiny", str(home))
+    job = defs.resolve_implicit_job_def_def_for_assets([AssetKey("raw_episodes")]).get_subset(
+        asset_selection={AssetKey("raw_episodes")})
+    assert not job.execute_in_process(instance=instance, partition_key="lift", raise_on_error=False).success
+    assert store.data_version("raw_episodes", "lift") == before
+    journals = list((home / "artifacts" / "raw_episodes").glob(".lift.journal-*"))
+    assert len(journals) == 1 and len(list(journals[0].glob("*.npz"))) >= 2
+
+    monkeypatch.setattr(stage, "write_episodes", real_write)
+    result = job.execute_in_process(instance=instance, partition_key="lift")
+    meta = result.get_asset_materialization_events()[0].materialization.metadata
+    assert meta["attempts_from_journal"].value >= 2 and meta["episodes"].value == len(episodes_before)
+    assert not list((home / "artifacts" / "raw_episodes").glob(".lift.journal-*"))
+    episodes_after = read_episodes(store.path("raw_episodes", "lift") / DATASET_DIR, "lift")
+    assert [e.seed for e in episodes_after] == [e.seed for e in episodes_before]
+    for old, new in zip(episodes_before, episodes_after):
+        assert np.array_equal(old.images, new.images) and np.array_equal(old.actions, new.actions)
 
 
 def test_automation_conditions_and_a_sensor_that_starts_stopped(monkeypatch):

@@ -134,3 +134,40 @@ def test_env_construction_is_reproducible_whatever_the_global_rng():
         finally:
             sim.close()
     np.testing.assert_array_equal(sizes[0], sizes[1])
+
+
+def test_a_killed_collection_resumes_from_its_journal(lift_sim, tmp_path, monkeypatch):
+    """The journal keeps each finished attempt (kept episodes and failed seeds); a collection restarted
+    after a kill replays them without simulating and yields what an uninterrupted one would."""
+    import sweet_pipeline.sim.collect as collect
+
+    simulated = []
+    real_run_expert = collect.run_expert
+
+    def counting_run_expert(sim, seed, **kwargs):
+        simulated.append(seed)
+        episode, ok = real_run_expert(sim, seed, **kwargs)
+        return episode, ok and seed != 2001  # one failed seed, as the expert sometimes fails
+
+    monkeypatch.setattr(collect, "run_expert", counting_run_expert)
+    quotas = [collect.Quota("train", 2000, 2), collect.Quota("heldout", 3000, 1)]
+    journal = collect.EpisodeJournal(tmp_path / "journal")
+    first = collect.collect_expert_episodes(lift_sim, quotas, collect.CollectionStats(), journal=journal)
+    kept_before_kill = next(first)
+    first.close()  # killed after the first kept episode
+    assert simulated == [2000] and len(journal) == 1
+
+    simulated.clear()
+    stats = collect.CollectionStats()
+    resumed = list(collect.collect_expert_episodes(lift_sim, quotas, stats, journal=collect.EpisodeJournal(
+        tmp_path / "journal")))
+    assert simulated == [2001, 2002, 3000] and stats.resumed == 1
+    assert stats.seeds == [2000, 2002, 3000] and stats.attempts == 4 and stats.splits == ["train", "train", "heldout"]
+    for name in collect.JOURNAL_ARRAYS:
+        assert np.array_equal(getattr(resumed[0], name), getattr(kept_before_kill, name)), name
+    resumed[0].validate("journal", 0)
+
+    simulated.clear()
+    again = list(collect.collect_expert_episodes(lift_sim, quotas, collect.CollectionStats(), journal=journal))
+    assert simulated == [] and [e.seed for e in again] == [2000, 2002, 3000]  # the failed seed is not re-run
+    assert np.array_equal(again[2].images, resumed[2].images)
