@@ -25,6 +25,10 @@ def main(argv: list[str] | None = None) -> int:
                         "planner always trains on every task's materialised data)")
     parser.add_argument("--stages", default=",".join(STAGES),
                         help=f"comma-separated stages to run, in order (default: all of {','.join(STAGES)})")
+    parser.add_argument("--partitions", default=None,
+                        help="comma-separated partition keys: run only these partitions of the chosen stages' "
+                        "partitioned jobs, e.g. 'lift|mix' (default: all); the training workers use it to run "
+                        "predictor partitions side by side")
     parser.add_argument("--force", action="store_true", help="re-materialise everything, fresh or not")
     parser.add_argument("--assets", default=None,
                         help="comma-separated asset names: run only these of the chosen stages' assets (default: "
@@ -38,7 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     ok = run_pipeline(defs, DagsterInstance.get(), args.tasks.split(","), args.stages.split(","), args.force,
                       data_workers=getattr(config, "data_workers", 1),
                       torch_threads=getattr(config, "torch_threads", 2),
-                      only=set(args.assets.split(",")) if args.assets else None)
+                      train_workers=getattr(config, "train_workers", 1),
+                      only=set(args.assets.split(",")) if args.assets else None,
+                      only_partitions=set(args.partitions.split(",")) if args.partitions else None)
     return 0 if ok else 1
 
 
@@ -71,15 +77,18 @@ STAGES = {"data": ("sweet_main",), "planner": ("sweet_planner",), "edits": ("swe
 def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                  stages: list[str] | None = None, force: bool = False, tags: dict[str, str] | None = None,
                  log: Callable[[str], None] | None = None, data_workers: int = 1, torch_threads: int = 2,
-                 only: set[str] | None = None) -> bool:
+                 only: set[str] | None = None, train_workers: int = 1,
+                 only_partitions: set[str] | None = None) -> bool:
     """Per-task data stages for each task, then the planner and video baseline (all tasks), then per-task
     edits, predictors and closed-loop evaluation, then the report.
     Only missing or stale asset partitions run (Dagster's code/data versions), unless ``force``. Every run
     gets ``tags`` and this process's launcher tags; runs an earlier, killed launch left STARTED are failed and
     their pool slots freed first. ``data_workers`` > 1 runs that many task partitions of the data stage at
     once, each as `python -m assets.main --stages data --tasks T` (so only for the Definitions that module
-    loads from the environment, on $DAGSTER_HOME's instance), sharing ``torch_threads`` among them. ``only``
-    keeps the chosen stages' assets of these names."""
+    loads from the environment, on $DAGSTER_HOME's instance), sharing ``torch_threads`` among them;
+    ``train_workers`` > 1 does the same for the predictor stage's partitions (``TRAINING_UNITS``). ``only``
+    keeps the chosen stages' assets of these names, ``only_partitions`` the partitioned jobs' partitions of
+    these keys."""
     log = log or _say
     release_abandoned_runs(instance, log)
     chosen = stages or list(STAGES)
@@ -103,6 +112,8 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                      "sweet_evaluation": [cell_key(t, v, b) for t in predictor_tasks for v in VARIANTS
                                           for b in range(blocks)]}
     plan = [(job, partitions_of.get(job, tasks)) for s in STAGES if s in chosen for job in STAGES[s]]
+    if only_partitions is not None:
+        plan = [(job, [p for p in partitions if p is None or p in only_partitions]) for job, partitions in plan]
     graph = defs.resolve_asset_graph()
     for job_name, partitions in plan:
         if job_name == "sweet_main" and data_workers > 1 and len(partitions) > 1 and only is None:
@@ -114,6 +125,12 @@ def run_pipeline(defs: Definitions, instance: DagsterInstance, tasks: list[str],
                     and (only is None or k.to_user_string() in only)]
         if not job_keys:
             continue
+        if job_name in TRAINING_UNITS and train_workers > 1 and only is None and only_partitions is None:
+            units = training_units(defs, instance, job_name, job_keys, partitions, force)
+            if len(units) > 1:
+                if not units_in_processes(units, train_workers, force, log, torch_threads):
+                    return False
+                continue
         for partition in partitions:
             label = f"{job.name}[{partition}]" if partition else job.name
             keys = job_keys if force else needs_materialisation(defs, instance, job_keys, partition)
@@ -154,7 +171,6 @@ def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers
     whose episodes are done, so no core waits while those and the next task's episodes could share the machine.
     Each process trains on ``torch_threads // workers`` threads (unless $SWEET_TORCH_THREADS says otherwise), so a
     probe does not take a renderer's core. Output lines are prefixed with the task."""
-    import subprocess
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
@@ -168,12 +184,7 @@ def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers
     env.setdefault("SWEET_TORCH_THREADS", str(max(1, torch_threads // workers)))
 
     def run_unit(task: str, assets: tuple[str, ...]) -> bool:
-        command = [sys.executable, "-m", "assets.main", "--stages", "data", "--tasks", task,
-                   "--assets", ",".join(assets)] + (["--force"] if force else [])
-        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) as proc:
-            for line in proc.stdout:
-                log(f"[{task}] {line.rstrip()}")
-        return proc.returncode == 0
+        return _run_unit(task, ["--stages", "data", "--tasks", task, "--assets", ",".join(assets)], force, env, log)
 
     pending = [(task, 0) for task in tasks]  # (task, unit index); episodes in task order first
     ready_units: list[tuple[str, int]] = []
@@ -207,6 +218,52 @@ def data_stage_in_processes(instance: DagsterInstance, tasks: list[str], workers
             future.result()
     if failed:
         print(f"the data stage failed for {', '.join(failed)} (its lines above, prefixed [task])", file=sys.stderr)
+    return not failed
+
+
+# training jobs whose independent units `make run` can run side by side (``train_workers``): the predictor stage's
+# partitions. On 2 cores two trainings at one torch thread each do ~1.4x the work of one at two (docs/BENCHMARKS.md,
+# thirty-ninth session). The planner stage has no such units: the video model trains for the planner's measured
+# seconds, so it follows planner_lora.
+TRAINING_UNITS = ("sweet_predictor",)
+
+
+def training_units(defs: Definitions, instance: DagsterInstance, job_name: str, job_keys: list,
+                   partitions: list[str], force: bool) -> list[tuple[str, list[str]]]:
+    """The partitions of ``job_name`` that need materialising, as (label, `assets.main` arguments) each."""
+    stage = next(s for s, jobs in STAGES.items() if job_name in jobs)
+    return [(partition, ["--stages", stage, "--tasks", partition.split("|")[0], "--partitions", partition])
+            for partition in partitions
+            if force or needs_materialisation(defs, instance, job_keys, partition)]
+
+
+def _run_unit(label: str, arguments: list[str], force: bool, env: dict, log: Callable[[str], None]) -> bool:
+    """``python -m assets.main ARGUMENTS`` in a process of its own, its output lines prefixed with ``label``."""
+    import subprocess
+
+    command = [sys.executable, "-m", "assets.main", *arguments] + (["--force"] if force else [])
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) as proc:
+        for line in proc.stdout:
+            log(f"[{label}] {line.rstrip()}")
+    return proc.returncode == 0
+
+
+def units_in_processes(units: list[tuple[str, list[str]]], workers: int, force: bool, log: Callable[[str], None],
+                       torch_threads: int = 2) -> bool:
+    """Run independent ``units`` (label, `assets.main` arguments) ``workers`` at a time, one process each at
+    ``torch_threads // workers`` torch threads (unless $SWEET_TORCH_THREADS says otherwise); every unit runs
+    even if another fails, and the stage fails if any did."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    env = dict(os.environ)
+    env.setdefault("SWEET_TORCH_THREADS", str(max(1, torch_threads // workers)))
+    log(f"== {len(units)} training units, {workers} at a time, one process each at {env['SWEET_TORCH_THREADS']} "
+        f"torch thread(s): {', '.join(label for label, _ in units)}")
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        results = list(pool.map(lambda unit: _run_unit(unit[0], unit[1], force, env, log), units))
+    failed = [label for (label, _), ok in zip(units, results) if not ok]
+    if failed:
+        print(f"training unit(s) {', '.join(failed)} failed (their lines above, prefixed [unit])", file=sys.stderr)
     return not failed
 
 

@@ -212,6 +212,9 @@ class SweetConfig(ConfigurableResource):
     data_workers: int = Field(ge=1, le=64, default=1, description="task partitions whose data stage `make run` "
                               "runs at once, each in its own process (rendering uses about one core a process; "
                               "the sweet_simulation pool's limit must allow as many)")
+    train_workers: int = Field(ge=1, le=64, default=1, description="predictor partitions `make run` trains at "
+                               "once, each in its own process at torch_threads // train_workers threads (two "
+                               "trainings at one thread each did ~1.4x the work of one at two on 2 cores)")
     eval_videos: int = Field(ge=0, default=2, description="trials per cell that write an MP4")
     eval_feedback: bool = Field(default=True, description="also run the Mix predictor with feedback replanning")
     eval_scene_cues: bool = Field(default=True, description="also run the Mix predictor on generated targets planned "
@@ -318,7 +321,7 @@ class SweetConfig(ConfigurableResource):
 # Settings each asset reads. Operational settings that do not change an artifact (torch_threads,
 # eval_workers: trials are seeded per seed whatever the worker count) are readable by every asset and
 # stay out of the versions.
-OPERATIONAL = ("profile", "torch_threads", "eval_workers", "data_workers", "executor")
+OPERATIONAL = ("profile", "torch_threads", "eval_workers", "data_workers", "train_workers", "executor")
 PLANNER_MODEL = ("device", "planner_backend", "planner_options", "planner_image_size", "planner_inference_steps")
 ASSET_SETTINGS: dict[str, tuple[str, ...]] = {
     "raw_episodes": ("episodes_per_task", "task_episodes", "heldout_per_task", "image_size", "seed_base",

@@ -37,17 +37,20 @@ def test_heavy_assets_name_their_pool_and_the_shipped_instance_limits_each_to_on
 
 def test_a_new_instance_gets_the_simulation_pool_the_profile_needs(tmp_path):
     """`make run` creates the instance with `python -m resources.pools`: sweet_simulation admits the
-    profile's data workers (cpu: 2), the other pools keep the shipped 1."""
+    profile's data workers (cpu: 2), sweet_training its training workers (cpu: 2), sweet_inference keeps the
+    shipped 1."""
     (tmp_path / "dagster.yaml").write_text(SHIPPED_INSTANCE.read_text())
     env = {**os.environ, "DAGSTER_HOME": str(tmp_path), "SWEET_PROFILE": "cpu"}
     done = subprocess.run([sys.executable, "-m", "resources.pools"], env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "set pool sweet_simulation to 2 (profile 'cpu', data_workers = 2)" in done.stdout
+    assert "set pool sweet_training to 2 (profile 'cpu', train_workers = 2)" in done.stdout
     from dagster import DagsterInstance
 
     with DagsterInstance.from_config(str(tmp_path)) as instance:
         assert instance.event_log_storage.get_concurrency_info(SIMULATION_POOL).slot_count == 2
-        assert instance.event_log_storage.get_concurrency_info(TRAINING_POOL).limit == 1
+        assert instance.event_log_storage.get_concurrency_info(TRAINING_POOL).slot_count == 2
+        assert instance.event_log_storage.get_concurrency_info(INFERENCE_POOL).limit == 1
 
 
 def test_the_main_job_without_dagster_home_makes_the_readme_default(tmp_path):

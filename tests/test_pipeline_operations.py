@@ -117,3 +117,46 @@ def test_evaluation_partitions_spread_over_a_shared_dask_cluster(pipeline, tmp_p
     for b, seed in ((0, 922_000), (1, 922_001)):
         trials = json.loads((store.path("closed_loop_eval", f"lift|mix@b{b}") / "trials.json").read_text())
         assert {t["seed"] for t in trials} == {seed}
+
+
+def test_the_predictor_stage_trains_its_partitions_side_by_side(pipeline, tmp_path):
+    """`train_workers = 2`: `python -m assets.main --stages predictor` trains the Real, Gen and Mix predictors two
+    at a time, one process (and run) each at one torch thread, on the shared instance; every partition lands,
+    and a second launch finds them fresh."""
+    import os
+    import subprocess
+    import sys
+
+    from dagster import AssetKey, AssetRecordsFilter, DagsterRunStatus
+
+    store, _ = pipeline
+    root = Path(__file__).resolve().parents[1]
+    (tmp_path / "dagster").mkdir()
+    (tmp_path / "dagster" / "dagster.yaml").write_text((root / "resources" / "dagster.yaml").read_text())
+    (tmp_path / "workers.toml").write_text("train_workers = 2\n")
+    env = {**os.environ, "DAGSTER_HOME": str(tmp_path / "dagster"), "SWEET_HOME": store.root, "SWEET_PROFILE": "tiny",
+           "SWEET_CONFIG": str(tmp_path / "workers.toml")}
+    env.pop("SWEET_TORCH_THREADS", None)
+    # the instance `make run` creates: the shipped one-per-pool limits, sweet_training raised to train_workers
+    pools = subprocess.run([sys.executable, "-m", "resources.pools"], env=env, capture_output=True, text=True, cwd=root)
+    assert "set pool sweet_training to 2" in pools.stdout, pools.stdout + pools.stderr
+    command = [sys.executable, "-m", "assets.main", "--stages", "predictor", "--tasks", "lift"]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900, cwd=root)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "3 training units, 2 at a time, one process each at 1 torch thread(s)" in done.stdout, done.stdout[-3000:]
+    assert {line.split("]")[0] + "]" for line in done.stdout.splitlines() if line.startswith("[")} == {
+        "[lift|real]", "[lift|gen]", "[lift|mix]"}
+    instance = DagsterInstance.from_config(str(tmp_path / "dagster"))
+    runs = instance.get_runs()
+    assert sorted(r.tags["dagster/partition"] for r in runs) == ["lift|gen", "lift|mix", "lift|real"]
+    assert all(r.status == DagsterRunStatus.SUCCESS for r in runs)
+    made = {v: instance.fetch_materializations(AssetRecordsFilter(asset_key=AssetKey("trained_predictor"),
+                                                                  asset_partitions=[f"lift|{v}"]), limit=1).records[0]
+            for v in ("real", "gen", "mix")}
+    assert len({r.run_id for r in made.values()}) == 3
+    spans = sorted((instance.get_run_stats(r.run_id).start_time, instance.get_run_stats(r.run_id).end_time)
+                   for r in runs)
+    assert spans[1][0] < spans[0][1], spans  # the first two ran at the same time, the pool let them
+    again = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900, cwd=root)
+    assert again.returncode == 0 and "training units" not in again.stdout and "up to date" in again.stdout, \
+        again.stdout[-2000:]
