@@ -251,16 +251,25 @@ def _run_unit(label: str, arguments: list[str], force: bool, env: dict, log: Cal
 def units_in_processes(units: list[tuple[str, list[str]]], workers: int, force: bool, log: Callable[[str], None],
                        torch_threads: int = 2) -> bool:
     """Run independent ``units`` (label, `assets.main` arguments) ``workers`` at a time, one process each at
-    ``torch_threads // workers`` torch threads (unless $SWEET_TORCH_THREADS says otherwise); every unit runs
-    even if another fails, and the stage fails if any did."""
+    ``torch_threads // workers`` torch threads (unless $SWEET_TORCH_THREADS says otherwise). The units that do
+    not fill a last round of ``workers`` run after the others, on the whole machine: the third of three
+    predictors alone at one thread took 305 s where its two siblings side by side took 257 s each
+    (docs/BENCHMARKS.md, fortieth session). Every unit runs even if another fails; the stage fails if any did."""
     from concurrent.futures import ThreadPoolExecutor
 
-    env = dict(os.environ)
-    env.setdefault("SWEET_TORCH_THREADS", str(max(1, torch_threads // workers)))
-    log(f"== {len(units)} training units, {workers} at a time, one process each at {env['SWEET_TORCH_THREADS']} "
-        f"torch thread(s): {', '.join(label for label, _ in units)}")
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        results = list(pool.map(lambda unit: _run_unit(unit[0], unit[1], force, env, log), units))
+    def run_round(batch: list[tuple[str, list[str]]], at_once: int) -> list[bool]:
+        env = dict(os.environ)
+        env.setdefault("SWEET_TORCH_THREADS", str(max(1, torch_threads // at_once)))
+        log(f"== {len(batch)} training unit(s), {at_once} at a time, one process each at "
+            f"{env['SWEET_TORCH_THREADS']} torch thread(s): {', '.join(label for label, _ in batch)}")
+        with ThreadPoolExecutor(max_workers=at_once) as pool:
+            return list(pool.map(lambda unit: _run_unit(unit[0], unit[1], force, env, log), batch))
+
+    workers = max(1, min(workers, len(units)))
+    tail = len(units) % workers if len(units) > workers else 0
+    results = run_round(units[:len(units) - tail], workers)
+    if tail:
+        results += run_round(units[len(units) - tail:], tail)
     failed = [label for (label, _), ok in zip(units, results) if not ok]
     if failed:
         print(f"training unit(s) {', '.join(failed)} failed (their lines above, prefixed [unit])", file=sys.stderr)

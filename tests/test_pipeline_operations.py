@@ -120,9 +120,9 @@ def test_evaluation_partitions_spread_over_a_shared_dask_cluster(pipeline, tmp_p
 
 
 def test_the_predictor_stage_trains_its_partitions_side_by_side(pipeline, tmp_path):
-    """`train_workers = 2`: `python -m assets.main --stages predictor` trains the Real, Gen and Mix predictors two
-    at a time, one process (and run) each at one torch thread, on the shared instance; every partition lands,
-    and a second launch finds them fresh."""
+    """`train_workers = 2`: `python -m assets.main --stages predictor` trains two of the Real, Gen and Mix
+    predictors side by side, one process (and run) each at one torch thread, then the third alone at two, on the
+    shared instance; every partition lands, and a second launch finds them fresh."""
     import os
     import subprocess
     import sys
@@ -143,7 +143,9 @@ def test_the_predictor_stage_trains_its_partitions_side_by_side(pipeline, tmp_pa
     command = [sys.executable, "-m", "assets.main", "--stages", "predictor", "--tasks", "lift"]
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900, cwd=root)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert "3 training units, 2 at a time, one process each at 1 torch thread(s)" in done.stdout, done.stdout[-3000:]
+    # two side by side at one thread each, then the third alone on both threads
+    assert "2 training unit(s), 2 at a time, one process each at 1 torch thread(s)" in done.stdout, done.stdout[-3000:]
+    assert "1 training unit(s), 1 at a time, one process each at 2 torch thread(s)" in done.stdout
     assert {line.split("]")[0] + "]" for line in done.stdout.splitlines() if line.startswith("[")} == {
         "[lift|real]", "[lift|gen]", "[lift|mix]"}
     instance = DagsterInstance.from_config(str(tmp_path / "dagster"))
@@ -157,6 +159,7 @@ def test_the_predictor_stage_trains_its_partitions_side_by_side(pipeline, tmp_pa
     spans = sorted((instance.get_run_stats(r.run_id).start_time, instance.get_run_stats(r.run_id).end_time)
                    for r in runs)
     assert spans[1][0] < spans[0][1], spans  # the first two ran at the same time, the pool let them
+    assert spans[2][0] >= max(spans[0][1], spans[1][1]) - 1, spans  # the third after both
     again = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900, cwd=root)
-    assert again.returncode == 0 and "training units" not in again.stdout and "up to date" in again.stdout, \
+    assert again.returncode == 0 and "training unit(s)" not in again.stdout and "up to date" in again.stdout, \
         again.stdout[-2000:]

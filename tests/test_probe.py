@@ -284,3 +284,33 @@ def test_the_reader_trained_beside_the_keypoints_is_bit_for_bit_the_reader_train
     torch.manual_seed(cfg.seed)
     initial = TaskStateProbe(cfg).fingers.state_dict()
     assert not all(torch.equal(w, beside.fingers.state_dict()[n]) for n, w in initial.items())
+
+
+def test_a_failed_keypoint_phase_stops_the_reader_beside_it(monkeypatch):
+    """If the keypoint loop raises, the reader's thread stops at its next step (it would otherwise hold the
+    failed step's process for the reader's whole training) and the error reaches the caller."""
+    import threading
+
+    import sweet_pipeline.evaluation.probe as probe
+
+    rng = np.random.default_rng(0)
+    frames, points = _gripper_frames(rng, 40, "fingers")
+    command = np.ones(40, np.float32)
+    cfg = ProbeConfig(image_size=32, input_size=None, channels=8, steps=40, batch_size=16, lr=5e-3,
+                      displaced_fraction=0.0, finger_crop_px=12, finger_steps=1_000_000, finger_batch_size=16)
+    calls = []
+    real_loss = probe.F.smooth_l1_loss
+
+    def fails_at_step_3(*args, **kwargs):  # the keypoint loss only: the reader's is a cross-entropy
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("keypoint phase died")
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(probe.F, "smooth_l1_loss", fails_at_step_3)
+    with pytest.raises(RuntimeError, match="keypoint phase died"):
+        train_probe(frames, points, command, cfg, progress=False)
+    readers = [t for t in threading.enumerate() if t.name.startswith("finger-reader")]
+    for thread in readers:
+        thread.join(timeout=30)
+    assert not any(t.is_alive() for t in readers)  # a million steps would take hours

@@ -33,6 +33,7 @@ command switch from the arm's pose (docs/BENCHMARKS.md, thirty-first and thirty-
 
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -258,20 +259,39 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
     model = TaskStateProbe(cfg)
     reader_job = reader_rng = None
 
-    def train_reader(generator: torch.Generator | None) -> list[float]:
+    def train_reader(generator: torch.Generator | None, stop: threading.Event | None = None) -> list[float]:
         keep = (np.ones(len(images), bool) if settled is None else np.asarray(settled, bool)) & ~np.isnan(closed)
         return train_finger_reader(
             model.fingers, cfg, (images[keep], points[keep, 0], closed[keep]),
             finger_pairs=None if finger_pairs is None else (finger_pairs[0], finger_pairs[1][:, 0], finger_pairs[2]),
             displaced=None if displaced is None else (displaced[0], displaced[1][:, 0], displaced[2]),
-            progress=progress, log=log, generator=generator)
+            progress=progress, log=log, generator=generator, stop=stop)
 
+    stop_reader = threading.Event()
     if model.fingers is not None and reader_in_thread:
         # the reader's own generator, seeded as train_finger_reader seeds the global one when run alone
         reader_rng = torch.Generator().manual_seed(cfg.seed)
         reader_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="finger-reader")
-        reader_job = reader_pool.submit(train_reader, reader_rng)
+        reader_job = reader_pool.submit(train_reader, reader_rng, stop_reader)
         reader_pool.shutdown(wait=False)
+    try:
+        losses = _train_keypoints(model, cfg, images, points, closed, rng, displaced, finger_pairs, progress, log)
+    except BaseException:
+        stop_reader.set()  # the reader's thread stops within a step: a failed probe does not wait out its minutes
+        raise
+    if reader_job is not None:
+        reader_job.result()  # re-raises the reader's error, if any
+        # leave the global generator where the sequential reader left it
+        torch.set_rng_state(reader_rng.get_state())
+    elif model.fingers is not None:
+        train_reader(None)
+    return model.eval(), losses
+
+
+def _train_keypoints(model: TaskStateProbe, cfg: ProbeConfig, images: np.ndarray, points: np.ndarray,
+                     closed: np.ndarray, rng: np.random.Generator, displaced, finger_pairs, progress: bool,
+                     log) -> list[float]:
+    """``train_probe``'s keypoint-and-context phase: ``cfg.steps`` steps; returns the losses."""
     # the keypoint phase's optimiser leaves the reader alone (it had no gradient here anyway): its zero_grad and
     # step must not touch the weights the reader's thread is training
     reader_ids = {id(q) for q in model.fingers.parameters()} if model.fingers is not None else set()
@@ -312,25 +332,21 @@ def train_probe(images: np.ndarray, points: np.ndarray, closed: np.ndarray, cfg:
         losses.append(_optimiser_step(opt, sched, loss))
         if log and (step + 1) % 250 == 0:
             log(f"probe step {step + 1}/{cfg.steps}: loss {np.mean(losses[-250:]):.3f}")
-    if reader_job is not None:
-        reader_job.result()  # re-raises the reader's error, if any
-        # leave the global generator where the sequential reader left it
-        torch.set_rng_state(reader_rng.get_state())
-    elif model.fingers is not None:
-        train_reader(None)
-    return model.eval(), losses
+    return losses
 
 
 def train_finger_reader(reader: FingerReader, cfg: ProbeConfig, real: tuple[np.ndarray, np.ndarray, np.ndarray],
                         finger_pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                         displaced: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                        progress: bool = True, log=None, generator: torch.Generator | None = None) -> list[float]:
+                        progress: bool = True, log=None, generator: torch.Generator | None = None,
+                        stop: threading.Event | None = None) -> list[float]:
     """Train ``reader`` in place on crops around the true gripper point (jittered by ``cfg.finger_jitter_px``) of
     three sources, each (frames (n, H, W, 3) uint8, gripper points (n, 2) normalised, closed (n,) 0/1): real frames
     whose fingers show their label, finger-swapped pairs (adjacent rows; ``cfg.finger_pair_fraction_of_crops`` of
     each batch) and displaced-arm frames (``cfg.finger_displaced_fraction_of_crops``). Its torch random draws come
     from ``generator`` (for training beside another model), else from the global generator seeded with
-    ``cfg.seed``. Returns the losses."""
+    ``cfg.seed``. ``stop``, once set, ends the training at the next step (the model it trains beside failed).
+    Returns the losses."""
     if generator is None:
         torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -349,6 +365,8 @@ def train_finger_reader(reader: FingerReader, cfg: ProbeConfig, real: tuple[np.n
     losses = []
     reader.train()
     for step in tqdm(range(cfg.finger_steps), desc="finger reader", disable=not progress):
+        if stop is not None and stop.is_set():
+            break
         parts = [(real, rng.integers(0, len(real[0]), n_real))]
         if n_pairs:
             first = 2 * rng.integers(0, len(finger_pairs[0]) // 2, n_pairs)
