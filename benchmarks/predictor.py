@@ -37,7 +37,7 @@ from sweet_pipeline.evaluation.closed_loop import TrialSpec, evaluate
 from sweet_pipeline.evaluation.stats import success_table
 from sweet_pipeline.keyframes.annotation_io import load_annotations
 from sweet_pipeline.paths import artifact_dir
-from sweet_pipeline.predictor.configuration_goal_diffusion import PredictorSettings
+from sweet_pipeline.predictor.configuration_goal_diffusion import INTERVAL_PADDINGS, PredictorSettings
 from sweet_pipeline.predictor.dataset import GoalChunkDataset, observation_frames
 from sweet_pipeline.predictor.modeling_goal_diffusion import (
     GoalPolicy,
@@ -110,7 +110,7 @@ def main() -> None:
     p.add_argument("--state-normalisation", default="mean_std", choices=["mean_std", "positive"],
                    help="proprioception normalisation: mean_std (lerobot's) or positive (training min -> 0, "
                         "max -> 2, so the U-Net's Mish-first FiLM conditioning sees no negative inputs)")
-    p.add_argument("--interval-padding", default="copy", choices=["copy", "hold"],
+    p.add_argument("--interval-padding", default="copy", choices=INTERVAL_PADDINGS,
                    help="action labels past an interval's end: copy (its last action repeated, lerobot's copy "
                         "padding) or hold (zero motion, the gripper's last command)")
     p.add_argument("--wrist-camera", action="store_true",

@@ -31,6 +31,7 @@ from sweet_pipeline.data.schema import Episode, EpisodeFormatError
 from sweet_pipeline.evaluation.closed_loop import proprioception
 from sweet_pipeline.evaluation.stats import LIFTED_M
 from sweet_pipeline.keyframes.annotate import annotate_from_phases
+from sweet_pipeline.predictor.configuration_goal_diffusion import INTERVAL_PADDINGS
 from sweet_pipeline.predictor.dataset import interval_chunks, padded_chunk_actions
 from sweet_pipeline.sim.env import make_env
 from sweet_pipeline.sim.rollout import observation_arrays, run_expert, warm_up
@@ -81,7 +82,7 @@ def main() -> None:
     p.add_argument("--budget-scale", type=float, default=1.0,
                    help="multiply each subgoal's scripted step budget (default 1: the closed loop's); a diagnostic "
                         "of whether the policy runs out of time")
-    p.add_argument("--padding", choices=["copy", "hold"], default="copy",
+    p.add_argument("--padding", choices=INTERVAL_PADDINGS, default="copy",
                    help="labels past an interval's end: copy its last action (lerobot's copy padding, the "
                         "predictor's; default) or hold: zero arm motion, the last gripper command")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")

@@ -156,15 +156,15 @@ class ArtifactStore(ConfigurableResource):
         final = artifact_dir(asset, partition, self.root)
         final.parent.mkdir(parents=True, exist_ok=True)
         journal = final.parent / f".{final.name}{JOURNAL_TAG}{key}"
-        for entry in final.parent.glob(f".{final.name}{JOURNAL_TAG}*"):
-            if entry != journal:
-                shutil.rmtree(entry, ignore_errors=True)
+        self.drop_journals(asset, partition, keep=journal)
         return journal
 
-    def drop_journals(self, asset: str, partition: str | None) -> None:
+    def drop_journals(self, asset: str, partition: str | None, keep: Path | None = None) -> None:
+        """Remove this artifact's journals (but ``keep``)."""
         final = artifact_dir(asset, partition, self.root)
         for entry in final.parent.glob(f".{final.name}{JOURNAL_TAG}*") if final.parent.is_dir() else []:
-            shutil.rmtree(entry, ignore_errors=True)
+            if entry != keep:
+                shutil.rmtree(entry, ignore_errors=True)
 
     @contextmanager
     def write(self, asset: str, partition: str | None = None, inputs: dict[str, str] | None = None,

@@ -20,6 +20,7 @@ AUX_STATE = "aux.scene_state"
 AUX_STATE_NAMES = ["object_x", "object_y", "object_z", "goal_eef_x", "goal_eef_y", "goal_eef_z",
                    "goal_object_x", "goal_object_y", "goal_object_z", "goal_finger_opening"]
 VARIANTS = ("real", "gen", "mix")  # which goal keyframes the predictor trains on
+INTERVAL_PADDINGS = ("copy", "hold")  # PredictorSettings.interval_padding: labels past an interval's end
 
 
 @dataclass
@@ -77,7 +78,7 @@ class PredictorSettings:
                                     "hold (every action dimension but the last, the gripper, zeroed: stay "
                                     "put with the gripper's last command; for delta or velocity actions "
                                     "such as robosuite's OSC_POSE, not absolute ones)",
-                                    choices=("copy", "hold"))
+                                    choices=INTERVAL_PADDINGS)
     state_normalisation: str = setting("mean_std", "how proprioception is normalised before the U-Net: mean_std "
                                        "(lerobot's) or positive (min -> 0, max -> 2 over the training data, so "
                                        "the conditioning's first Mish sees no negative inputs)",

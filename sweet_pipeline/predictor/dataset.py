@@ -38,6 +38,7 @@ from sweet_pipeline.predictor.configuration_goal_diffusion import (
     AUX_STATE,
     CURRENT_IMAGE,
     GOAL_IMAGE,
+    INTERVAL_PADDINGS,
     STATE,
     VARIANTS,
     WRIST_IMAGE,
@@ -125,8 +126,8 @@ def padded_chunk_actions(actions: np.ndarray, start: int, horizon: int, action_e
     """The ``horizon`` action labels of a chunk starting at frame ``start`` and its ``action_is_pad`` mask:
     real actions while ``t < action_end``, then the last real action copied (``copy``) or, with
     ``hold``, that action with every dimension but the last (the gripper) zeroed."""
-    if padding not in ("copy", "hold"):
-        raise ValueError(f"interval padding {padding!r}: expected copy or hold")
+    if padding not in INTERVAL_PADDINGS:
+        raise ValueError(f"interval padding {padding!r}: expected {' or '.join(INTERVAL_PADDINGS)}")
     frames = np.arange(start, start + horizon)
     pad = frames >= action_end
     labels = actions[np.minimum(frames, action_end - 1)].copy()
